@@ -1,4 +1,4 @@
-"""Classical / training-free baselines (issue 7): each recovers a known transform on a rendered pair.
+"""Classical / training-free baselines: each recovers a known transform on a rendered pair.
 
 The pair is rendered here with Open3D's RaycastingScene: a procedural asymmetric object (box + cylinder +
 sphere + wing) seen by two cameras whose relative rotation is known exactly; depth gets 1 mm Gaussian noise
@@ -260,6 +260,12 @@ def test_feat_phs_recovers_transform(pair30):
     rot, pts = pose_errors(res, query, reference, T)
     assert rot < 2.0 and pts < 0.03 * diameter, (rot, pts)
     assert res.score > 0.8 and res.extra["n_valid_hypotheses"] > 1000
+    # Several seeds, not one: the bound is for the inlier re-fit (0.04-0.31 deg on seeds 0-29), while the raw
+    # 3-point hypothesis it starts from is off by 1-3.5 deg. A re-fit dropped on float rounding (an exact ">="
+    # between two differently batched scores) once passed or failed this test by the seed and the CPU's BLAS path.
+    for seed in (1, 2, 3):
+        r = FeatPHS(backbone=NOCSBackbone(), seed=seed).estimate(query, reference)
+        assert pose_errors(r, query, reference, T)[0] < 2.0, (seed, pose_errors(r, query, reference, T))
     # deterministic for a fixed seed
     res2 = FeatPHS(backbone=NOCSBackbone()).estimate(query, reference)
     assert np.allclose(res.T, res2.T)

@@ -21,8 +21,9 @@ the best of 6000 hypotheses, "following the coarse pose selection strategy used 
    ``score = sum_k s_k [|R r_k + t - q_k| < tau] / sum_k s_k`` with ``tau = inlier_rel * size``; the best one
    wins (ties: smaller mean inlier distance).
 5. **Refinement** (``refine``): ``"inliers"`` (default) re-fits weighted Umeyama on the inlier matches
-   (weights ``s_k``) ``refine_iters`` times, kept only if it loses no inlier weight; ``"icp"`` additionally
-   runs Open3D point-to-plane ICP on the sampled clouds; ``"none"`` keeps the hypothesis.
+   (weights ``s_k``) ``refine_iters`` times, kept only if it loses no inlier weight (up to rounding,
+   :data:`SCORE_TOL`); ``"icp"`` additionally runs Open3D point-to-plane ICP on the sampled clouds; ``"none"``
+   keeps the hypothesis.
 
 ``size`` is a robust object size of the reference samples: 2.5 times the 80th percentile of the point
 distances to their median. Real masks contain up to ~10 % background points (ycbv_real), which make maxima
@@ -45,6 +46,10 @@ from cogpose.baselines.common import Timings, make_result
 from cogpose.errors import InputError
 
 __all__ = ["FeatPHS", "FeatPHSDinov2", "mutual_matches", "sample_triplets", "score_hypotheses", "robust_size"]
+
+#: scores closer than this count as equal (one match weighs ``s_k / sum s``, ~1e-3 for 1024 points): rounding
+#: noise of the weighted sums, not a lost inlier
+SCORE_TOL = 1e-6
 
 
 def robust_size(points: torch.Tensor, q: float = 0.8, factor: float = 2.5) -> torch.Tensor:
@@ -301,8 +306,12 @@ class FeatPHS:
         with timings.section("refine"):
             if self.refine in ("inliers", "icp"):
                 R_f, t_f = self._refit(R_b, t_b, pr, pq, sim, tau)
-                # keep the re-fit only if it does not lose inliers (it minimises squared, not counted, error)
-                if float(score_hypotheses(R_f[None], t_f[None], pr, pq, sim, tau)[0][0]) >= float(raw[best]):
+                # keep the re-fit only if it does not lose inliers (it minimises squared, not counted, error).
+                # Both poses are scored in one call and compared up to SCORE_TOL: the same inlier set scored in
+                # two differently shaped batches sums in a different order (BLAS kernel, CPU instruction set),
+                # and an exact ">=" then dropped the re-fit on the last bit, keeping the raw 3-point hypothesis.
+                both, _ = score_hypotheses(torch.stack([R_b, R_f]), torch.stack([t_b, t_f]), pr, pq, sim, tau)
+                if float(both[1]) >= float(both[0]) - SCORE_TOL:
                     R_b, t_b = R_f, t_f
             T = np.eye(4)
             T[:3, :3] = R_b.double().cpu().numpy()

@@ -239,3 +239,33 @@ def test_mesh_folder_with_textures(train_meshes: Path, tmp_path: Path):
     samples = [decode_sample(s) for s in iter_shard_samples(expand_shards(out))]
     assert len(samples) == 3
     assert all(any(g["obj_id"] in (1, 2, 3) for g in s["gt"]) for s in samples)
+
+
+def test_views_per_scene_share_one_layout(tmp_path: Path):
+    """--views-per-scene: consecutive images show one static layout (same target pose in the world, same
+    distractors) from different cameras; an image of the layout is a pure function of (seed, image)."""
+    from cogpose.data.shards import decode_sample, expand_shards, iter_shard_samples
+
+    out = tmp_path / "vps"
+    args = ["--num-images", "6", "--views-per-object", "6", "--views-per-scene", "3", "--images-per-shard", "6",
+            "--seed", "4", "--occluder-prob", "0"]
+    assert _synth(out, *args) == 0
+    T_world_model, cams, ids = [], [], []
+    for sample in iter_shard_samples(expand_shards(out)):
+        d = decode_sample(sample)
+        cam = json.loads(sample["camera.json"])
+        T_cw = np.eye(4)
+        T_cw[:3, :3] = np.asarray(cam["cam_R_w2c"]).reshape(3, 3)
+        T_cw[:3, 3] = cam["cam_t_w2c"]
+        cams.append(T_cw)
+        T_world_model.append(np.linalg.inv(T_cw) @ d["gt"][0]["T"])
+        ids.append(d["gt"][0]["obj_id"])
+    assert len(T_world_model) == 6
+    for a, b in ((0, 1), (0, 2), (3, 4), (3, 5)):  # same layout: same target pose in the world, other camera
+        assert np.allclose(T_world_model[a], T_world_model[b], atol=1e-3), (a, b)
+        assert not np.allclose(cams[a], cams[b], atol=1e-3)
+    assert not np.allclose(T_world_model[0][:3, :3], T_world_model[3][:3, :3], atol=1e-2)  # a new layout
+    assert len(set(ids)) == 1  # one target object for the 6 views (views-per-object 6)
+    with pytest.raises(InputError, match="views-per-scene"):
+        cli_main(["synth", "--debug", "--out", str(tmp_path / "bad"), *SMALL, "--views-per-object", "4",
+                  "--views-per-scene", "3"])

@@ -150,26 +150,33 @@ def sample_scene(
     target: SynthObject,
     pick_other: Callable[[np.random.Generator], SynthObject | None],
     conf: SceneConfig,
+    layout_rng: np.random.Generator | None = None,
 ) -> Scene:
     """Sample a scene around ``target``; ``pick_other(rng)`` returns a distractor / occluder object (or None).
 
-    ``Scene.objects[0]`` is the target.
+    ``Scene.objects[0]`` is the target. ``layout_rng`` (default: ``rng``) draws what stays fixed when one
+    layout is seen from several cameras: the target's resting pose, the distractors and the table texture;
+    ``rng`` draws the camera, the occluders between camera and target, the light and the background. Several
+    calls with the same ``layout_rng`` seed and different ``rng`` seeds give views of one static scene from
+    independent viewpoints, whose relative rotations spread over 0-180 deg (pairs of independently posed
+    objects are uniform on SO(3): only 0.75 % of them lie under 30 deg).
     """
+    lr = rng if layout_rng is None else layout_rng
     W, H = conf.width, conf.height
     K = sample_intrinsics(rng, W, H, conf.fov_deg)
     d_t = target.diameter
-    R_t = random_rotation_np(rng)
+    R_t = random_rotation_np(lr)
     placed: list[tuple[SynthObject, np.ndarray]] = [(target, _rest_on_plane(target, R_t, np.zeros(2)))]
     circles = [(np.zeros(2), _footprint_radius(target, R_t))]
-    for _ in range(int(rng.integers(0, conf.max_distractors + 1))):
-        obj = pick_other(rng)
+    for _ in range(int(lr.integers(0, conf.max_distractors + 1))):
+        obj = pick_other(lr)
         if obj is None:
             break
-        R = random_rotation_np(rng)
+        R = random_rotation_np(lr)
         r = _footprint_radius(obj, R)
         for _try in range(8):
-            ang = rng.uniform(0, 2 * np.pi)
-            dist = circles[0][1] + r + rng.uniform(0.05, 1.2) * d_t
+            ang = lr.uniform(0, 2 * np.pi)
+            dist = circles[0][1] + r + lr.uniform(0.05, 1.2) * d_t
             xy = dist * np.array([np.cos(ang), np.sin(ang)])
             if all(np.linalg.norm(xy - c) > r + rc for c, rc in circles):
                 placed.append((obj, _rest_on_plane(obj, R, xy)))
@@ -217,12 +224,12 @@ def sample_scene(
     scene = Scene(K=K, width=W, height=H, T_cam_world=T_cam_world)
     scene.objects = [(o, T_cam_world @ T) for o, T in placed]
     # supporting plane with a procedural texture in world coordinates
-    if rng.random() < conf.plane_prob:
+    if lr.random() < conf.plane_prob:
         half = max(6.0 * dist, 10.0 * d_t)
         corners_w = np.array([[-half, -half, 0, 1], [half, -half, 0, 1], [half, half, 0, 1], [-half, half, 0, 1]], float)
         corners_w[:, :2] += c_t[:2]
         corners_c = (T_cam_world @ corners_w.T).T[:, :3]
-        tex = random_solid_texture(rng, float(rng.uniform(1.0, 4.0) * d_t))
+        tex = random_solid_texture(lr, float(lr.uniform(1.0, 4.0) * d_t))
         T_world_cam = np.linalg.inv(T_cam_world)
 
         def plane_colour(p_cam: np.ndarray, tex: SolidTexture = tex, T=T_world_cam) -> np.ndarray:

@@ -25,7 +25,10 @@ Object pool and hold-out: with ``split="train"`` / ``"val"`` only objects whose 
 (:func:`cogpose.synth.objects.split_of`, ``val_percent`` of the names go to val) are used, as targets and as
 distractors; ``"all"`` uses every object. Image ``i``'s target is pool object ``perm[(i // V) % L]`` (``V`` =
 ``views_per_object``, ``perm`` a seeded permutation), so each object is seen from ``V`` random viewpoints in
-consecutive images (same shard), which is what the pair reader needs.
+consecutive images (same shard), which is what the pair reader needs. With ``views_per_scene`` ``S`` > 1,
+each run of ``S`` consecutive images shows one static layout (target resting pose, distractors, table) from
+``S`` independent cameras (:func:`cogpose.synth.scene.sample_scene`'s ``layout_rng``, seeded by ``i // S``):
+their relative rotations cover 0-180 deg, while independently posed views are nearly all far apart.
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ class SynthConfig:
     meshes: str = "procedural"
     num_images: int = 200
     views_per_object: int = 4
+    views_per_scene: int = 1
     seed: int = 0
     images_per_shard: int = 100
     width: int = 640
@@ -80,6 +84,9 @@ class SynthConfig:
         checks = [
             (self.num_images >= 1, "--num-images: must be >= 1"),
             (self.views_per_object >= 1, "--views-per-object: must be >= 1"),
+            (self.views_per_scene >= 1 and self.views_per_object % self.views_per_scene == 0,
+             f"--views-per-scene: must be >= 1 and divide --views-per-object ({self.views_per_object}), "
+             f"got {self.views_per_scene}"),
             (self.images_per_shard >= 1, "--images-per-shard: must be >= 1"),
             (self.width >= 16 and self.height >= 16, "--width/--height: must be >= 16 pixels"),
             (self.split in ("train", "val", "all"), f"--split: expected train, val or all, got {self.split!r}"),
@@ -101,6 +108,8 @@ class SynthConfig:
         if d["meshes"] != "procedural":
             d["meshes"] = str(Path(d["meshes"]).resolve())
         d["format_version"] = FORMAT_VERSION
+        if d["views_per_scene"] == 1:  # generations written before the option existed stay resumable
+            d.pop("views_per_scene")
         return d
 
 
@@ -205,7 +214,9 @@ def render_image(lib: ObjectLibrary, image: int) -> dict:
         occluder_prob=conf.occluder_prob, depth_noise=conf.depth_noise, mask_noise=conf.mask_noise,
         colour_jitter=conf.colour_jitter,
     )
-    scene = sample_scene(rng, lib.get(tgt), pick_other, sc)
+    vps = int(conf.views_per_scene)
+    layout = np.random.default_rng([conf.seed, 3, int(image) // vps]) if vps > 1 else None
+    scene = sample_scene(rng, lib.get(tgt), pick_other, sc, layout_rng=layout)
     out = render_scene(scene.objects, scene.K, scene.width, scene.height, scene.light, scene.plane, scene.background)
     depth = apply_depth_noise(out.depth, out.normals, scene.K, rng, conf.depth_noise)
     rgb = colour_jitter(out.rgb, rng, conf.colour_jitter)

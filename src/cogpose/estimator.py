@@ -342,6 +342,21 @@ class PoseEstimator:
         backbone = build_backbone(ckpt["backbone"], **bopts)
         return cls(model, backbone, device=dev, backbone_name=ckpt["backbone"], checkpoint=path, **est_opts)
 
+    @classmethod
+    def untrained(cls, path: str | Path | None = None, device: Any = None, init_seed: int = 0, **overrides: Any) -> "PoseEstimator":
+        """The network of a checkpoint (default: the shipped one) with fresh random weights (``init_seed``), the
+        same backbone and sampling: the "is training doing anything" control of the benchmarks."""
+        est = cls.from_pretrained(path, device=device, **overrides)
+        conf = copy.deepcopy(est.model.conf_dict)
+        from cogpose.model import COG
+
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(init_seed))
+            model = COG(conf)
+        est.model = model.to(est.device).eval()
+        est.name = "cog_untrained"
+        return est
+
     # ------------------------------------------------------------------ inference
     def _autocast(self):
         if self.device.type == "cuda" and self.autocast:

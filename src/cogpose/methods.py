@@ -22,6 +22,7 @@ from cogpose.errors import InputError
 #: method name -> "module:factory"; factory(**options) returns a method object.
 REGISTRY: dict[str, str] = {
     "cog": "cogpose.estimator:PoseEstimator.from_pretrained",
+    "cog_untrained": "cogpose.estimator:PoseEstimator.untrained",
     "fpfh_ransac": "cogpose.baselines.registration:FPFHRansac",
     "fpfh_ransac_icp": "cogpose.baselines.registration:FPFHRansacICP",
     "icp": "cogpose.baselines.registration:ICP",

@@ -1,0 +1,256 @@
+"""The wide-baseline yardstick: every method on held-out pairs binned by GT rotation over 0-180 deg.
+
+    # once: the held-out views (11 validation meshes x 2 layouts x 12 cameras, ~6 CPU minutes)
+    .venv/bin/python -m cogpose synth --meshes ../shared/meshes/train --split val --out data/wide/val \\
+        --num-images 264 --views-per-object 24 --views-per-scene 12 --images-per-shard 48 --seed 11
+    # the benchmark (tables, per-pair records, picture):
+    .venv/bin/python benchmarks/bench_wide.py --shards data/wide/val --out out/wide \\
+        --methods cog,cog_untrained,icp,fpfh_ransac_icp,fpfh_ransac,feat_phs
+
+``scripts/make_data.sh`` renders the views. Pairs: every two target views of one validation mesh (meshes whose
+name hash puts them in the 10 % hold-out, never rendered for training) are candidates; ``--per-bin`` of them
+are drawn per GT-rotation bin (0-30 / 30-60 / 60-90 / 90-120 / 120-180 deg), round-robin over objects, seeded.
+Views of one layout (same resting pose and table, independent cameras) give every angle; pairs across layouts
+change the resting pose as a reference from another video does.
+
+Errors: symmetry-aware rotation error of the query's object pose ``T_q_r @ T_r_model`` (deg; the symmetries are
+detected from the mesh geometry, BOP-style: :func:`cogpose.eval.wide.detect_symmetries`; a ball-like object whose
+rotation is undefined is left out and named), the error of the object's position in the query camera (mm) and
+the time per pair. Then the cross-scene pairs of ``../shared/data/ycbv_real`` (the default single-reference
+protocol's pairs whose reference is in another scene), pair by pair, with BOP's symmetries of YCB-V.
+
+Writes ``OUT/wide.md`` (the tables), ``OUT/wide.json``, ``OUT/error_vs_rotation.png`` and per-method records
+``OUT/records/<method>.jsonl``, appended pair by pair: a rerun skips the pairs already recorded (``--fresh``
+starts over). A method spec may carry estimator options: ``cog:pipeline=paper`` or ``cog@runs/x.pt``
+(checkpoint path).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cogpose.errors import CogposeError
+from cogpose.eval.wide import (
+    WIDE_BINS,
+    bin_label,
+    bin_summary,
+    detect_symmetries,
+    is_degenerate,
+    load_shard_views,
+    plot_error_vs_rotation,
+    select_binned_pairs,
+    symmetric_rotation_error,
+)
+from cogpose.methods import get_method
+
+
+def _value(text: str) -> Any:
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(text.lower(), text)
+
+
+def build(spec: str):
+    """``name[@checkpoint][:key=value,...]`` -> (label, method)."""
+    head, _, opts = spec.partition(":")
+    name, _, ckpt = head.partition("@")
+    kwargs = {k: _value(v) for k, _, v in (o.partition("=") for o in opts.split(",") if o)}
+    if ckpt:
+        kwargs["path"] = ckpt
+    method = get_method(name, **kwargs)
+    return spec, method
+
+
+def synth_symmetries(shards: list[str]) -> tuple[dict[int, np.ndarray], dict[int, str], list[int]]:
+    """Symmetry rotations ``[S, 3, 3]`` per obj_id of a ``cogpose synth`` folder, names, degenerate ids."""
+    from cogpose.data.bop_io import symmetry_arrays
+    from cogpose.synth.writer import ObjectLibrary, SynthConfig
+
+    params = json.loads((Path(shards[0]) / "synth_config.json").read_text())
+    params.pop("format_version", None)
+    lib = ObjectLibrary(SynthConfig(**params))
+    syms, names, degenerate = {}, {}, []
+    for i in range(len(lib)):
+        obj = lib.get(i)
+        info = detect_symmetries(obj.vertices, obj.faces)
+        names[int(obj.obj_id)] = obj.name
+        if is_degenerate(info):
+            degenerate.append(int(obj.obj_id))
+        syms[int(obj.obj_id)] = symmetry_arrays(info, max_sym_disc_step=0.01)[0]
+    return syms, names, degenerate
+
+
+def ycbv_cross_pairs(root: str) -> list[dict]:
+    from cogpose.data.bop import BopDataset
+    from cogpose.data.pairs import make_pairs
+
+    ds = BopDataset(root)
+    out = []
+    for p in make_pairs(ds, compute_overlap=True):
+        if p.same_scene:
+            continue
+        q, r = p.query, p.reference
+        out.append({
+            "query": ds.view(q.scene_id, q.im_id, q.gt_id), "reference": ds.view(r.scene_id, r.im_id, r.gt_id),
+            "rotation_deg": float(p.rotation_deg), "overlap": p.overlap, "obj_id": int(q.obj_id),
+            "sym_R": np.stack([s["R"] for s in ds.symmetries(int(q.obj_id))]),
+            "label": f"{q.scene_id}/{q.im_id}/{q.gt_id} <- {r.scene_id}/{r.im_id}/{r.gt_id}",
+            "bin": bin_label(next(b for b in WIDE_BINS if b[0] <= p.rotation_deg < b[1])),
+        })  # fmt: skip
+    return out
+
+
+def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> list[dict]:
+    """Per-pair records, appended to ``rec_path`` as they are made; pairs already there are reused."""
+    from tqdm import tqdm
+
+    done: dict[str, dict] = {}
+    if rec_path.is_file():
+        for line in rec_path.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                done[r["id"]] = r
+    with rec_path.open("a") as fh:
+        for p in tqdm(pairs, desc=desc, unit="pair", leave=False, disable=None):
+            if p["id"] in done:
+                continue
+            q, r = p["query"], p["reference"]
+            t0 = time.perf_counter()
+            status = "ok"
+            try:
+                T = np.asarray(method.estimate(q, r).T, dtype=np.float64)
+            except CogposeError as exc:
+                T, status = np.full((4, 4), np.nan), f"failed: {exc}"
+            dt = time.perf_counter() - t0
+            if np.isfinite(T).all():
+                T_obj = T @ r.pose
+                rot = symmetric_rotation_error(T_obj[:3, :3], q.pose[:3, :3], p["sym_R"])
+                pos = float(np.linalg.norm(T_obj[:3, 3] - q.pose[:3, 3]))
+            else:
+                rot, pos = 180.0, float("inf")
+            rec = {"id": p["id"], "bin": p["bin"], "rotation_deg": p["rotation_deg"], "rot_err_deg": rot,
+                   "pos_err_mm": pos, "time_s": dt, "status": status, "obj_id": p["obj_id"]}  # fmt: skip
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+            done[p["id"]] = rec
+    return [done[p["id"]] for p in pairs]
+
+
+def _table(rows_by_method: dict[str, list[dict]], bins: list[str]) -> list[str]:
+    lines = ["| method | " + " | ".join(f"{b} deg: med / <10 / <30" for b in bins) + " | all: med / <10 / <30 | pos. err. med (mm) | time / pair (s) |",
+             "|---|" + "---|" * (len(bins) + 3)]  # fmt: skip
+    best = {}
+    for b in bins + ["all"]:
+        vals = [next((r["under_10"] for r in rows if r["bin"] == b), -1) for rows in rows_by_method.values()]
+        best[b] = max(vals) if vals else None
+    for name, rows in rows_by_method.items():
+        by = {r["bin"]: r for r in rows}
+        cells = []
+        for b in bins + ["all"]:
+            r = by.get(b)
+            if r is None:
+                cells.append("-")
+                continue
+            u10 = f"{r['under_10']:.2f}"
+            if best[b] is not None and r["under_10"] == best[b] and best[b] > 0:
+                u10 = f"**{u10}**"
+            cells.append(f"{r['median_rot_deg']:.1f} / {u10} / {r['under_30']:.2f}")
+        a = by["all"]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {a['median_pos_mm']:.1f} | {a['time_s']:.3f} |")
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--shards", nargs="+", default=["data/wide/val"])
+    ap.add_argument("--per-bin", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--methods", default="cog,cog_untrained,icp,fpfh_ransac_icp,fpfh_ransac,feat_phs")
+    ap.add_argument("--ycbv", default="../shared/data/ycbv_real", help="BOP folder for the cross-scene pairs ('' = skip)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="out/wide")
+    ap.add_argument("--fresh", action="store_true", help="discard the per-pair records of an earlier run")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    (out / "records").mkdir(parents=True, exist_ok=True)
+
+    views = load_shard_views(args.shards)
+    syms, names, degenerate = synth_symmetries(args.shards)
+    sel = select_binned_pairs(views, per_bin=args.per_bin, seed=args.seed, exclude_objects=degenerate)
+    pairs = [{"id": f"{views[s['query']].name}|{views[s['reference']].name}", "query": views[s["query"]],
+              "reference": views[s["reference"]], "rotation_deg": s["rotation_deg"], "bin": s["bin"],
+              "obj_id": int(views[s["query"]].obj_id), "sym_R": syms.get(int(views[s["query"]].obj_id))}
+             for s in sel]  # fmt: skip
+    bins = [bin_label(b) for b in WIDE_BINS]
+    counts = {b: sum(1 for p in pairs if p["bin"] == b) for b in bins}
+    sym_objs = [names[o] for o, R in syms.items() if len(R) > 1 and o not in degenerate]
+    head = (f"{len(pairs)} held-out synthetic pairs of {len({p['obj_id'] for p in pairs})} unseen meshes "
+            f"({', '.join(f'{b}: {n}' for b, n in counts.items())}); symmetric (symmetry-aware error): "
+            f"{', '.join(sym_objs) or 'none'}; left out (rotation undefined): "
+            f"{', '.join(names[o] for o in degenerate) or 'none'}")  # fmt: skip
+    print(head, flush=True)
+    cross = []
+    if args.ycbv and Path(args.ycbv).is_dir():
+        cross = ycbv_cross_pairs(args.ycbv)
+        for p in cross:
+            p["id"] = "ycbv:" + p["label"]
+        print(f"{len(cross)} cross-scene pairs of {args.ycbv}", flush=True)
+
+    results: dict[str, dict] = {}
+    for spec in args.methods.split(","):
+        spec = spec.strip()
+        try:
+            label, method = build(spec)
+        except CogposeError as exc:
+            print(f"{spec}: skipped ({exc})", flush=True)
+            continue
+        rec_file = out / "records" / (spec.replace("/", "_").replace(":", "_").replace("@", "_") + ".jsonl")
+        if args.fresh and rec_file.exists():
+            rec_file.unlink()
+        recs = run_method(method, pairs, rec_file, f"{label} synthetic")
+        rc = run_method(method, cross, rec_file, f"{label} ycbv") if cross else []
+        rows = bin_summary(recs)
+        results[label] = {"rows": rows, "records": recs, "ycbv_cross": rc}
+        a = rows[-1]
+        print(f"  {label}: all bins median {a['median_rot_deg']:.1f} deg, <10 deg {a['under_10']:.2f}, "
+              + ", ".join(f"{r['bin']} {r['under_10']:.2f}" for r in rows[:-1]), flush=True)  # fmt: skip
+
+    cmd = "benchmarks/bench_wide.py " + " ".join(f"--{k.replace('_', '-')} {v if not isinstance(v, list) else ' '.join(v)}"
+                                                 for k, v in vars(args).items() if k not in ("fresh",))  # fmt: skip
+    lines = [f"# Wide-baseline yardstick", "", head + ".", "",
+             "Per GT-rotation bin: median symmetry-aware rotation error (deg) / share of pairs under 10 deg / under 30 deg "
+             "(best share under 10 deg in bold).", ""]  # fmt: skip
+    lines += _table({k: v["rows"] for k, v in results.items()}, bins)
+    if cross:
+        lines += ["", f"Cross-scene pairs of `{args.ycbv}` (rotation error in deg, symmetry-aware; BOP symmetries):", ""]
+        lines += ["| pair (scene/image/gt query <- reference) | object | GT rotation | overlap | "
+                  + " | ".join(results) + " |", "|---|---|---|---|" + "---|" * len(results)]  # fmt: skip
+        for i, p in enumerate(cross):
+            cells = [f"{results[m]['ycbv_cross'][i]['rot_err_deg']:.1f}" for m in results]
+            ov = "-" if p["overlap"] is None else f"{p['overlap']:.2f}"
+            lines.append(f"| {p['label']} | {p['obj_id']} | {p['rotation_deg']:.1f} | {ov} | " + " | ".join(cells) + " |")
+        lines.append("| **pairs under 15 deg** | | | | " + " | ".join(
+            str(sum(r["rot_err_deg"] < 15 for r in results[m]["ycbv_cross"])) for m in results) + " |")
+    lines += ["", f"Command: `{cmd}`", ""]
+    (out / "wide.md").write_text("\n".join(lines))
+    (out / "wide.json").write_text(json.dumps({"header": head, "methods": {k: {"rows": v["rows"], "ycbv_cross": v["ycbv_cross"]}
+                                                                         for k, v in results.items()}}, indent=1))  # fmt: skip
+    if results:
+        plot_error_vs_rotation({k: v["records"] for k, v in results.items()}, out / "error_vs_rotation.png")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,331 @@
+"""The wide-baseline yardstick: pairs binned by GT relative rotation over the whole 0-180 deg range.
+
+A pose method is only useful for single-reference estimation if it survives the viewpoint changes a reference
+from another video brings (typically 60-180 deg). This module holds the pieces of that benchmark
+(``benchmarks/bench_wide.py`` is the command):
+
+* :func:`load_shard_views` reads the target views of held-out ``cogpose synth`` shards (one view per image);
+* :func:`select_binned_pairs` draws a fixed number of pairs per GT-rotation bin, balanced over objects and
+  deterministic for a seed;
+* :func:`detect_symmetries` finds the geometric symmetries of a mesh (BOP ``models_info`` style), so that
+  :func:`symmetric_rotation_error` can score symmetric objects the way BOP does; objects symmetric about more than
+  one axis (balls) have no defined rotation and are left out (:func:`is_degenerate`);
+* :func:`bin_summary` and :func:`plot_error_vs_rotation` give the per-bin table and the picture.
+
+Rotation error of a relative pose ``T_q_r``: the query's object pose is ``T_q_r @ T_r_model``; its error against
+``T_q_model`` is ``min_S angle(R_est, R_gt R_S)`` over the object's symmetry rotations ``S`` (identity only for an
+asymmetric object).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from cogpose.errors import InputError
+
+__all__ = [
+    "WIDE_BINS",
+    "load_shard_views",
+    "pair_rotation_deg",
+    "select_binned_pairs",
+    "detect_symmetries",
+    "is_degenerate",
+    "symmetric_rotation_error",
+    "bin_summary",
+    "plot_error_vs_rotation",
+]
+
+#: GT relative rotation bins of the yardstick (degrees, [lo, hi))
+WIDE_BINS: tuple[tuple[float, float], ...] = ((0, 30), (30, 60), (60, 90), (90, 120), (120, 180.01))
+
+
+def bin_label(b: tuple[float, float]) -> str:
+    return f"{int(b[0])}-{int(round(b[1]))}"
+
+
+# --------------------------------------------------------------------------------------------- views
+def load_shard_views(
+    shards: str | Path | Sequence[str | Path],
+    targets_only: bool = True,
+    min_visib_fract: float = 0.3,
+    min_points: int = 200,
+) -> list:
+    """The annotated views of BOP-webdataset shards as :class:`~cogpose.data.views.RGBDView` (with GT pose).
+
+    ``targets_only``: only instance 0 of each image (``cogpose synth`` writes the target first); otherwise
+    every instance with ``visib_fract >= min_visib_fract``. Views with fewer than ``min_points`` valid depth
+    pixels in their mask are skipped. Views of one image share its arrays (no copies).
+    """
+    from cogpose.data.shards import decode_sample, expand_shards, iter_shard_samples, parse_meta, _parse_key
+    from cogpose.data.views import RGBDView
+
+    views = []
+    for sample in iter_shard_samples(expand_shards(shards)):
+        try:
+            meta = parse_meta(sample)
+        except InputError:
+            continue
+        insts = [0] if targets_only else list(range(len(meta["gt"])))
+        keep = []
+        for i in insts:
+            if i >= len(meta["gt"]):
+                continue
+            if meta["gt_info"] is not None and float(meta["gt_info"][i].get("visib_fract", 1.0)) < min_visib_fract:
+                continue
+            keep.append(i)
+        if not keep:
+            continue
+        d = decode_sample(sample, meta)
+        scene_id, im_id = _parse_key(d["key"])
+        for i in keep:
+            mask = d["mask_visib"].get(i)
+            if mask is None or int((mask & (d["depth"] > 0)).sum()) < min_points:
+                continue
+            g = d["gt"][i]
+            views.append(
+                RGBDView(
+                    rgb=d["rgb"], depth=d["depth"], K=d["K"], mask=mask, pose=g["T"], obj_id=g["obj_id"],
+                    scene_id=scene_id, im_id=im_id, gt_id=i, name=f"{d['key']}/{i}",
+                )
+            )
+    if not views:
+        raise InputError(f"shards {shards}: no annotated views found")
+    return views
+
+
+def pair_rotation_deg(T_q_model: np.ndarray, T_r_model: np.ndarray) -> float:
+    """Angle (deg) of the GT relative rotation ``R_q R_r^T`` between two views of an object."""
+    R = np.asarray(T_q_model)[:3, :3] @ np.asarray(T_r_model)[:3, :3].T
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def select_binned_pairs(
+    views: Sequence[Any],
+    per_bin: int = 40,
+    bins: Sequence[tuple[float, float]] = WIDE_BINS,
+    seed: int = 0,
+    exclude_objects: Iterable[int] = (),
+) -> list[dict]:
+    """Up to ``per_bin`` pairs of views of the same object in every GT-rotation bin.
+
+    Every unordered pair of views of one object is a candidate; within a bin the candidates are drawn round-robin
+    over objects (each object's list shuffled by ``seed``), so the objects are as balanced as the data allow.
+    Query / reference order is random. Returns ``[{"query": i, "reference": j, "rotation_deg", "bin"}]``
+    (indices into ``views``), sorted by bin then draw order. Deterministic for a given ``views`` and ``seed``.
+    """
+    rng = np.random.default_rng(int(seed))
+    skip = {int(o) for o in exclude_objects}
+    by_obj: dict[int, list[int]] = collections.defaultdict(list)
+    for i, v in enumerate(views):
+        if int(v.obj_id) not in skip:
+            by_obj[int(v.obj_id)].append(i)
+    cands: dict[int, dict[int, list[tuple[int, int, float]]]] = {b: collections.defaultdict(list) for b in range(len(bins))}
+    for obj in sorted(by_obj):
+        idx = by_obj[obj]
+        for a in range(len(idx)):
+            for b in range(a + 1, len(idx)):
+                i, j = idx[a], idx[b]
+                ang = pair_rotation_deg(views[i].pose, views[j].pose)
+                for k, (lo, hi) in enumerate(bins):
+                    if lo <= ang < hi:
+                        cands[k][obj].append((i, j, ang))
+                        break
+    out = []
+    for k in range(len(bins)):
+        lists = {o: [c[int(n)] for n in rng.permutation(len(c))] for o, c in sorted(cands[k].items())}
+        taken = 0
+        while taken < per_bin and any(lists.values()):
+            for o in list(lists):
+                if not lists[o] or taken >= per_bin:
+                    continue
+                i, j, ang = lists[o].pop()
+                if rng.random() < 0.5:
+                    i, j = j, i
+                out.append({"query": i, "reference": j, "rotation_deg": ang, "bin": bin_label(bins[k])})
+                taken += 1
+    return out
+
+
+# --------------------------------------------------------------------------------------------- symmetries
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def detect_symmetries(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    tol: float = 0.01,
+    n_points: int = 4000,
+    seed: int = 0,
+) -> dict:
+    """Geometric symmetries of a mesh as a BOP ``models_info`` entry (``symmetries_discrete`` /
+    ``symmetries_continuous``, mm).
+
+    Candidates are rotations about the three principal axes through the surface centroid (as BOP's annotated
+    symmetries of YCB-V / T-LESS objects are): continuous when every rotation by 30, 60, ..., 330 deg maps the
+    surface onto itself, else the n-fold turns (n = 2, 3, 4, 6) that do. A rotation ``S`` counts as a symmetry
+    when the mean distance of the rotated surface samples to the original surface (dense samples, nearest
+    neighbour) is below ``tol`` x diameter and their 95th percentile below ``3 tol`` x diameter. Geometry only:
+    a textured can counts as symmetric, as in BOP.
+
+    Args:
+        vertices: ``[V, 3]`` (mm). faces: ``[F, 3]`` int.
+    """
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+        raise InputError(f"mesh: expected vertices [V, 3] and faces [F, 3], got {v.shape} and {f.shape}")
+    rng = np.random.default_rng(seed)
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not area.sum() > 0:
+        raise InputError("mesh: zero surface area")
+
+    def sample(n: int) -> np.ndarray:
+        fi = rng.choice(len(f), size=n, p=area / area.sum())
+        r1, r2 = rng.random(n), rng.random(n)
+        s = np.sqrt(r1)
+        t = tri[fi]
+        return (1 - s)[:, None] * t[:, 0] + (s * (1 - r2))[:, None] * t[:, 1] + (s * r2)[:, None] * t[:, 2]
+
+    dense = sample(n_points * 8)
+    pts = sample(n_points)
+    centre = (dense * 1.0).mean(0)
+    diam = float(np.linalg.norm(v.max(0) - v.min(0)))
+    tree = cKDTree(dense)
+    evals, evecs = np.linalg.eigh(np.cov((dense - centre).T))
+
+    def is_sym(R: np.ndarray) -> bool:
+        q = (pts - centre) @ R.T + centre
+        d, _ = tree.query(q)
+        return bool(d.mean() < tol * diam and np.percentile(d, 95) < 3 * tol * diam)
+
+    discrete: list[np.ndarray] = []
+    continuous: list[dict] = []
+    for k in range(3):
+        axis = evecs[:, k]
+        if all(is_sym(_axis_rotation(axis, math.radians(a))) for a in range(30, 360, 30)):
+            continuous.append({"axis": axis.tolist(), "offset": centre.tolist()})
+            continue
+        for n in (6, 4, 3, 2):
+            if is_sym(_axis_rotation(axis, 2 * math.pi / n)):
+                for m in range(1, n):
+                    R = _axis_rotation(axis, 2 * math.pi * m / n)
+                    T = np.eye(4)
+                    T[:3, :3] = R
+                    T[:3, 3] = centre - R @ centre
+                    discrete.append(T)
+                break
+    if continuous:
+        # a continuous symmetry about one axis absorbs the turns about it; flips about the other axes stay
+        ax = np.asarray(continuous[0]["axis"])
+        discrete = [T for T in discrete if abs(abs(_rot_axis(T[:3, :3]) @ ax) - 1.0) > 1e-3]
+    return {
+        "diameter": diam,
+        "symmetries_discrete": [T.reshape(-1).tolist() for T in discrete],
+        "symmetries_continuous": continuous,
+    }
+
+
+def _rot_axis(R: np.ndarray) -> np.ndarray:
+    w, V = np.linalg.eig(R)
+    a = np.real(V[:, np.argmin(np.abs(w - 1.0))])
+    return a / np.linalg.norm(a)
+
+
+def is_degenerate(model_info: Mapping[str, Any]) -> bool:
+    """True when the symmetries leave the rotation undefined (continuous about two or more axes: a ball)."""
+    return len(model_info.get("symmetries_continuous") or []) >= 2
+
+
+def symmetric_rotation_error(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndarray | None = None) -> float:
+    """``min_S angle(R_est, R_gt R_S)`` in degrees; ``sym_R [S, 3, 3]`` model -> model (None: identity only)."""
+    R_est = np.asarray(R_est, dtype=np.float64)
+    R_gt = np.asarray(R_gt, dtype=np.float64)
+    Rs = np.eye(3)[None] if sym_R is None else np.asarray(sym_R, dtype=np.float64)
+    cand = R_gt[None] @ Rs  # [S, 3, 3]
+    tr = np.einsum("ij,sij->s", R_est, cand)
+    return float(np.degrees(np.arccos(np.clip((tr.max() - 1.0) / 2.0, -1.0, 1.0))))
+
+
+# --------------------------------------------------------------------------------------------- tables
+def bin_summary(records: Sequence[Mapping[str, Any]], bins: Sequence[tuple[float, float]] = WIDE_BINS) -> list[dict]:
+    """Per-bin rows from per-pair records ``{"bin", "rot_err_deg", "pos_err_mm", "time_s"}`` (+ an ``all`` row).
+
+    Row: ``bin, pairs, median_rot_deg, under_10, under_30`` (fractions), ``median_pos_mm``, ``time_s`` (mean).
+    """
+    rows = []
+    labels = [bin_label(b) for b in bins] + ["all"]
+    for lab in labels:
+        rs = [r for r in records if lab == "all" or r["bin"] == lab]
+        if not rs:
+            continue
+        e = np.array([r["rot_err_deg"] for r in rs], dtype=np.float64)
+        p = np.array([r["pos_err_mm"] for r in rs], dtype=np.float64)
+        rows.append({
+            "bin": lab, "pairs": len(rs), "median_rot_deg": float(np.median(e)),
+            "under_10": float((e < 10).mean()), "under_30": float((e < 30).mean()),
+            "median_pos_mm": float(np.median(p)), "time_s": float(np.mean([r["time_s"] for r in rs])),
+        })  # fmt: skip
+    return rows
+
+
+def plot_error_vs_rotation(per_method: Mapping[str, Sequence[Mapping[str, Any]]], path: str | Path,
+                           title: str = "rotation error vs GT relative rotation") -> Path:
+    """One panel: for each method the median rotation error per 15-deg GT-rotation bin (line) over the pairs
+    (dots), and a second panel with the share of pairs under 10 deg per yardstick bin."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.8))
+    edges = np.arange(0, 181, 15)
+    for k, (name, recs) in enumerate(per_method.items()):
+        col = f"C{k % 10}"
+        g = np.array([r["rotation_deg"] for r in recs])
+        e = np.array([r["rot_err_deg"] for r in recs])
+        ax.scatter(g, e, s=6, alpha=0.25, color=col)
+        mids, meds = [], []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (g >= lo) & (g < hi)
+            if sel.any():
+                mids.append(0.5 * (lo + hi))
+                meds.append(np.median(e[sel]))
+        ax.plot(mids, meds, "-o", ms=3, color=col, label=name)
+        rows = [r for r in bin_summary(recs) if r["bin"] != "all"]
+        xs = np.arange(len(rows)) + (k - len(per_method) / 2) * 0.8 / max(len(per_method), 1)
+        ax2.bar(xs, [r["under_10"] for r in rows], width=0.8 / max(len(per_method), 1), color=col, label=name)
+        ax2.set_xticks(np.arange(len(rows)), [r["bin"] for r in rows])
+    ax.set_xlabel("GT relative rotation (deg)")
+    ax.set_ylabel("rotation error (deg, symmetry-aware)")
+    ax.set_xlim(0, 180)
+    ax.set_ylim(0, 180)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    ax2.set_xlabel("GT relative rotation bin (deg)")
+    ax2.set_ylabel("share of pairs under 10 deg")
+    ax2.set_ylim(0, 1)
+    ax2.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def iter_chunks(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
+    for s in range(0, len(items), size):
+        yield items[s : s + size]

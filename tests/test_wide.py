@@ -1,0 +1,117 @@
+"""The wide-baseline yardstick's pieces: binned pair selection, symmetry detection, symmetric errors, tables."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cogpose.eval.wide import (
+    WIDE_BINS,
+    bin_summary,
+    detect_symmetries,
+    is_degenerate,
+    select_binned_pairs,
+    symmetric_rotation_error,
+)
+from cogpose.geometry.transforms import rotation_error_deg
+
+
+def _rot(axis, deg):
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = math.radians(deg)
+    return np.eye(3) + math.sin(t) * K + (1 - math.cos(t)) * K @ K
+
+
+def _view(obj, R):
+    T = np.eye(4)
+    T[:3, :3] = R
+    return SimpleNamespace(obj_id=obj, pose=T, name=f"{obj}")
+
+
+def test_binned_pairs_are_balanced_deterministic_and_in_their_bins():
+    rng = np.random.default_rng(0)
+    views = []
+    for obj in (1, 2, 3):
+        for k in range(14):  # views spread over angles about a random axis: every bin gets candidates
+            views.append(_view(obj, _rot(rng.normal(size=3), k * 13.0)))
+    a = select_binned_pairs(views, per_bin=6, seed=3)
+    b = select_binned_pairs(views, per_bin=6, seed=3)
+    assert a == b
+    assert a != select_binned_pairs(views, per_bin=6, seed=4)
+    for p in a:
+        lo, hi = next(bb for bb in WIDE_BINS if f"{int(bb[0])}-{int(round(bb[1]))}" == p["bin"])
+        ang = rotation_error_deg(views[p["query"]].pose[:3, :3], views[p["reference"]].pose[:3, :3])
+        assert lo <= ang < hi and abs(ang - p["rotation_deg"]) < 1e-6
+        assert views[p["query"]].obj_id == views[p["reference"]].obj_id and p["query"] != p["reference"]
+    for lab in {p["bin"] for p in a}:
+        objs = [views[p["query"]].obj_id for p in a if p["bin"] == lab]
+        assert len(objs) <= 6
+        if len(objs) == 6:  # round-robin: 2 per object when all three have enough candidates
+            assert max(objs.count(o) for o in set(objs)) - min(objs.count(o) for o in set(objs)) <= 1
+    excl = select_binned_pairs(views, per_bin=6, seed=3, exclude_objects=[2])
+    assert all(views[p["query"]].obj_id != 2 for p in excl)
+
+
+def _cylinder(r=30.0, h=120.0, n=48):
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = np.stack([r * np.cos(ang), r * np.sin(ang)], 1)
+    v = np.concatenate([np.c_[ring, np.full(n, -h / 2)], np.c_[ring, np.full(n, h / 2)], [[0, 0, -h / 2], [0, 0, h / 2]]])
+    f = []
+    for i in range(n):
+        j = (i + 1) % n
+        f += [[i, j, n + i], [j, n + j, n + i], [2 * n, j, i], [2 * n + 1, n + i, n + j]]
+    return v, np.array(f)
+
+
+def _box(a=100.0, b=60.0, c=30.0):
+    import itertools
+
+    v = np.array(list(itertools.product([-a / 2, a / 2], [-b / 2, b / 2], [-c / 2, c / 2])))
+    f = [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1], [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4],
+         [1, 5, 7], [1, 7, 3]]
+    return v, np.array(f)
+
+
+def test_detect_symmetries_of_simple_shapes():
+    v, f = _cylinder()
+    info = detect_symmetries(v, f)
+    assert len(info["symmetries_continuous"]) == 1
+    ax = np.asarray(info["symmetries_continuous"][0]["axis"])
+    assert abs(abs(ax[2]) - 1) < 1e-3  # the cylinder's axis
+    assert len(info["symmetries_discrete"]) >= 1 and not is_degenerate(info)  # + the flip end over end
+    v, f = _box()
+    info = detect_symmetries(v, f)
+    assert info["symmetries_continuous"] == [] and len(info["symmetries_discrete"]) == 3  # 3 half turns
+    # an asymmetric shape (box with a shifted apex) has none
+    v2 = np.vstack([v, [[35.0, 12.0, 50.0]]])
+    f2 = np.vstack([f, [[4, 5, 8], [5, 7, 8], [7, 6, 8], [6, 4, 8]]])
+    info = detect_symmetries(v2, f2)
+    assert info["symmetries_continuous"] == [] and info["symmetries_discrete"] == []
+    with pytest.raises(Exception, match="mesh"):
+        detect_symmetries(np.zeros((3, 2)), f)
+
+
+def test_symmetric_rotation_error():
+    from cogpose.data.bop_io import symmetry_arrays
+
+    v, f = _cylinder()
+    Rs = symmetry_arrays(detect_symmetries(v, f), max_sym_disc_step=0.01)[0]
+    R_gt = _rot([0.3, -0.2, 0.9], 70)
+    spun = R_gt @ _rot([0, 0, 1], 123.0)  # a turn about the symmetry axis: the same pose for BOP
+    assert symmetric_rotation_error(spun, R_gt, Rs) < 1.0
+    assert symmetric_rotation_error(spun, R_gt) == pytest.approx(123.0, abs=1e-6)
+    tilted = R_gt @ _rot([1, 0, 0], 40.0)
+    assert symmetric_rotation_error(tilted, R_gt, Rs) == pytest.approx(40.0, abs=1.0)
+
+
+def test_bin_summary_rows():
+    recs = [{"bin": "0-30", "rot_err_deg": e, "pos_err_mm": 1.0, "time_s": 0.1} for e in (1, 5, 20, 40)]
+    recs += [{"bin": "120-180", "rot_err_deg": 170.0, "pos_err_mm": 9.0, "time_s": 0.3}]
+    rows = {r["bin"]: r for r in bin_summary(recs)}
+    assert rows["0-30"]["pairs"] == 4 and rows["0-30"]["under_10"] == 0.5 and rows["0-30"]["under_30"] == 0.75
+    assert rows["0-30"]["median_rot_deg"] == pytest.approx(12.5)
+    assert rows["all"]["pairs"] == 5 and "30-60" not in rows

@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "export-view": "cogpose.commands.export_view",
     "make-pairs": "cogpose.commands.make_pairs",
     "synth": "cogpose.commands.synth",
+    "cache-views": "cogpose.commands.cache_views",
     "train": "cogpose.commands.train",
     "plot-training": "cogpose.commands.plot_training",
     "eval": "cogpose.commands.eval",

@@ -200,8 +200,11 @@ class PairStream:
         world_size: int = 1,
         seed: int = 0,
         pin_memory: bool = False,
+        backbone_name: str = "xfeat_mnv2",
     ):
         self.cfg = dict(cfg)
+        self.backbone_name = str(backbone_name)
+        self._cache_data: dict | None = None
         self.split = split
         self.sources = parse_sources(self.cfg.get(split), name=f"data.{split}")
         if split == "train" and not self.sources:
@@ -216,7 +219,43 @@ class PairStream:
             raise InputError(f"data.fraction: must be in (0, 1], got {self.fraction}")
         self.num_workers = int(self.cfg.get("num_workers", 0))
 
+    def _cached_dataset(self, epoch: int) -> IterableDataset:
+        """``data.cache.enabled``: pairs from the per-view caches of the sources (:mod:`cogpose.data.view_cache`)."""
+        from cogpose.data.view_cache import CachedPairDataset, cache_dir_for, load_view_cache
+
+        c = dict(self.cfg.get("cache") or {})
+        reader = dict(self.cfg.get("reader") or {})
+        if self._cache_data is None:
+            folders = []
+            for s in self.sources:
+                folder = cache_dir_for(s["path"], self.backbone_name)
+                if not folder.is_dir():
+                    raise InputError(
+                        f"data.{self.split}: no view cache at {folder}; build it with "
+                        f"`cogpose cache-views {s['path']} --backbone {self.backbone_name}`"
+                    )
+                folders.append(folder)
+            self._cache_data = load_view_cache(folders)
+        train = self.split == "train"
+        ds = CachedPairDataset(
+            self._cache_data,
+            n_fine=int(reader.get("n_fine", 1024)),
+            n_coarse=int(reader.get("n_coarse", 256)),
+            pairs_per_epoch=int(c.get("pairs_per_epoch", 4000) if train else c.get("val_pairs", 200)),
+            seed=stream_seed(self.seed, epoch, self.rank) if train else 0,
+            epoch=epoch if train else 0,
+            rank=self.rank,
+            world_size=self.world_size,
+            bin_weights=c.get("bin_weights", (1, 1, 1, 1, 1)),
+            max_rotation_deg=float(c.get("max_rotation_deg", 180.0)) if train else 180.0,
+            curriculum=c.get("curriculum") if train else None,
+            shuffle=train,
+        )
+        return ds
+
     def dataset(self, epoch: int) -> IterableDataset:
+        if (self.cfg.get("cache") or {}).get("enabled"):
+            return self._cached_dataset(epoch)
         seed = stream_seed(self.seed, epoch, self.rank)
         shuffle = bool(self.cfg.get("shuffle", True)) and self.split == "train"
         frac_default = self.fraction if self.split == "train" else 1.0

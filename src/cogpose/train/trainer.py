@@ -49,6 +49,7 @@ from cogpose.train.validate import (
     batch_to_device,
     final_pose,
     format_summary,
+    match_inlier_ratio,
     pose_errors,
     rq_to_qr,
     validate_model,
@@ -67,6 +68,16 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         "shuffle": True,
         "mix_stop": "all",  # several sources: "all" (every source once) or "first" (stop at first exhausted)
         "reader": {},  # extra keyword arguments of cogpose.data.shards.ShardPairDataset
+        # pairs from per-view caches of points + frozen backbone features (cogpose.data.view_cache; build them
+        # with `cogpose cache-views SHARDS`): no image decoding and no backbone pass per step
+        "cache": {
+            "enabled": False,
+            "pairs_per_epoch": 4000,  # training pairs per epoch and rank
+            "val_pairs": 200,  # fixed validation pairs (all rotation bins)
+            "bin_weights": [1.0, 1.0, 1.0, 1.0, 1.0],  # GT rotation bins 0-30, 30-60, 60-90, 90-120, 120-180
+            "max_rotation_deg": 180.0,
+            "curriculum": [],  # [[pair_index, max_deg], ...]: max_rotation_deg from that global pair index on
+        },
     },
     "backbone": {"name": "xfeat_mnv2"},  # cogpose.features.build_backbone(name, **rest)
     "model": {},  # cogpose.model.COG conf (defaults: cogpose.model.default_conf)
@@ -92,6 +103,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         "precision": "auto",  # auto (bf16 on GPU if supported else fp16; fp32 on CPU) | fp32 | bf16 | fp16
         "find_unused_parameters": True,  # ablations switch parts of the model off
         "threads": 0,  # torch.set_num_threads (0 = leave)
+        # estimator checkpoint (e.g. src/cogpose/assets/cog_default.pt) whose weights start a new run (warm
+        # start; its model conf must match model). Ignored when resuming: the run's own checkpoint wins.
+        "init_from": "",
         "deterministic": False,
         "log_every": 1,
         "ckpt_every": 500,
@@ -278,11 +292,15 @@ class Trainer:
         self.backbone = build_backbone(self.cfg["backbone"], self.device)
         self._check_feature_dim()
         model = build_model(self.cfg["model"], self.device)
+        if t.get("init_from") and not self.resume:
+            self._init_from(model, str(t["init_from"]))
         self.model = model
         self.optimizer = make_optimizer(model, t)
+        bname = str(self.cfg["backbone"].get("name", "xfeat_mnv2"))
         self.stream = PairStream(
-            self.cfg["data"], "train", self.micro_bs, self.dist.rank, world, seed, pin_memory=self.device.type == "cuda"
-        )
+            self.cfg["data"], "train", self.micro_bs, self.dist.rank, world, seed,
+            pin_memory=self.device.type == "cuda", backbone_name=bname,
+        )  # fmt: skip
         self.max_steps = self._total_steps()
         self.schedule = LRSchedule(
             str(t["schedule"]), self.max_steps, int(t["warmup_steps"]), float(t["warmup_start"]), float(t["min_lr_ratio"])
@@ -311,7 +329,8 @@ class Trainer:
         self.val_stream = None
         if self.cfg["data"].get("val"):
             self.val_stream = PairStream(
-                {**self.cfg["data"], "shuffle": False}, "val", int(t["val_batch_size"]), self.dist.rank, world, seed
+                {**self.cfg["data"], "shuffle": False}, "val", int(t["val_batch_size"]), self.dist.rank, world, seed,
+                backbone_name=bname,
             )
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -324,6 +343,18 @@ class Trainer:
                     yaml.safe_dump(json.loads(json.dumps(self.cfg, default=str)), f, sort_keys=False)
             except ImportError:  # pragma: no cover - yaml is in the data extra
                 pass
+
+    def _init_from(self, model: torch.nn.Module, path: str) -> None:
+        from cogpose.estimator import load_checkpoint
+
+        ckpt = load_checkpoint(path)
+        try:
+            model.load_state_dict(ckpt["model"])
+        except RuntimeError as exc:
+            raise InputError(f"train.init_from: '{path}' does not fit model ({exc})") from exc
+        if ckpt["backbone"] != self.cfg["backbone"].get("name"):
+            raise InputError(f"train.init_from: '{path}' was trained with backbone '{ckpt['backbone']}', "
+                             f"the run uses '{self.cfg['backbone'].get('name')}'")
 
     def _check_feature_dim(self) -> None:
         """Make the model's feature input width agree with the backbone's ``.dim``."""
@@ -456,7 +487,10 @@ class Trainer:
             add_features(batch, self.backbone)
             out = self.ddp(batch)
             loss, terms = compute_losses(out, batch, self.cfg["loss"])
-        return loss, _float_terms(terms), out
+        terms = _float_terms(terms)
+        if "T_q_r" in batch and bool(batch.get("has_gt", torch.ones(1)).all()):
+            terms["inlier_ratio"] = float(match_inlier_ratio(out, batch).mean())
+        return loss, terms, out
 
     def _handle_signal(self, signum: int, _frame: Any) -> None:
         self._stop_signal = signum

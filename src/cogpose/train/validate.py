@@ -67,6 +67,35 @@ def pose_errors(
     return rot, trans
 
 
+@torch.no_grad()
+def match_inlier_ratio(out: Mapping[str, Any], batch: Mapping[str, Any], frac: float = 0.1) -> torch.Tensor:
+    """Share of the query points with a GT partner whose argmax match lands near it ``[B]`` (monitoring only).
+
+    In the last stage, a valid query point has a partner when the GT-moved point lies within ``frac`` x the
+    reference cloud's extent (an estimate of the object diameter: twice the largest distance to its centroid)
+    of some reference point; its match (the argmax of its row of ``M_pq``) is an inlier when the matched
+    reference point is within the same distance of the GT-moved point. This is the number wide-baseline
+    training must raise: the pose solve cannot beat a plan whose matches are mostly wrong.
+    """
+    stage = out["fine"][-1] if out.get("fine") else out["coarse"]
+    norm = out["norm"]
+    s = norm["scale"][:, None, None].float()
+    P = stage["P"].float() * s + norm["center_p"][:, None].float()
+    Q = stage["Q"].float() * s + norm["center_q"][:, None].float()
+    T = torch.linalg.inv(batch["T_q_r"].double()).float().to(P.device)  # query camera -> reference camera
+    Pg = P @ T[:, :3, :3].transpose(-1, -2) + T[:, None, :3, 3]
+    vp, vq = stage["valid_p"], stage["valid_q"]
+    cq = (Q * vq[..., None]).sum(1) / vq.sum(1, keepdim=True).clamp_min(1)
+    ext = 2 * (((Q - cq[:, None]) ** 2).sum(-1).sqrt() * vq).amax(1)  # [B]
+    thr = (frac * ext)[:, None]
+    d2 = torch.cdist(Pg, Q).masked_fill(~vq[:, None, :], float("inf"))
+    has = (d2.min(-1).values < thr) & vp
+    j = stage["M_pq"].float().argmax(-1)
+    dj = torch.linalg.norm(torch.gather(Q, 1, j[..., None].expand(-1, -1, 3)) - Pg, dim=-1)
+    good = (dj < thr) & has
+    return good.sum(1).float() / has.sum(1).clamp_min(1).float()
+
+
 def summarize_errors(rot_deg: Iterable[float], trans_mm: Iterable[float]) -> dict[str, float]:
     """Median / mean errors and the fraction of pairs under 5/10/15 degrees (NaN errors count as failures)."""
     rot = np.asarray(list(rot_deg), dtype=np.float64)
@@ -99,11 +128,14 @@ def batch_to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str,
 def add_features(batch: dict[str, Any], backbone: torch.nn.Module | None, sides: tuple[str, ...] = ("q", "r")) -> dict[str, Any]:
     """Compute ``{s}_feats [B,N,d_f]`` from ``{s}_image [B,S,S,3]`` uint8 + ``{s}_uv [B,N,2]`` with the frozen backbone.
 
-    Runs under ``no_grad`` (the backbone is frozen, paper Sec. 3.1); features are returned as float32.
+    Runs under ``no_grad`` (the backbone is frozen, paper Sec. 3.1); features are returned as float32. Sides
+    whose features are already in the batch (pairs read from a view cache) are left as they are.
     """
     if backbone is None:
         return batch
     for s in sides:
+        if f"{s}_feats" in batch and f"{s}_image" not in batch:
+            continue
         img, uv = batch[f"{s}_image"], batch[f"{s}_uv"]
         feats = backbone(img, uv)
         batch[f"{s}_feats"] = feats.float()

@@ -1,0 +1,44 @@
+# The recipe for the whole rotation range on this 2-core CPU (the shipped checkpoint's successor).
+#
+#   bash scripts/make_data.sh          # renders data/wide/{train,val} and builds their view caches
+#   cogpose train --config configs/train_cpu_wide.yaml            # add --resume after a stop
+#   cogpose train --config configs/train_cpu_wide.yaml --export src/cogpose/assets/cog_default.pt
+#
+# What changed against configs/train_cpu_ship.yaml (<= 45 deg pairs, 2700 steps) and why:
+# * data: `cogpose synth --views-per-scene 8` shards: each object is seen in 2 static layouts from 8 independent
+#   cameras, so pairs of one layout cover 0-180 deg (independently posed views are nearly all > 90 deg apart:
+#   only 0.75 % of random rotation pairs lie under 30 deg, which is why the old recipe had to filter hard);
+# * fast path: pairs come from the per-view cache of points + frozen backbone features (data.cache), drawn by
+#   GT-rotation bin, so every bin is represented in every batch instead of whatever a streaming buffer offers;
+# * warm start from the shipped <= 45 deg checkpoint (train.init_from) and a short curriculum (<= 60 deg, then
+#   <= 90, then everything) that keeps the easy bins in the mix (bin_weights);
+# * same network (small_conf, 0.44 M parameters), losses (supervised variant + GT correspondence loss) and
+#   512 / 128 points as the shipped recipe, so inference speed is unchanged.
+base: train_cpu_ship.yaml
+run:
+  dir: runs/cpu_wide
+  seed: 1
+data:
+  train: [data/wide/train]
+  val: [data/wide/val]
+  num_workers: 0
+  cache:
+    enabled: true
+    pairs_per_epoch: 4000
+    val_pairs: 200
+    bin_weights: [1.5, 1.5, 1.0, 1.0, 1.0]
+    max_rotation_deg: 180.0
+    curriculum: [[0, 60.0], [2400, 90.0], [8000, 180.0]]
+  reader:
+    max_rotation_deg: null
+train:
+  threads: 1
+  init_from: src/cogpose/assets/cog_default.pt
+  batch_size: 8
+  max_steps: 8000
+  lr: 2.0e-4
+  warmup_steps: 50
+  ckpt_every: 100
+  keep_last: 2
+  val_every: 500
+  val_pairs: 200

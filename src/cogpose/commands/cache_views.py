@@ -1,0 +1,35 @@
+"""``cogpose cache-views``: compute the per-view points and frozen backbone features of shard folders once."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+HELP = "cache the sampled points and frozen backbone features of every view of BOP-webdataset shards (fast training)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("shards", nargs="+", help="shard folders (each gets SHARDS/cache_<backbone>/)")
+    parser.add_argument("--backbone", default="xfeat_mnv2", help="backbone name (default xfeat_mnv2)")
+    parser.add_argument("--n-store", type=int, default=1024, help="points stored per view (default 1024)")
+    parser.add_argument("--image-size", type=int, default=224)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from cogpose.data.view_cache import build_view_cache
+    from cogpose.features import build_backbone
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    backbone = build_backbone(args.backbone).to(args.device).eval()
+    for shards in args.shards:
+        out = build_view_cache(shards, backbone, args.backbone, n_store=args.n_store, image_size=args.image_size,
+                               progress=not args.no_progress)
+        n = sum(1 for _ in out.glob("shard-*.pt"))
+        print(json.dumps({"shards": shards, "cache": str(out), "files": n}))
+    return 0

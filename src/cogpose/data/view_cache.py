@@ -1,0 +1,346 @@
+"""Per-view cache of what is fixed for a view during training: sampled points and frozen backbone features.
+
+The backbone is frozen (paper Sec. 3.1), so the features of a view do not change during training; neither does
+its back-projected cloud. :func:`build_view_cache` computes, once per annotated view of a shard folder, a random
+sample of ``n_store`` points of the masked depth (mm, camera frame) and the backbone's features at them, and
+writes them beside the shards (``CACHE/shard-XXXXXX.pt``, one file per shard, written atomically, so an
+interrupted build resumes at the first missing shard). :class:`CachedPairDataset` then draws training pairs
+from the cache with no image decoding and no backbone pass.
+
+What the cache changes for training (measured in ``benchmarks/bench_train_throughput.py``):
+
+* kept: a fresh random subset of ``n_fine`` of the stored points (and a fresh FPS subset) at every use, every
+  pairing of two views of an object (not just views that meet in a streaming buffer), the GT pose;
+* lost: photometric augmentation at training time (the colour jitter of ``cogpose synth`` is applied once, at
+  render time, so each view keeps the one it was rendered with) and points beyond the ``n_store`` sampled ones.
+
+Pair sampling: an object is drawn uniformly, then a GT-rotation bin (from the bins whose upper edge is at most
+the current ``max_rotation_deg``) with probabilities ``bin_weights``, then a pair of its views in that bin
+(bins without pairs for that object are skipped). ``max_rotation_deg`` can grow with the sample index
+(``curriculum``: ``[[pair_index, max_deg], ...]``, piecewise constant), which gives a small-to-large rotation
+curriculum that still keeps the easy pairs in the mix.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from cogpose.errors import InputError
+
+__all__ = ["CACHE_VERSION", "build_view_cache", "load_view_cache", "CachedPairDataset", "cache_dir_for"]
+
+CACHE_VERSION = 1
+_BINS = (0.0, 30.0, 60.0, 90.0, 120.0, 180.01)
+
+
+def cache_dir_for(shard_dir: str | Path, backbone: str) -> Path:
+    """Default cache folder of a shard folder for a backbone: ``SHARDS/cache_<backbone>``."""
+    return Path(shard_dir) / f"cache_{backbone}"
+
+
+def build_view_cache(
+    shard_dir: str | Path,
+    backbone: torch.nn.Module,
+    backbone_name: str,
+    out: str | Path | None = None,
+    n_store: int = 1024,
+    image_size: int = 224,
+    min_visib_fract: float = 0.3,
+    min_px_visib: int = 200,
+    min_points: int = 64,
+    seed: int = 0,
+    batch_size: int = 16,
+    progress: bool = True,
+) -> Path:
+    """Cache points + features of every annotated view of ``shard_dir`` (see the module docstring).
+
+    Returns the cache folder (``out``, default :func:`cache_dir_for`). Shards already cached with the same
+    parameters are skipped.
+    """
+    from cogpose.data.sampling import crop_around_mask
+    from cogpose.data.shards import _parse_key, decode_sample, expand_shards, iter_shard_samples, parse_meta
+    from cogpose.geometry.pointcloud import backproject, random_subsample
+    from cogpose.io import atomic_write_bytes
+
+    urls = expand_shards(shard_dir)
+    out = Path(out) if out is not None else cache_dir_for(shard_dir, backbone_name)
+    out.mkdir(parents=True, exist_ok=True)
+    params = {"version": CACHE_VERSION, "backbone": backbone_name, "n_store": int(n_store), "image_size": int(image_size),
+              "min_visib_fract": float(min_visib_fract), "min_px_visib": int(min_px_visib), "seed": int(seed)}  # fmt: skip
+    meta_path = out / "cache_meta.json"
+    if meta_path.is_file():
+        old = json.loads(meta_path.read_text())
+        if old != params:
+            raise InputError(f"cache {out}: built with other parameters ({old}); remove it or pass another --out")
+    else:
+        meta_path.write_text(json.dumps(params, indent=1))
+    dev = next((p.device for p in backbone.parameters()), torch.device("cpu"))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(urls), desc=f"cache {Path(shard_dir).name}", unit="shard")
+    for url in urls:
+        target = out / (Path(url).stem + ".pt")
+        if target.is_file():
+            if bar is not None:
+                bar.update(1)
+            continue
+        rec: dict[str, list] = {"points": [], "valid": [], "feats": [], "pose": [], "obj_id": [], "name": [], "image": []}
+        pending: list[tuple[np.ndarray, np.ndarray]] = []
+
+        def flush() -> None:
+            if not pending:
+                return
+            imgs = torch.from_numpy(np.stack([p[0] for p in pending])).to(dev)
+            uvs = torch.from_numpy(np.stack([p[1] for p in pending])).to(dev)
+            with torch.no_grad():
+                f = backbone(imgs, uvs).float().cpu()
+            rec["feats"].extend(f.to(torch.float16))
+            pending.clear()
+
+        for sample in iter_shard_samples([url]):
+            try:
+                meta = parse_meta(sample)
+            except InputError:
+                continue
+            cands = []
+            for i in range(len(meta["gt"])):
+                gi = (meta["gt_info"] or [{}] * len(meta["gt"]))[i]
+                if float(gi.get("visib_fract", 1.0)) >= min_visib_fract and int(gi.get("px_count_visib", min_px_visib)) >= min_px_visib:
+                    cands.append(i)
+            if not cands:
+                continue
+            try:
+                d = decode_sample(sample, meta)
+            except InputError:
+                continue
+            scene_id, im_id = _parse_key(d["key"])
+            for i in cands:
+                mask = d["mask_visib"].get(i)
+                if mask is None:
+                    continue
+                pts, uv = backproject(d["depth"], d["K"], mask)
+                if len(pts) < min_points:
+                    continue
+                key = f"{d['key']}/{i}"
+                gen = torch.Generator().manual_seed(_stable_seed(seed, key))
+                sub = random_subsample(torch.from_numpy(pts), n_store, generator=gen)
+                idx = sub.idx.numpy()
+                crop, uv_crop = crop_around_mask(d["rgb"], mask, uv[idx], size=image_size)
+                pending.append((crop, uv_crop))
+                rec["points"].append(sub.points.float())
+                rec["valid"].append(sub.valid)
+                rec["pose"].append(torch.from_numpy(np.asarray(d["gt"][i]["T"], dtype=np.float64)))
+                rec["obj_id"].append(int(d["gt"][i]["obj_id"]))
+                rec["name"].append(key)
+                rec["image"].append(im_id if im_id is not None else -1)
+                if len(pending) >= batch_size:
+                    flush()
+        flush()
+        if rec["points"]:
+            obj = {
+                "points": torch.stack(rec["points"]), "valid": torch.stack(rec["valid"]),
+                "feats": torch.stack(rec["feats"]), "pose": torch.stack(rec["pose"]),
+                "obj_id": torch.tensor(rec["obj_id"], dtype=torch.int64), "name": rec["name"],
+                "image": torch.tensor(rec["image"], dtype=torch.int64),
+            }  # fmt: skip
+        else:
+            obj = {"points": torch.zeros(0, n_store, 3), "valid": torch.zeros(0, n_store, dtype=torch.bool),
+                   "feats": torch.zeros(0, n_store, 0, dtype=torch.float16), "pose": torch.zeros(0, 4, 4, dtype=torch.float64),
+                   "obj_id": torch.zeros(0, dtype=torch.int64), "name": [], "image": torch.zeros(0, dtype=torch.int64)}  # fmt: skip
+        buf = io.BytesIO()
+        torch.save(obj, buf)
+        atomic_write_bytes(buf.getvalue(), target)
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def _stable_seed(seed: int, key: str) -> int:
+    import hashlib
+
+    return (int(hashlib.sha1(f"{seed}:{key}".encode()).hexdigest()[:12], 16)) & ((1 << 62) - 1)
+
+
+def load_view_cache(cache: str | Path | Sequence[str | Path]) -> dict:
+    """All cached views of one or more cache folders, concatenated: ``points [V, S, 3]``, ``valid [V, S]``,
+    ``feats [V, S, D]`` (float16), ``pose [V, 4, 4]``, ``obj_id [V]`` (made unique per folder: folders with
+    different object pools may reuse ids), ``name`` (list), plus ``meta`` (the folder's build parameters)."""
+    folders = [cache] if isinstance(cache, (str, Path)) else list(cache)
+    parts, meta = [], None
+    for k, folder in enumerate(folders):
+        folder = Path(folder)
+        mp = folder / "cache_meta.json"
+        if not mp.is_file():
+            raise InputError(f"view cache {folder}: no cache_meta.json (build it with `cogpose cache-views`)")
+        m = json.loads(mp.read_text())
+        if m.get("version") != CACHE_VERSION:
+            raise InputError(f"view cache {folder}: version {m.get('version')}, expected {CACHE_VERSION}; rebuild it")
+        if meta is not None and (m["backbone"], m["n_store"]) != (meta["backbone"], meta["n_store"]):
+            raise InputError(f"view cache {folder}: backbone / n_store differ from {folders[0]}")
+        meta = m
+        files = sorted(folder.glob("shard-*.pt"))
+        if not files:
+            raise InputError(f"view cache {folder}: no shard-*.pt files")
+        for f in files:
+            obj = torch.load(f, map_location="cpu", weights_only=False)
+            if len(obj["name"]):
+                obj["obj_id"] = obj["obj_id"] + k * 1_000_000
+                parts.append(obj)
+    if not parts:
+        raise InputError(f"view cache {cache}: no views")
+    out = {key: torch.cat([p[key] for p in parts]) for key in ("points", "valid", "feats", "pose", "obj_id")}
+    out["name"] = [n for p in parts for n in p["name"]]
+    out["meta"] = meta
+    return out
+
+
+class CachedPairDataset(IterableDataset):
+    """Training pairs from a view cache (see the module docstring); the same dict keys as
+    :func:`cogpose.data.sampling.make_pair_sample` minus the images, plus ``{s}_feats [n_fine, D]`` float32.
+
+    Args:
+        cache: cache folder(s) (:func:`load_view_cache`) or an already loaded cache dict.
+        n_fine, n_coarse: points per cloud and FPS subset.
+        pairs_per_epoch: length of an epoch (pairs) for this rank.
+        seed, epoch, rank, world_size: the stream of a rank in an epoch is a pure function of them.
+        bin_weights: sampling weight per GT-rotation bin (0-30, 30-60, 60-90, 90-120, 120-180).
+        max_rotation_deg: only bins whose upper edge is <= this (or the curriculum's current value).
+        curriculum: ``[[pair_index, max_deg], ...]`` sorted by index: from global pair index ``pair_index``
+            (``epoch * pairs_per_epoch + i``) on, ``max_deg`` replaces ``max_rotation_deg``.
+        shuffle: False gives a fixed pair list for validation (the same pairs every epoch).
+    """
+
+    def __init__(
+        self,
+        cache: str | Path | Sequence[str | Path] | dict,
+        n_fine: int = 1024,
+        n_coarse: int = 256,
+        pairs_per_epoch: int = 4000,
+        seed: int = 0,
+        epoch: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        bin_weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0, 1.0),
+        max_rotation_deg: float = 180.0,
+        curriculum: Sequence[Sequence[float]] | None = None,
+        shuffle: bool = True,
+        min_valid: int = 32,
+    ):
+        super().__init__()
+        self.data = cache if isinstance(cache, dict) else load_view_cache(cache)
+        if n_coarse > n_fine or n_coarse < 1:
+            raise InputError(f"n_coarse: must be in [1, n_fine={n_fine}], got {n_coarse}")
+        if n_fine > self.data["points"].shape[1]:
+            raise InputError(f"n_fine: {n_fine} exceeds the {self.data['points'].shape[1]} points stored per view")
+        if len(bin_weights) != len(_BINS) - 1 or min(bin_weights) < 0 or sum(bin_weights) <= 0:
+            raise InputError(f"bin_weights: expected {len(_BINS) - 1} non-negative weights, got {list(bin_weights)}")
+        self.n_fine, self.n_coarse = int(n_fine), int(n_coarse)
+        self.pairs_per_epoch = int(pairs_per_epoch)
+        self.seed, self.epoch, self.rank, self.world_size = int(seed), int(epoch), int(rank), int(world_size)
+        self.bin_weights = np.asarray(bin_weights, dtype=np.float64)
+        self.max_rotation_deg = float(max_rotation_deg)
+        self.curriculum = sorted((int(a), float(b)) for a, b in (curriculum or []))
+        self.shuffle = bool(shuffle)
+        nvalid = self.data["valid"].sum(1)
+        ok = (nvalid >= min_valid).numpy()
+        # pairs of views of one object, by GT-rotation bin
+        R = self.data["pose"][:, :3, :3].numpy()
+        obj = self.data["obj_id"].numpy()
+        self.by_obj_bin: dict[int, list[np.ndarray]] = {}
+        for o in np.unique(obj):
+            idx = np.nonzero((obj == o) & ok)[0]
+            if len(idx) < 2:
+                continue
+            Ro = R[idx]
+            tr = np.einsum("aij,bij->ab", Ro, Ro)  # trace(R_a R_b^T)
+            ang = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
+            a, b = np.triu_indices(len(idx), 1)
+            lists = []
+            for lo, hi in zip(_BINS[:-1], _BINS[1:]):
+                sel = (ang[a, b] >= lo) & (ang[a, b] < hi)
+                lists.append(np.stack([idx[a[sel]], idx[b[sel]]], 1))
+            self.by_obj_bin[int(o)] = lists
+        if not self.by_obj_bin:
+            raise InputError("view cache: no object has two usable views")
+        self.objects = sorted(self.by_obj_bin)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.pairs_per_epoch
+
+    def max_deg_at(self, index: int) -> float:
+        m = self.max_rotation_deg
+        for start, deg in self.curriculum:
+            if index >= start:
+                m = deg
+        return m
+
+    def pair_counts(self) -> list[int]:
+        """Number of candidate pairs per GT-rotation bin, over all objects."""
+        return [int(sum(len(l[k]) for l in self.by_obj_bin.values())) for k in range(len(_BINS) - 1)]
+
+    def _draw(self, rng: np.random.Generator, index: int) -> tuple[int, int]:
+        max_deg = self.max_deg_at(index)
+        allowed = np.array([hi <= max_deg + 1e-6 or lo == 0.0 for lo, hi in zip(_BINS[:-1], _BINS[1:])])
+        for _ in range(100):
+            o = self.objects[int(rng.integers(len(self.objects)))]
+            lists = self.by_obj_bin[o]
+            w = self.bin_weights * allowed * np.array([len(l) > 0 for l in lists])
+            if w.sum() <= 0:
+                continue
+            k = int(rng.choice(len(w), p=w / w.sum()))
+            a, b = lists[k][int(rng.integers(len(lists[k])))]
+            return (int(a), int(b)) if rng.random() < 0.5 else (int(b), int(a))
+        raise InputError(f"view cache: no pair under {max_deg} deg")
+
+    def sample(self, q: int, r: int, gen: torch.Generator) -> dict:
+        from cogpose.geometry.pointcloud import farthest_point_sample
+
+        d = self.data
+        out: dict[str, Any] = {}
+        for s, i in (("q", q), ("r", r)):
+            valid = d["valid"][i]
+            nv = int(valid.sum())
+            # the stored sample puts the valid points first (padding repeats them at the end)
+            if nv >= self.n_fine:
+                sel = torch.randperm(nv, generator=gen)[: self.n_fine]
+                v = torch.ones(self.n_fine, dtype=torch.bool)
+            else:
+                sel = torch.cat([torch.randperm(nv, generator=gen), torch.randint(nv, (self.n_fine - nv,), generator=gen)])
+                v = torch.arange(self.n_fine) < nv
+            pts = d["points"][i][sel]
+            out[f"{s}_points"] = pts
+            out[f"{s}_valid"] = v
+            out[f"{s}_coarse_idx"] = farthest_point_sample(pts, self.n_coarse, valid=v)
+            out[f"{s}_feats"] = d["feats"][i][sel].float()
+        Tq, Tr = d["pose"][q], d["pose"][r]
+        T = Tq @ torch.linalg.inv(Tr)
+        out["T_q_r"] = T.float()
+        out["has_gt"] = torch.tensor(True)
+        out["obj_id"] = d["obj_id"][q].clone()
+        return out
+
+    def __iter__(self) -> Iterator[dict]:
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info is not None else (0, 1)
+        epoch = self.epoch if self.shuffle else 0
+        rng = np.random.default_rng([self.seed & 0xFFFFFFFFFFFF, epoch, self.rank, 0x5CAC])
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        for i in range(self.pairs_per_epoch):
+            q, r = self._draw(rng, epoch * self.pairs_per_epoch + i)
+            if i % nw != wid:
+                continue
+            yield self.sample(q, r, gen)

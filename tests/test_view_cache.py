@@ -1,0 +1,135 @@
+"""Per-view cache of points + frozen backbone features, the cached pair sampler and training from it."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cogpose.errors import InputError
+
+pytest.importorskip("open3d")
+pytest.importorskip("pycocotools")
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    from cogpose.synth.writer import SynthConfig, generate
+
+    out = tmp_path_factory.mktemp("vc") / "synth"
+    generate(SynthConfig(out=str(out), num_images=12, views_per_object=6, views_per_scene=3, images_per_shard=6,
+                         width=240, height=180, seed=3, max_distractors=1), progress=False)  # fmt: skip
+    return out
+
+
+@pytest.fixture(scope="module")
+def xfeat():
+    from cogpose.features import build_backbone
+
+    return build_backbone("xfeat_mnv2").eval()
+
+
+@pytest.fixture(scope="module")
+def cache(shards, xfeat) -> Path:
+    from cogpose.data.view_cache import build_view_cache
+
+    return build_view_cache(shards, xfeat, "xfeat_mnv2", n_store=256, image_size=112, progress=False)
+
+
+def test_cache_holds_the_views_features_and_resumes(shards, cache, xfeat):
+    from cogpose.data.sampling import crop_around_mask
+    from cogpose.data.view_cache import build_view_cache, load_view_cache
+    from cogpose.eval.wide import load_shard_views
+    from cogpose.geometry.pointcloud import backproject
+
+    data = load_view_cache(cache)
+    V = len(data["name"])
+    assert V >= 12 and data["points"].shape == (V, 256, 3) and data["feats"].shape == (V, 256, xfeat.dim)
+    assert data["feats"].dtype == torch.float16 and data["meta"]["backbone"] == "xfeat_mnv2"
+    # the cached features of a view are the backbone's features at its stored points
+    view = next(v for v in load_shard_views(shards, targets_only=True) if v.name == data["name"][0])
+    pts, uv = backproject(view.depth, view.K, view.mask)
+    stored = data["points"][0][data["valid"][0]].numpy()
+    d = np.linalg.norm(stored[:, None] - pts[None, ::7], axis=-1).min(1)
+    idx = [int(np.argmin(np.linalg.norm(pts - p, axis=1))) for p in stored[:32]]
+    assert np.allclose(pts[idx], stored[:32], atol=1e-4)
+    crop, uv_crop = crop_around_mask(view.rgb, view.mask, uv[idx], size=112)
+    with torch.no_grad():
+        f = xfeat(torch.from_numpy(crop[None]), torch.from_numpy(uv_crop[None]))[0]
+    assert torch.allclose(f, data["feats"][0][:32].float(), atol=2e-2, rtol=1e-2)
+    assert d.max() < 50  # all stored points lie on the view's cloud (coarse check on a subsample)
+    # resume: a removed shard file is rebuilt identically; other parameters are refused
+    target = sorted(cache.glob("shard-*.pt"))[-1]
+    before = torch.load(target, weights_only=False)
+    target.unlink()
+    build_view_cache(shards, xfeat, "xfeat_mnv2", n_store=256, image_size=112, progress=False)
+    after = torch.load(target, weights_only=False)
+    assert after["name"] == before["name"] and torch.equal(after["points"], before["points"])
+    with pytest.raises(InputError, match="other parameters"):
+        build_view_cache(shards, xfeat, "xfeat_mnv2", n_store=128, image_size=112, progress=False)
+
+
+def test_cached_pairs_deterministic_binned_and_consistent(cache):
+    from cogpose.data.view_cache import CachedPairDataset, load_view_cache
+
+    data = load_view_cache(cache)
+    ds = CachedPairDataset(data, n_fine=128, n_coarse=32, pairs_per_epoch=24, seed=5, max_rotation_deg=60.0,
+                           bin_weights=[1, 1, 1, 1, 1])
+    a, b = list(ds), list(ds)
+    assert len(a) == 24
+    for x, y in zip(a, b):
+        assert all(torch.equal(x[k], y[k]) for k in x)
+    ds.set_epoch(1)
+    assert not all(torch.equal(x["T_q_r"], y["T_q_r"]) for x, y in zip(a, list(ds)))
+    for s in a:
+        assert s["q_points"].shape == (128, 3) and s["q_feats"].shape == (128, data["feats"].shape[-1])
+        assert s["q_coarse_idx"].shape == (32,) and s["q_valid"].any()
+        R = s["T_q_r"][:3, :3].double()
+        ang = math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(R)) - 1) / 2))))
+        assert ang < 60.0 + 1e-3  # curriculum cap (bins 0-30 and 30-60 only)
+    # the GT transform maps the reference's object pose onto the query's
+    s = a[0]
+    stored = [data["points"][i][data["valid"][i]] for i in range(len(data["name"]))]
+    iq = [i for i, p in enumerate(stored) if torch.isin(s["q_points"][s["q_valid"]][:, 0], p[:, 0]).all()]
+    ir = [i for i, p in enumerate(stored) if torch.isin(s["r_points"][s["r_valid"]][:, 0], p[:, 0]).all()]
+    assert iq and ir  # the sampled points are points of one stored view each
+    T = data["pose"][iq[0]] @ torch.linalg.inv(data["pose"][ir[0]])
+    assert torch.allclose(T.float(), s["T_q_r"], atol=1e-3)
+    counts = ds.pair_counts()
+    assert len(counts) == 5 and sum(counts) > 0
+    with pytest.raises(InputError, match="n_fine"):
+        CachedPairDataset(data, n_fine=512, n_coarse=32)
+    with pytest.raises(InputError, match="bin_weights"):
+        CachedPairDataset(data, n_fine=128, n_coarse=32, bin_weights=[1, 1])
+
+
+def test_training_from_the_cache_runs_and_logs_the_inlier_ratio(shards, cache, tmp_path):
+    from cogpose.train.logging import read_metrics
+    from cogpose.train.trainer import load_run_config, train
+
+    repo = Path(__file__).resolve().parents[1]
+    run = tmp_path / "run"
+    cfg = load_run_config(repo / "configs" / "train_cpu_small.yaml", [
+        f"data.train=[{shards}]", f"data.val=[{shards}]", "data.num_workers=0",
+        "data.cache={enabled: true, pairs_per_epoch: 6, val_pairs: 4}",
+        "data.reader={n_fine: 128, n_coarse: 32}", "model.hidden_dim=16", "model.embedding.dim=16",
+        "model.local_k=8", "model.coarse.num_blocks=1", "model.fine.num_blocks=1", "model.semantic.dim=8",
+        "train.threads=1", "train.batch_size=2", "train.progress=false", "train.max_steps=4", "train.val_every=2",
+        "train.val_pairs=4", "train.val_batch_size=2", f"run.dir={run}",
+    ])  # fmt: skip
+    summary = train(cfg, run)
+    assert summary["step"] == 4
+    m = read_metrics(run / "metrics.csv")
+    assert "inlier_ratio" in m and all(0.0 <= v <= 1.0 for v in m["inlier_ratio"])
+    assert all(math.isfinite(v) for v in m["loss"])
+    v = read_metrics(run / "val_metrics.csv")
+    assert v["n_pairs"][0] == 4.0
+    # no cache for the backbone: one clear error naming the command that builds it
+    cfg["backbone"] = {"name": "none"}
+    cfg["model"]["feat_dim"] = 0
+    with pytest.raises(InputError, match="cache-views"):
+        train(cfg, tmp_path / "run2")

@@ -4,6 +4,10 @@ A config is a nested ``dict``. :func:`load_config` merges, in order: the default
 optional YAML file (which may name a ``base:`` YAML file, resolved relative to itself), and command-line
 overrides such as ``model.fine.num_points=512`` or ``train.lr=1e-4`` (values parsed as YAML scalars, so
 ``true``, ``3``, ``1e-4``, ``[1, 2]`` work). Unknown keys in overrides are an error when ``strict``.
+
+The training recipes of the repository's ``configs/`` folder ship inside the package as ``cogpose/configs``
+(:func:`config_dir`); a config path that does not exist, such as ``configs/train_cpu_small.yaml`` outside a
+checkout, is looked up there (:func:`resolve_config_path`).
 """
 
 from __future__ import annotations
@@ -62,11 +66,34 @@ def apply_overrides(cfg: Mapping[str, Any], overrides: Iterable[str], strict: bo
     return out
 
 
+def config_dir() -> Path:
+    """The shipped training configs: ``cogpose/configs`` (in a checkout a symlink to the repository's ``configs/``)."""
+    return Path(__file__).resolve().parent / "configs"
+
+
+def resolve_config_path(path: str | Path) -> Path:
+    """``path`` if it is a file, else the shipped config it names (``configs/x.yaml``, ``x.yaml`` or ``x``).
+
+    Raises :class:`InputError` naming the shipped configs when neither exists.
+    """
+    path = Path(path)
+    if path.is_file() or path.is_absolute():
+        return path
+    parts = path.parts[1:] if path.parts[:1] == ("configs",) else path.parts
+    if parts:
+        shipped = config_dir().joinpath(*parts)
+        for cand in (shipped, shipped.with_name(shipped.name + ".yaml")):
+            if cand.is_file():
+                return cand
+    names = sorted(str(p.relative_to(config_dir())) for p in config_dir().glob("*.yaml")) if config_dir().is_dir() else []
+    raise InputError(f"config file '{path}' does not exist (shipped configs: {', '.join(names) or 'none found'})")
+
+
 def load_yaml(path: str | Path) -> dict:
-    """Load a YAML config file; a top-level ``base: other.yaml`` is merged underneath it."""
+    """Load a YAML config file (:func:`resolve_config_path`); a top-level ``base: other.yaml`` is merged underneath."""
     import yaml
 
-    path = Path(path)
+    path = resolve_config_path(path)
     if not path.is_file():
         raise InputError(f"config file '{path}' does not exist")
     with open(path) as f:

@@ -1,4 +1,4 @@
-"""``cogpose info``: versions, compute device, default backbone weights and the shipped checkpoint."""
+"""``cogpose info``: versions, compute device, default backbone weights, the shipped checkpoint and configs."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-HELP = "print versions, device, default backbone (weights found?) and the shipped checkpoint"
+HELP = "print versions, device, default backbone (weights found?), the shipped checkpoint and configs"
 
 #: distribution / module name pairs reported (module imported lazily; missing ones are reported as such)
 PACKAGES = (
@@ -133,7 +133,16 @@ def gather() -> dict[str, Any]:
     except ImportError as exc:
         info["backbone"] = {"error": str(exc)}
     info["checkpoint"] = checkpoint_info()
+    info["configs"] = configs_info()
     return info
+
+
+def configs_info() -> dict[str, Any]:
+    """Folder and number of the shipped training configs (``cogpose/configs``)."""
+    from cogpose.config import config_dir
+
+    d = config_dir()
+    return {"path": str(d), "count": len(list(d.rglob("*.yaml"))) if d.is_dir() else 0}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -167,4 +176,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"  unreadable: {c['error']}")
     else:
         print(f"checkpoint: not found at {c['path']} (pass --checkpoint PATH to demo / estimate)")
+    k = info["configs"]
+    print(f"configs: {k['count']} training configs in {k['path']}" if k["count"] else f"configs: none found at {k['path']}")
     return 0

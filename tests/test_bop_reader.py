@@ -1,4 +1,4 @@
-"""BopDataset on real YCB-Video / LM-O data, and BOP detection files (issue 3, item 2)."""
+"""BopDataset on real YCB-Video / LM-O data, and BOP detection files."""
 
 from __future__ import annotations
 

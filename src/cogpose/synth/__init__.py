@@ -1,4 +1,4 @@
-"""Synthetic RGB-D training data on the CPU (issue 3, item 5).
+"""Synthetic RGB-D training data on the CPU: procedural or loaded objects in random scenes, written as shards.
 
 * :mod:`cogpose.synth.objects` - :class:`SynthObject` (triangle mesh in mm + surface colour model) and the
   mesh-folder loader (anything trimesh reads: GSO, ShapeNet, YCB, BOP models; metres/cm/mm).

@@ -1,4 +1,4 @@
-"""Training infrastructure for COG (issue 5).
+"""Training COG: the loop (one process or DDP), its data streams, checkpoints, logs, validation and plots.
 
 * :mod:`cogpose.train.trainer` - the training loop (:class:`~cogpose.train.trainer.Trainer`, :func:`train`),
   single process or PyTorch DDP under ``torchrun``;

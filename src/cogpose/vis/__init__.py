@@ -1,4 +1,4 @@
-"""Pictures of a pose estimate (issue 8): overlay, confidence heat maps, matches, aligned clouds.
+"""Pictures of a pose estimate: overlay, confidence heat maps, matches, aligned clouds.
 
 * :func:`cogpose.vis.overlay.draw_pose_overlay` - projected 3D box of the reference cloud on the query image,
   estimate in blue, ground truth in white (``[H, W, 3]`` of the query image).

@@ -1,4 +1,4 @@
-"""RGBDView: folder layout round trip and one clear error per bad input (issue 3, item 1)."""
+"""RGBDView: folder layout round trip and one clear error per bad input."""
 
 from __future__ import annotations
 
@@ -220,8 +220,10 @@ def test_read_depth_scales(view_dir: Path) -> None:
     np.testing.assert_allclose(read_depth(view_dir / "depth.png", 0.1), raw * np.float32(0.1))
 
 
-def test_from_bop_real(ycbv_root: Path) -> None:
-    v = RGBDView.from_bop(ycbv_root, 1, 7, 2)
+def test_bop_view_real(ycbv_root: Path) -> None:
+    from cogpose.data.bop import BopDataset  # views sit below the BOP reader: the reader makes the view
+
+    v = BopDataset(ycbv_root).view(1, 7, 2)
     assert v.rgb.shape == (480, 640, 3) and v.depth.shape == (480, 640)
     assert v.scene_id == 1 and v.im_id == 7 and v.gt_id == 2 and v.obj_id is not None
     assert v.pose is not None and v.num_valid_points() > 1000

@@ -12,24 +12,67 @@ Expected layout (only what is used must exist; everything is read on first acces
 ``SCENEID`` / ``IMID`` / ``GTID`` are 6-digit; ``GTID`` is the index in ``scene_gt.json[IMID]``. ``ROOT`` may
 also be the split folder itself (``.../ycbv/test``). Images, depth and masks are never cached; the scene JSON
 files are parsed once per scene, the models on first use.
+
+:class:`InstanceRef` names one GT instance (scene, image, GT index, object); :meth:`BopDataset.view` loads it
+as an :class:`~cogpose.data.views.RGBDView`. The data layer imports in one direction: ``views`` (and
+``bop_io``) at the bottom, this reader above them, ``pairs`` on top.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cogpose.data import bop_io
-from cogpose.data.pairs import InstanceRef
 from cogpose.data.views import RGBDView, check_intrinsics, read_depth, read_mask, read_rgb
 from cogpose.errors import InputError
 
-__all__ = ["BopDataset", "TARGETS_FILE"]
+__all__ = ["BopDataset", "InstanceRef", "TARGETS_FILE"]
 
 TARGETS_FILE = "test_targets_bop19.json"
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+
+
+@dataclass(frozen=True)
+class InstanceRef:
+    """One object instance of a BOP dataset; ``gt_id`` is ``None`` for a query without GT."""
+
+    scene_id: int
+    im_id: int
+    gt_id: int | None
+    obj_id: int | None = None
+    visib_fract: float | None = None
+
+    @property
+    def key(self) -> tuple[int, int, int]:
+        return (self.scene_id, self.im_id, -1 if self.gt_id is None else self.gt_id)
+
+    def to_json(self) -> dict:
+        d: dict[str, Any] = {"scene_id": self.scene_id, "im_id": self.im_id, "gt_id": self.gt_id, "obj_id": self.obj_id}
+        if self.visib_fract is not None:
+            d["visib_fract"] = round(float(self.visib_fract), 6)
+        return d
+
+    @classmethod
+    def from_json(cls, d: Any, name: str, need_gt: bool = True) -> "InstanceRef":
+        if not isinstance(d, dict):
+            raise InputError(f"{name}: expected an object with scene_id, im_id, gt_id")
+        try:
+            scene_id, im_id = int(d["scene_id"]), int(d["im_id"])
+        except KeyError as exc:
+            raise InputError(f"{name}: {exc.args[0]} missing") from exc
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"{name}: scene_id / im_id must be integers ({exc})") from exc
+        gt_id = d.get("gt_id")
+        obj_id = d.get("obj_id")
+        if gt_id is None and (need_gt or obj_id is None):
+            raise InputError(f"{name}: gt_id missing" + ("" if need_gt else " (or give obj_id)"))
+        vf = d.get("visib_fract")
+        return cls(scene_id, im_id, None if gt_id is None else int(gt_id), None if obj_id is None else int(obj_id),
+                   None if vf is None else float(vf))
 
 
 def _is_scene_dir(p: Path) -> bool:

@@ -67,21 +67,19 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
+from cogpose.data.bop import BopDataset, InstanceRef
 from cogpose.errors import InputError
-
-if TYPE_CHECKING:  # pragma: no cover
-    from cogpose.data.bop import BopDataset
 
 __all__ = [
     "PAIRS_FORMAT",
     "PAIRS_VERSION",
     "OVERLAP_FACTOR",
     "OVERLAP_MIN_MM",
-    "InstanceRef",
+    "InstanceRef",  # defined in cogpose.data.bop, re-exported
     "Pair",
     "PairSet",
     "make_pairs",
@@ -102,45 +100,6 @@ OVERLAP_MAX_POINTS = 4096
 
 
 # ------------------------------------------------------------------------------------------------ records
-@dataclass(frozen=True)
-class InstanceRef:
-    """One object instance of a BOP dataset; ``gt_id`` is ``None`` for a query without GT."""
-
-    scene_id: int
-    im_id: int
-    gt_id: int | None
-    obj_id: int | None = None
-    visib_fract: float | None = None
-
-    @property
-    def key(self) -> tuple[int, int, int]:
-        return (self.scene_id, self.im_id, -1 if self.gt_id is None else self.gt_id)
-
-    def to_json(self) -> dict:
-        d: dict[str, Any] = {"scene_id": self.scene_id, "im_id": self.im_id, "gt_id": self.gt_id, "obj_id": self.obj_id}
-        if self.visib_fract is not None:
-            d["visib_fract"] = round(float(self.visib_fract), 6)
-        return d
-
-    @classmethod
-    def from_json(cls, d: Any, name: str, need_gt: bool = True) -> "InstanceRef":
-        if not isinstance(d, dict):
-            raise InputError(f"{name}: expected an object with scene_id, im_id, gt_id")
-        try:
-            scene_id, im_id = int(d["scene_id"]), int(d["im_id"])
-        except KeyError as exc:
-            raise InputError(f"{name}: {exc.args[0]} missing") from exc
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"{name}: scene_id / im_id must be integers ({exc})") from exc
-        gt_id = d.get("gt_id")
-        obj_id = d.get("obj_id")
-        if gt_id is None and (need_gt or obj_id is None):
-            raise InputError(f"{name}: gt_id missing" + ("" if need_gt else " (or give obj_id)"))
-        vf = d.get("visib_fract")
-        return cls(scene_id, im_id, None if gt_id is None else int(gt_id), None if obj_id is None else int(obj_id),
-                   None if vf is None else float(vf))
-
-
 @dataclass
 class Pair:
     """A query instance, its single reference, and GT difficulty measures (``None`` when unknown)."""
@@ -348,7 +307,7 @@ def overlap_ratio(points_a: np.ndarray, points_b: np.ndarray, threshold: float) 
 
 
 # ------------------------------------------------------------------------------------------------ pairing
-def _query_instances(ds: "BopDataset", use_targets: bool, min_visib_query: float) -> tuple[list[InstanceRef], str]:
+def _query_instances(ds: BopDataset, use_targets: bool, min_visib_query: float) -> tuple[list[InstanceRef], str]:
     targets = ds.targets() if use_targets and ds.has_targets() else None
     out: list[InstanceRef] = []
     if targets:
@@ -368,7 +327,7 @@ def _query_instances(ds: "BopDataset", use_targets: bool, min_visib_query: float
 
 
 def make_pairs(
-    ds: "BopDataset",
+    ds: BopDataset,
     seed: int = 0,
     min_visib_reference: float = 0.5,
     min_visib_query: float = 0.1,
@@ -436,7 +395,7 @@ def make_pairs(
     return PairSet(pairs, dataset=str(ds.root), split=ds.split, params=params, skipped=skipped)
 
 
-def _cloud(ds: "BopDataset", inst: InstanceRef, cache: dict) -> np.ndarray | None:
+def _cloud(ds: BopDataset, inst: InstanceRef, cache: dict) -> np.ndarray | None:
     if inst.key not in cache:
         if not ds.has_files(inst.scene_id, inst.im_id, inst.gt_id):
             cache[inst.key] = None
@@ -448,7 +407,7 @@ def _cloud(ds: "BopDataset", inst: InstanceRef, cache: dict) -> np.ndarray | Non
     return cache[inst.key]
 
 
-def _annotate(ds: "BopDataset", pair: Pair, compute_overlap: bool, cache: dict, seed: int) -> None:
+def _annotate(ds: BopDataset, pair: Pair, compute_overlap: bool, cache: dict, seed: int) -> None:
     """Fill the GT difficulty measures of ``pair`` in place."""
     from cogpose.geometry.transforms import apply_transform, rotation_error_deg
 

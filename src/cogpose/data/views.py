@@ -436,22 +436,3 @@ class RGBDView:
         with open(root / "view.json", "w", encoding="utf-8") as f:
             json.dump(meta, f, indent=1)
         return root
-
-    # ------------------------------------------------------------------ BOP
-    @classmethod
-    def from_bop(
-        cls,
-        root: str | Path,
-        scene_id: int,
-        im_id: int,
-        gt_id: int,
-        mask: "str | np.ndarray" = "visib",
-        split: str | None = None,
-    ) -> "RGBDView":
-        """Load instance ``gt_id`` of image ``im_id`` in scene ``scene_id`` of a BOP dataset at ``root``.
-
-        ``mask``: ``"visib"`` (mask_visib/), ``"full"`` (mask/) or a ``bool [H, W]`` array (e.g. a detection).
-        """
-        from cogpose.data.bop import BopDataset
-
-        return BopDataset(root, split=split).view(scene_id, im_id, gt_id, mask=mask)

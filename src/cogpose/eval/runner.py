@@ -378,7 +378,8 @@ def _load_pairs(ds: Any, pairs: Any, out_dir: Path, progress: bool) -> Any:
 
 def _annotate_user_pairs(ds: Any, ps: Any) -> None:
     """Fill obj_id / GT relative pose / rotation of pairs read from a minimal user file."""
-    from cogpose.data.pairs import InstanceRef, relative_pose
+    from cogpose.data.bop import InstanceRef
+    from cogpose.data.pairs import relative_pose
     from cogpose.geometry.transforms import rotation_error_deg
 
     for p in ps.pairs:

@@ -196,7 +196,7 @@ class _OracleCOG(COG):
 def test_result_direction_is_reference_to_query(views):
     q, r = views
     torch.manual_seed(0)
-    est = PoseEstimator(_OracleCOG({**TINY, "feat_dim": 0}), n_fine=128, n_coarse=32)
+    est = PoseEstimator(_OracleCOG({**TINY, "feat_dim": 0}), n_fine=128, n_coarse=32, pipeline="paper")
     res = est.estimate(q, r)
     T_expected = q.pose @ np.linalg.inv(r.pose)  # x_q = T_q_r x_r
     assert np.allclose(res.T, T_expected, atol=1e-3)
@@ -218,3 +218,35 @@ def test_padded_views_return_only_real_points(estimator):
     assert len(np.unique(res.points_query, axis=0)) == n_q  # no repeated (padding) points
     ex = res.extra
     assert ex["matches"][:, 0].max() < n_q and ex["matches"][:, 1].max() < res.points_reference.shape[0]
+
+
+def test_pipelines_switches_and_identity_polish(views):
+    """pipeline="paper" is the network's answer untouched; the full pipeline's polish recovers the identity
+    for a view given as its own reference (< 0.5 mm, < 0.1 deg) and keeps a correct pose correct."""
+    q, r = views
+    torch.manual_seed(0)
+    model = COG({**TINY, "feat_dim": 0})
+    paper = PoseEstimator(model, n_fine=256, n_coarse=64, pipeline="paper")
+    full = PoseEstimator(model, n_fine=256, n_coarse=64)
+    a = paper.estimate(q, r)
+    out = model.eval()({k: v[None] for k, v in paper._prepare(q, r).items() if torch.is_tensor(v)})
+    R_rq = out["R"][0].detach().double().numpy()
+    assert np.allclose(a.R, R_rq.T, atol=1e-3) and a.extra["pipeline"] == "paper" and "hypothesis" not in a.extra
+    for est in (full, PoseEstimator(model, n_fine=256, n_coarse=64, post={"hypotheses": False, "verify": False})):
+        res = est.estimate(q, q)
+        assert np.linalg.norm(res.t) < 0.5, res.t
+        assert np.degrees(np.arccos(np.clip((np.trace(res.R) - 1) / 2, -1, 1))) < 0.1
+        assert res.extra["hypothesis"].endswith("+icp") and 0 <= res.score <= 1 and "post" in res.timings
+    # a correct start stays correct through hypotheses (ellipsoid: geometry only), verification and polish
+    oracle = PoseEstimator(_OracleCOG({**TINY, "feat_dim": 0}), n_fine=256, n_coarse=64,
+                           post={"hypotheses": False})
+    res = oracle.estimate(q, r)
+    T_expected = q.pose @ np.linalg.inv(r.pose)
+    assert np.degrees(np.arccos(np.clip((np.trace(res.R.T @ T_expected[:3, :3]) - 1) / 2, -1, 1))) < 1.0
+    assert np.linalg.norm(res.t - T_expected[:3, 3]) < 3.0
+    hyp = full.estimate(q, r)
+    assert hyp.extra["n_hypotheses"] > 100
+    with pytest.raises(InputError, match="pipeline"):
+        PoseEstimator(model, pipeline="fast")
+    with pytest.raises(InputError, match="post"):
+        PoseEstimator(model, post={"polsh": False})

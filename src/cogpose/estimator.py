@@ -62,7 +62,22 @@ CHECKPOINT_FORMAT = "cogpose-checkpoint"
 CHECKPOINT_FORMAT_VERSION = 1
 
 #: keyword arguments of :meth:`PoseEstimator.from_pretrained` that configure the estimator, not the model
-_ESTIMATOR_KEYS = ("n_fine", "n_coarse", "image_size", "seed", "refine_iters", "autocast", "backbone_opts", "name")
+_ESTIMATOR_KEYS = ("n_fine", "n_coarse", "image_size", "seed", "refine_iters", "autocast", "backbone_opts", "name",
+                   "pipeline", "post")
+
+#: inference after the network pass (see :class:`PoseEstimator`); ``pipeline="paper"`` turns every step off
+DEFAULT_POST: dict[str, Any] = {
+    "hypotheses": True,  # RANSAC-style hypotheses from the fine and coarse plans (+ the network's own poses)
+    "verify": True,  # appearance- and visibility-aware verification (off: plain inlier share, as RANSAC)
+    "polish": True,  # robust point-to-plane ICP on the observed clouds, from the best hypotheses
+    "n_hypotheses": 256,  # from the fine plan; a quarter as many again from the coarse plan
+    "verify_top": 16,  # hypotheses re-scored on all fine points (after a first pass on the coarse points)
+    "polish_top": 3,  # hypotheses polished; the best after polishing wins
+    "icp_iters": 15,
+    "dense_points": 1024,  # points per view for the polish (a fresh sample of the masked depth)
+    "tau": 0.03,  # inlier distance of the verification, x object size (the reference cloud's extent)
+}
+PIPELINES = ("full", "paper")
 
 
 # ---------------------------------------------------------------------------------------------- result
@@ -253,6 +268,10 @@ class PoseEstimator:
         image_size: crop size given to the backbone.
         seed: the point sampling of every call uses a fresh ``torch.Generator`` seeded with it (deterministic).
         refine_iters: fine-phase passes (default: the model conf's ``refine_iters``, paper t = 1).
+        pipeline: ``"full"`` (default: the network, then hypotheses, verification and polish, see
+            :data:`DEFAULT_POST` and :mod:`cogpose.matching.hypotheses`) or ``"paper"`` (exactly the paper's
+            inference: one coarse and one fine pass, the fine pose is the answer).
+        post: overrides of :data:`DEFAULT_POST` (each step can be switched off, e.g. ``{"polish": False}``).
         autocast: fp16 mixed precision on CUDA for the backbone and the transformers (OT, SVD and score stay
             float32); ignored on CPU.
     """
@@ -272,6 +291,8 @@ class PoseEstimator:
         autocast: bool = True,
         backbone_name: str | None = None,
         checkpoint: str | Path | None = None,
+        pipeline: str = "full",
+        post: Mapping[str, Any] | None = None,
     ):
         feat_dim = int(model.conf.feat_dim)
         if backbone is None:
@@ -298,6 +319,15 @@ class PoseEstimator:
         self.seed = int(seed)
         self.refine_iters = refine_iters
         self.autocast = bool(autocast)
+        if pipeline not in PIPELINES:
+            raise InputError(f"pipeline: expected one of {PIPELINES}, got {pipeline!r}")
+        unknown = set(post or {}) - set(DEFAULT_POST)
+        if unknown:
+            raise InputError(f"post: unknown option(s) {sorted(unknown)}; known: {sorted(DEFAULT_POST)}")
+        self.pipeline = pipeline
+        self.post = dict(DEFAULT_POST, **dict(post or {}))
+        if pipeline == "paper":
+            self.post.update(hypotheses=False, verify=False, polish=False)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -371,10 +401,21 @@ class PoseEstimator:
         _check_view(query, query.name if getattr(query, "name", "") else "query")
         _check_view(reference, reference.name if getattr(reference, "name", "") else "reference")
         gen = torch.Generator().manual_seed(self.seed)
-        return make_pair_sample(query, reference, self.n_fine, self.n_coarse, self.image_size, generator=gen)
+        sample = make_pair_sample(query, reference, self.n_fine, self.n_coarse, self.image_size, generator=gen)
+        if self.post["polish"]:
+            from cogpose.geometry.pointcloud import backproject, random_subsample
+
+            for s, view in (("q", query), ("r", reference)):
+                pts, _ = backproject(view.depth, view.K, view.mask)
+                # a view's polish sample depends on the view and the seed only (not on its role), so the same view
+                # given twice gives the same points and the polish then recovers the identity exactly
+                g = torch.Generator().manual_seed(self.seed + 7919)
+                sub = random_subsample(torch.from_numpy(pts), int(self.post["dense_points"]), generator=g)
+                sample[f"{s}_dense"], sample[f"{s}_dense_valid"] = sub.points.float(), sub.valid
+        return sample
 
     @torch.inference_mode()
-    def _run(self, samples: Sequence[dict], t_pre: float) -> list[PoseResult]:
+    def _run(self, samples: Sequence[dict], t_pre: float, views: Sequence[tuple[Any, Any]] | None = None) -> list[PoseResult]:
         dev = self.device
         B = len(samples)
         batch = {k: torch.stack([s[k] for s in samples]).to(dev) for k in samples[0] if torch.is_tensor(samples[0][k])}
@@ -399,15 +440,21 @@ class PoseEstimator:
         t2 = time.perf_counter()
         t_coarse = marks.get("coarse", t2) - t1
         t_fine = t2 - marks.get("coarse", t1)
+        R_rq, t_rq = out["R"].double(), out["t"].double()  # query -> reference
+        post_info: list[dict] = [{} for _ in range(B)]
+        if any(self.post[k] for k in ("hypotheses", "verify", "polish")):
+            R_rq, t_rq, scores, post_info = self._post(out, batch, views)
+            _sync(dev)
+        t3 = time.perf_counter()
         timings = {
             "preprocess": t_pre / B,
             "features": (t1 - t0) / B,
             "coarse": t_coarse / B,
             "fine": t_fine / B,
+            "post": (t3 - t2) / B,
         }
         timings["total"] = sum(timings.values())
 
-        R_rq, t_rq = out["R"].double(), out["t"].double()  # query -> reference
         R_qr = R_rq.transpose(-1, -2)
         t_qr = -(R_qr @ t_rq.unsqueeze(-1)).squeeze(-1)
         Rc, tc = out["coarse"]["R_mm"].double(), out["coarse"]["t_mm"].double()
@@ -448,6 +495,8 @@ class PoseEstimator:
                 "semantic_reference": None if S_r is None else S_r[b].float().cpu().numpy()[vr],
                 "batch_size": B,
                 "device": str(dev),
+                "pipeline": self.pipeline,
+                **post_info[b],
             }
             results.append(
                 PoseResult(
@@ -464,6 +513,104 @@ class PoseEstimator:
             )
         return results
 
+    def _post(self, out: dict, batch: dict, views: Sequence[tuple[Any, Any]] | None):
+        """Hypotheses, verification and polish after the network (see :data:`DEFAULT_POST`).
+
+        Returns the chosen query -> reference poses ``R [B, 3, 3]``, ``t [B, 3]`` (float64, mm), their scores
+        ``[B]`` and per-pair details for ``PoseResult.extra``.
+        """
+        from cogpose.matching.hypotheses import sample_hypotheses, score_hypotheses
+
+        o = self.post
+        dev = self.device
+        fine = out["fine"][-1] if out["fine"] else out["coarse"]
+        coarse = out["coarse"]
+        norm = out["norm"]
+        sc = norm["scale"][:, None, None].float()
+        P = fine["P"].float() * sc + norm["center_p"][:, None].float()  # query points (mm)
+        Q = fine["Q"].float() * sc + norm["center_q"][:, None].float()
+        Pc = coarse["P"].float() * sc + norm["center_p"][:, None].float()
+        Qc = coarse["Q"].float() * sc + norm["center_q"][:, None].float()
+        B = P.shape[0]
+        gen = torch.Generator(device="cpu").manual_seed(self.seed)
+        R_out = torch.zeros(B, 3, 3, dtype=torch.float64, device=dev)
+        t_out = torch.zeros(B, 3, dtype=torch.float64, device=dev)
+        s_out = torch.zeros(B, dtype=torch.float64, device=dev)
+        infos = []
+        for b in range(B):
+            vp, vq = fine["valid_p"][b], fine["valid_q"][b]
+            vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
+            p, q = P[b][vp], Q[b][vq]
+            cq_ = q.mean(0)
+            size = 2 * (q - cq_).norm(dim=-1).max().clamp_min(1.0)  # extent of the reference cloud (mm)
+            cands_R = [out["R"][b].float()[None], coarse["R_mm"][b].float()[None]]
+            cands_t = [out["t"][b].float()[None], coarse["t_mm"][b].float()[None]]
+            source = ["network", "coarse"]
+            if o["hypotheses"]:
+                for st, pp, qq, vpp, vqq, nh in (
+                    (fine, P[b], Q[b], vp, vq, int(o["n_hypotheses"])),
+                    (coarse, Pc[b], Qc[b], vcp, vcq, max(int(o["n_hypotheses"]) // 4, 1)),
+                ):
+                    M = st["M_pq"][b].float().masked_fill(~vqq[None, :], 0)
+                    mv, mj = M.max(-1)
+                    w = (mv * st["c_p"][b].float()) * vpp
+                    if int((w > 0).sum()) < 3:
+                        continue
+                    Rh, th, _ = sample_hypotheses(pp[None], qq[None], mj[None], w[None], nh, size[None], generator=gen)
+                    cands_R.append(Rh[0])
+                    cands_t.append(th[0])
+                    source += ["ransac_fine" if st is fine else "ransac_coarse"] * nh
+            Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
+            tau = o["tau"] * size
+            F_p = F_q = vis = None
+            if o["verify"]:
+                if batch["q_feats"].shape[-1] > 0:  # geometry-only models (feat_dim 0) verify by geometry alone
+                    F_p = torch.nn.functional.normalize(batch["q_feats"][b].float(), dim=-1)
+                    F_q = torch.nn.functional.normalize(batch["r_feats"][b].float(), dim=-1)
+                if views is not None:
+                    qv, rv = views[b]
+                    vis = {
+                        "q_depth": torch.as_tensor(np.asarray(qv.depth), dtype=torch.float32, device=dev),
+                        "q_K": torch.as_tensor(np.asarray(qv.K), dtype=torch.float32, device=dev),
+                        "r_depth": torch.as_tensor(np.asarray(rv.depth), dtype=torch.float32, device=dev),
+                        "r_K": torch.as_tensor(np.asarray(rv.K), dtype=torch.float32, device=dev),
+                        "margin": torch.clamp(0.05 * size, min=8.0),
+                    }
+            c_p, c_q = fine["c_p"][b].float(), fine["c_q"][b].float()
+            # pass 1 on the coarse (FPS) points, pass 2 on all fine points for the best few
+            pc, qc_ = Pc[b][vcp], Qc[b][vcq]
+            cfp = None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp]
+            cfq = None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq]
+            s1 = score_hypotheses(Rc, tc, pc, qc_, coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
+                                  cfp, cfq, tau, vis)  # fmt: skip
+            top = s1.topk(min(int(o["verify_top"]), len(s1))).indices
+            fp = None if F_p is None else F_p[vp]
+            fq = None if F_q is None else F_q[vq]
+            s2 = score_hypotheses(Rc[top], tc[top], p, q, c_p[vp], c_q[vq], fp, fq, tau, vis)
+            order = top[s2.argsort(descending=True)]
+            best_R, best_t, best_s = Rc[order[0]], tc[order[0]], float(s2.max())
+            won = source[int(order[0])]
+            if o["polish"]:
+                from cogpose.geometry.icp import estimate_normals, icp_point_to_plane
+
+                k = min(int(o["polish_top"]), len(order))
+                ids = order[:k]
+                dq_, dqv = batch["r_dense"][b][None].float(), batch["r_dense_valid"][b][None]
+                dp_, dpv = batch["q_dense"][b][None].float(), batch["q_dense_valid"][b][None]
+                nrm = estimate_normals(dq_, dqv)
+                res = icp_point_to_plane(
+                    dp_.expand(k, -1, -1), dq_.expand(k, -1, -1), nrm.expand(k, -1, -1), Rc[ids], tc[ids],
+                    max_dist=0.1 * size, min_dist=torch.clamp(0.01 * size, min=2.0), iters=int(o["icp_iters"]),
+                    src_valid=dpv.expand(k, -1), dst_valid=dqv.expand(k, -1),
+                )  # fmt: skip
+                s3 = score_hypotheses(res.R, res.t, p, q, c_p[vp], c_q[vq], fp, fq, tau, vis)
+                j = int(s3.argmax())
+                best_R, best_t, best_s = res.R[j], res.t[j], float(s3[j])
+                won = source[int(ids[j])] + "+icp"
+            R_out[b], t_out[b], s_out[b] = best_R.double(), best_t.double(), best_s
+            infos.append({"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s})
+        return R_out, t_out, s_out, infos
+
     def estimate(self, query: Any, reference: Any) -> PoseResult:
         """Pose of the reference camera in the query camera from two masked views of the same object.
 
@@ -471,7 +618,7 @@ class PoseEstimator:
         """
         t0 = time.perf_counter()
         sample = self._prepare(query, reference)
-        return self._run([sample], time.perf_counter() - t0)[0]
+        return self._run([sample], time.perf_counter() - t0, [(query, reference)])[0]
 
     def estimate_batch(self, pairs: Iterable[tuple[Any, Any]], batch_size: int = 8) -> list[PoseResult]:
         """:meth:`estimate` for many ``(query, reference)`` pairs, ``batch_size`` pairs per network call.
@@ -490,7 +637,7 @@ class PoseEstimator:
                 if not isinstance(pair, (tuple, list)) or len(pair) != 2:
                     raise InputError(f"pairs[{s + i}]: expected a (query, reference) tuple")
                 samples.append(self._prepare(pair[0], pair[1]))
-            results.extend(self._run(samples, time.perf_counter() - t0))
+            results.extend(self._run(samples, time.perf_counter() - t0, [tuple(p) for p in chunk]))
         return results
 
     def __repr__(self) -> str:

@@ -1,0 +1,141 @@
+"""Pose hypotheses from COG's correspondences and their verification without a CAD model.
+
+The paper's inference solves one confidence-weighted Umeyama problem over the whole soft plan. At wide
+baselines most of the plan's matches are wrong (10-20 % inliers), and one weighted solve lets them outvote the
+right ones. As SAM-6D's hypothesis stage and RANSAC pipelines do, we instead
+
+1. **sample** many minimal sets of 3 matches (:func:`sample_hypotheses`): each query point's best reference
+   point under the plan (row argmax of ``M_pq``) is a match, drawn with probability proportional to
+   ``max_j M_pq[i, j] * c_p[i]``; a triple is kept only if it is rigid (its pairwise distances agree on both
+   sides within 10 % of the object size, the usual RANSAC pre-filter) and not degenerate; Kabsch gives its pose;
+2. **verify** every hypothesis (:func:`score_hypotheses`) by how well it explains both observations: the
+   confidence-weighted share of points that land within ``tau`` of the other cloud, each counted with the
+   appearance agreement of the two points (cosine of their frozen backbone features, clamped to [0, 1]); and
+   a visibility test: points of one view moved into the other camera that would lie *in front of* that
+   camera's measured depth (free space) are evidence against the pose, and the score is multiplied by the
+   share of non-violating points.
+
+Shapes: ``B`` pairs, ``H`` hypotheses, query points ``P [B, N, 3]``, reference points ``Q [B, M, 3]`` in mm,
+hypotheses ``R [B, H, 3, 3], t [B, H, 3]`` mapping query to reference (``q ~= R p + t``).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from cogpose.geometry.alignment import weighted_umeyama
+
+__all__ = ["sample_hypotheses", "score_hypotheses", "free_space_violation"]
+
+
+def sample_hypotheses(
+    P: torch.Tensor,
+    Q: torch.Tensor,
+    match_idx: torch.Tensor,
+    match_w: torch.Tensor,
+    n: int,
+    size: torch.Tensor,
+    generator: torch.Generator | None = None,
+    rigidity: float = 0.1,
+    oversample: int = 4,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``n`` pose hypotheses per pair from minimal sets of 3 matches.
+
+    Args:
+        P: ``[B, N, 3]`` query points. Q: ``[B, M, 3]`` reference points.
+        match_idx: ``[B, N]`` index into Q of each query point's match. match_w: ``[B, N]`` >= 0 sampling weights
+            (0 for invalid points).
+        n: hypotheses per pair. size: ``[B]`` object size (mm) for the rigidity test.
+        oversample: triples drawn per kept hypothesis (the most rigid ``n`` are kept).
+
+    Returns:
+        ``R [B, n, 3, 3]``, ``t [B, n, 3]`` and ``ok [B, n]`` (False where no rigid triple was found; those
+        hypotheses are still valid rotations but should score low).
+    """
+    B, N, _ = P.shape
+    K = n * oversample
+    w = match_w.float().clamp_min(0) + 1e-12
+    draws = torch.multinomial(w.repeat_interleave(K, 0), 3, replacement=False, generator=generator)  # [B*K, 3]
+    draws = draws.view(B, K, 3)
+    bi = torch.arange(B, device=P.device)[:, None, None]
+    p3 = P[bi, draws]  # [B, K, 3, 3]
+    q3 = Q[bi, torch.gather(match_idx, 1, draws.view(B, -1)).view(B, K, 3)]
+    pairs = ((0, 1), (0, 2), (1, 2))
+    dp = torch.stack([(p3[:, :, a] - p3[:, :, b]).norm(dim=-1) for a, b in pairs], -1)
+    dq = torch.stack([(q3[:, :, a] - q3[:, :, b]).norm(dim=-1) for a, b in pairs], -1)
+    err = (dp - dq).abs().amax(-1) / size[:, None]  # [B, K]
+    spread = torch.minimum(dp.amin(-1), dq.amin(-1)) / size[:, None]
+    bad = (spread < 0.05).float() * 10.0  # nearly coincident points: no rotation information
+    err = err + bad
+    order = err.argsort(dim=1)[:, :n]  # the most rigid triples first
+    sel = lambda x: torch.gather(x, 1, order.view(B, n, 1, 1).expand(B, n, 3, 3))  # noqa: E731
+    p3, q3 = sel(p3), sel(q3)
+    ok = torch.gather(err, 1, order) < rigidity
+    ali = weighted_umeyama(p3.reshape(B * n, 3, 3), q3.reshape(B * n, 3, 3))
+    return ali.R.view(B, n, 3, 3), ali.t.view(B, n, 3), ok
+
+
+def free_space_violation(
+    X_cam: torch.Tensor,
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    margin: torch.Tensor,
+) -> torch.Tensor:
+    """Share of points ``X_cam [H, N, 3]`` (one camera's frame, mm) that project into the image and lie in front
+    of its measured depth ``depth [Hi, Wi]`` (mm, 0 = none) by more than ``margin`` (scalar tensor) -> ``[H]``.
+
+    Points that project outside the image or onto missing depth are not counted either way.
+    """
+    z = X_cam[..., 2]
+    u = torch.round(X_cam[..., 0] / z.clamp_min(1e-6) * K[0, 0] + K[0, 2]).long()
+    v = torch.round(X_cam[..., 1] / z.clamp_min(1e-6) * K[1, 1] + K[1, 2]).long()
+    Hi, Wi = depth.shape
+    inside = (u >= 0) & (u < Wi) & (v >= 0) & (v < Hi) & (z > 0)
+    d = depth[v.clamp(0, Hi - 1), u.clamp(0, Wi - 1)]
+    known = inside & (d > 0)
+    viol = known & (z < d - margin)
+    return viol.sum(-1).float() / known.sum(-1).clamp_min(1).float()
+
+
+def score_hypotheses(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    P: torch.Tensor,
+    Q: torch.Tensor,
+    c_p: torch.Tensor,
+    c_q: torch.Tensor,
+    F_p: torch.Tensor | None,
+    F_q: torch.Tensor | None,
+    tau: torch.Tensor,
+    vis: dict | None = None,
+) -> torch.Tensor:
+    """Verification score in [0, 1] of hypotheses ``R [H, 3, 3], t [H, 3]`` for ONE pair (module docstring).
+
+    Args:
+        P, Q: ``[N, 3]``, ``[M, 3]`` valid points (mm). c_p, c_q: ``[N]``, ``[M]`` confidences.
+        F_p, F_q: ``[N, D]``, ``[M, D]`` unit-norm appearance features (None: geometry only).
+        tau: inlier distance (mm, scalar tensor).
+        vis: optional ``{"q_depth" [Hq, Wq], "q_K" [3, 3], "r_depth", "r_K", "margin"}`` for the free-space test.
+
+    Returns:
+        ``[H]`` scores.
+    """
+    Xp = P @ R.transpose(-1, -2) + t[:, None]  # query points in the reference camera [H, N, 3]
+    d_pq, j = torch.cdist(Xp, Q[None].expand(R.shape[0], -1, -1)).min(-1)  # [H, N]
+    # reference points in the query camera: x_q = R^T (x_r - t)
+    Xq = (Q[None] - t[:, None]) @ R
+    d_qp, i = torch.cdist(Xq, P[None].expand(R.shape[0], -1, -1)).min(-1)  # [H, M]
+    in_p = (d_pq < tau).float()
+    in_q = (d_qp < tau).float()
+    if F_p is not None and F_q is not None:
+        S = (F_p @ F_q.T).clamp(0, 1)  # [N, M] appearance agreement, computed once for all hypotheses
+        sim_p = torch.gather(S[None].expand(R.shape[0], -1, -1), 2, j[..., None])[..., 0]
+        sim_q = torch.gather(S.T[None].expand(R.shape[0], -1, -1), 2, i[..., None])[..., 0]
+        in_p, in_q = in_p * sim_p, in_q * sim_q
+    s = 0.5 * ((in_p * c_p).sum(-1) / c_p.sum().clamp_min(1e-9) + (in_q * c_q).sum(-1) / c_q.sum().clamp_min(1e-9))
+    if vis is not None:
+        m = vis["margin"]
+        v_q = free_space_violation(Xq, vis["q_depth"], vis["q_K"], m)
+        v_r = free_space_violation(Xp, vis["r_depth"], vis["r_K"], m)
+        s = s * (1 - v_q) * (1 - v_r)
+    return s.clamp(0, 1)

@@ -1,0 +1,97 @@
+"""Point-to-plane ICP, PCA normals, RANSAC-style hypotheses and their verification (free-space test)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cogpose.geometry.icp import estimate_normals, icp_point_to_plane
+from cogpose.geometry.transforms import axis_angle_to_matrix
+from cogpose.matching.hypotheses import free_space_violation, sample_hypotheses, score_hypotheses
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _surface(n: int = 900, seed: int = 0) -> torch.Tensor:
+    """A wavy, non-symmetric patch (mm) in front of a camera at the origin."""
+    g = torch.Generator().manual_seed(seed)
+    uv = torch.rand(n, 2, generator=g) * 80 - 40
+    z = 400 + 8 * torch.sin(uv[:, 0] / 9) + 6 * torch.cos(uv[:, 1] / 7) + 0.02 * uv[:, 0] * uv[:, 1]
+    return torch.cat([uv, z[:, None]], 1)
+
+
+def _pose(deg: float, axis=(0.3, -0.5, 0.8), t=(4.0, -3.0, 6.0)):
+    a = torch.tensor(axis, dtype=torch.float32)
+    R = axis_angle_to_matrix(a / a.norm() * math.radians(deg))
+    return R, torch.tensor(t)
+
+
+def test_normals_are_unit_and_face_the_camera():
+    X = _surface()[None]
+    n = estimate_normals(X)
+    assert torch.allclose(n.norm(dim=-1), torch.ones(1, 900), atol=1e-4)
+    assert ((n * X).sum(-1) < 0).all()
+    # a plane z = 400: normals are -z
+    P = torch.cat([torch.rand(1, 300, 2) * 50, torch.full((1, 300, 1), 400.0)], -1)
+    assert torch.allclose(estimate_normals(P)[..., 2], -torch.ones(1, 300), atol=1e-4)
+
+
+def test_icp_recovers_a_small_misalignment_on_other_samples():
+    dst = _surface(900, 0)
+    R, t = _pose(8.0)
+    src_world = _surface(900, 1)  # other samples of the same surface
+    src = (src_world - t) @ R  # src = R^T (x - t): dst ~= R src + t
+    res = icp_point_to_plane(src[None], dst[None], estimate_normals(dst[None]), torch.eye(3)[None], torch.zeros(1, 3),
+                             max_dist=30.0, min_dist=2.0, iters=30)  # fmt: skip
+    err = math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(res.R[0].T @ R)) - 1) / 2))))
+    assert err < 0.3 and (res.t[0] - t).norm() < 1.0
+    assert res.inlier_frac[0] > 0.6 and res.rmse[0] < 0.5  # final gate 2 mm ~ the 2.7 mm sample spacing
+    # identical samples: exact
+    same = (dst - t) @ R
+    res = icp_point_to_plane(same[None], dst[None], estimate_normals(dst[None]), torch.eye(3)[None], torch.zeros(1, 3),
+                             max_dist=30.0, min_dist=2.0, iters=30)  # fmt: skip
+    assert torch.allclose(res.R[0], R, atol=1e-4) and torch.allclose(res.t[0], t, atol=1e-2)
+
+
+def test_hypotheses_find_the_pose_among_mostly_wrong_matches():
+    Q = _surface(400, 2)  # reference points
+    R, t = _pose(120.0, t=(10.0, 5.0, -20.0))
+    P = (Q - t) @ R  # query points: Q = R P + t
+    g = torch.Generator().manual_seed(0)
+    N = P.shape[0]
+    idx = torch.randint(N, (N,), generator=g)  # 80 % wrong matches
+    good = torch.rand(N, generator=g) < 0.2
+    idx[good] = torch.arange(N)[good]
+    w = torch.ones(N)
+    Rh, th, ok = sample_hypotheses(P[None], Q[None], idx[None], w[None], 128, torch.tensor([110.0]), generator=g)
+    assert Rh.shape == (1, 128, 3, 3) and th.shape == (1, 128, 3) and ok.shape == (1, 128)
+    s = score_hypotheses(Rh[0], th[0], P, Q, torch.ones(N), torch.ones(N), None, None, torch.tensor(3.0))
+    best = int(s.argmax())
+    err = math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(Rh[0, best].T @ R)) - 1) / 2))))
+    assert err < 5.0 and s[best] > 0.5
+    # the true pose scores 1 (every point explained), a wrong one much less
+    s_true = score_hypotheses(R[None], t[None], P, Q, torch.ones(N), torch.ones(N), None, None, torch.tensor(3.0))
+    assert s_true.item() == pytest.approx(1.0)
+    Rw, tw = _pose(60.0)
+    assert score_hypotheses(Rw[None], tw[None], P, Q, torch.ones(N), torch.ones(N), None, None, torch.tensor(3.0)) < 0.3
+    # appearance agreement: features that disagree lower the score of the true pose
+    F = torch.nn.functional.normalize(torch.randn(N, 8, generator=g), dim=-1)
+    assert score_hypotheses(R[None], t[None], P, Q, torch.ones(N), torch.ones(N), F, F, torch.tensor(3.0)) > 0.99
+    assert score_hypotheses(R[None], t[None], P, Q, torch.ones(N), torch.ones(N), F, -F, torch.tensor(3.0)) < 0.01
+
+
+def test_free_space_violation():
+    K = torch.tensor([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    depth = torch.full((48, 64), 500.0)
+    depth[:, :10] = 0  # no measurement there
+    behind = torch.tensor([[[0.0, 0.0, 600.0], [10.0, 5.0, 520.0]]])
+    front = torch.tensor([[[0.0, 0.0, 300.0], [10.0, 5.0, 480.0]]])
+    unknown = torch.tensor([[[-120.0, 0.0, 300.0], [0.0, 0.0, 300.0]]])  # first projects onto missing depth
+    m = torch.tensor(10.0)
+    assert free_space_violation(behind, depth, K, m).item() == 0.0
+    assert free_space_violation(front, depth, K, m).item() == 1.0
+    assert free_space_violation(unknown, depth, K, m).item() == 1.0  # only the known pixel counts
+    assert free_space_violation(torch.cat([behind, front]), depth, K, m).tolist() == [0.0, 1.0]

@@ -21,7 +21,8 @@ protocol's pairs whose reference is in another scene), pair by pair, with BOP's 
 
 Writes ``OUT/wide.md`` (the tables), ``OUT/wide.json``, ``OUT/error_vs_rotation.png`` and per-method records
 ``OUT/records/<method>.jsonl``, appended pair by pair: a rerun skips the pairs already recorded (``--fresh``
-starts over). A method spec may carry estimator options: ``cog:pipeline=paper`` or ``cog@runs/x.pt``
+starts over). A method spec may carry estimator options: ``cog:pipeline=paper``,
+``cog:post.polish=false,post.verify=false`` (:data:`cogpose.estimator.DEFAULT_POST`) or ``cog@runs/x.pt``
 (checkpoint path).
 """
 
@@ -64,7 +65,12 @@ def build(spec: str):
     """``name[@checkpoint][:key=value,...]`` -> (label, method)."""
     head, _, opts = spec.partition(":")
     name, _, ckpt = head.partition("@")
-    kwargs = {k: _value(v) for k, _, v in (o.partition("=") for o in opts.split(",") if o)}
+    kwargs: dict[str, Any] = {}
+    for k, _, v in (o.partition("=") for o in opts.split(",") if o):
+        if k.startswith("post."):  # estimator post-processing switches, e.g. post.polish=false
+            kwargs.setdefault("post", {})[k[5:]] = _value(v)
+        else:
+            kwargs[k] = _value(v)
     if ckpt:
         kwargs["path"] = ckpt
     method = get_method(name, **kwargs)

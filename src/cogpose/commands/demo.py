@@ -23,6 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"write DIR/result.json and DIR/overlay.png (default: only ./{DEFAULT_OVERLAY})")
     parser.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when available)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the demo pair (relative pose, noise)")
+    parser.add_argument("--pipeline", choices=["full", "paper"], default="full",
+                        help="full (default): the network, then hypotheses, verification and an ICP polish; "
+                             "paper: exactly the paper's inference (one coarse and one fine pass)")
     parser.add_argument("--checkpoint", metavar="PATH", default=None,
                         help="model checkpoint (default: the shipped cogpose/assets/cog_default.pt)")
     parser.add_argument("--all-pictures", action="store_true",
@@ -44,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
 
     # load the model first: a missing / bad checkpoint fails before any rendering
     t1 = time.perf_counter()
-    estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed)
+    estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed, pipeline=args.pipeline)
     t_load = time.perf_counter() - t1
     t0 = time.perf_counter()
     pair = make_demo_pair(args.seed)

@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vis-dir", metavar="DIR", default=None,
                         help="write all pictures here: overlay.png, heatmap.png, matches.png, clouds.png")
     parser.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when available)")
+    parser.add_argument("--pipeline", choices=["full", "paper"], default="full",
+                        help="full (default): the network, then hypotheses, verification and an ICP polish; "
+                             "paper: exactly the paper's inference (one coarse and one fine pass)")
     parser.add_argument("--checkpoint", metavar="PATH", default=None,
                         help="model checkpoint (default: the shipped cogpose/assets/cog_default.pt)")
     parser.add_argument("--reference-pose", metavar="JSON", default=None,
@@ -270,7 +273,7 @@ def run(args: argparse.Namespace) -> int:
     from cogpose.estimator import PoseEstimator
 
     t0 = time.perf_counter()
-    estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed)
+    estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed, pipeline=args.pipeline)
     t_load = time.perf_counter() - t0
     result = estimator.estimate(query, reference)
     sources = {"query": str(args.query), "reference": str(args.reference),

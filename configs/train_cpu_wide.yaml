@@ -35,7 +35,7 @@ train:
   threads: 1
   init_from: src/cogpose/assets/cog_default.pt
   batch_size: 8
-  max_steps: 8000
+  max_steps: 5500
   lr: 2.0e-4
   warmup_steps: 50
   ckpt_every: 100

@@ -306,32 +306,43 @@ class CachedPairDataset(IterableDataset):
             return (int(a), int(b)) if rng.random() < 0.5 else (int(b), int(a))
         raise InputError(f"view cache: no pair under {max_deg} deg")
 
-    def sample(self, q: int, r: int, gen: torch.Generator) -> dict:
+    def _points(self, i: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A fresh random subset of ``n_fine`` of view ``i``'s stored points: (points, valid, feats)."""
+        d = self.data
+        nv = int(d["valid"][i].sum())
+        # the stored sample puts the valid points first (padding repeats them at the end)
+        if nv >= self.n_fine:
+            sel = torch.randperm(nv, generator=gen)[: self.n_fine]
+            v = torch.ones(self.n_fine, dtype=torch.bool)
+        else:
+            sel = torch.cat([torch.randperm(nv, generator=gen), torch.randint(nv, (self.n_fine - nv,), generator=gen)])
+            v = torch.arange(self.n_fine) < nv
+        return d["points"][i][sel], v, d["feats"][i][sel].float()
+
+    def samples(self, pairs: Sequence[tuple[int, int]], gen: torch.Generator) -> list[dict]:
+        """Pair dicts for ``[(query view, reference view), ...]``; one batched FPS call for all of them."""
         from cogpose.geometry.pointcloud import farthest_point_sample
 
         d = self.data
-        out: dict[str, Any] = {}
-        for s, i in (("q", q), ("r", r)):
-            valid = d["valid"][i]
-            nv = int(valid.sum())
-            # the stored sample puts the valid points first (padding repeats them at the end)
-            if nv >= self.n_fine:
-                sel = torch.randperm(nv, generator=gen)[: self.n_fine]
-                v = torch.ones(self.n_fine, dtype=torch.bool)
-            else:
-                sel = torch.cat([torch.randperm(nv, generator=gen), torch.randint(nv, (self.n_fine - nv,), generator=gen)])
-                v = torch.arange(self.n_fine) < nv
-            pts = d["points"][i][sel]
-            out[f"{s}_points"] = pts
-            out[f"{s}_valid"] = v
-            out[f"{s}_coarse_idx"] = farthest_point_sample(pts, self.n_coarse, valid=v)
-            out[f"{s}_feats"] = d["feats"][i][sel].float()
-        Tq, Tr = d["pose"][q], d["pose"][r]
-        T = Tq @ torch.linalg.inv(Tr)
-        out["T_q_r"] = T.float()
-        out["has_gt"] = torch.tensor(True)
-        out["obj_id"] = d["obj_id"][q].clone()
+        parts = [self._points(i, gen) for qr in pairs for i in qr]
+        pts = torch.stack([p[0] for p in parts])
+        val = torch.stack([p[1] for p in parts])
+        fps = farthest_point_sample(pts, self.n_coarse, valid=val)
+        out = []
+        for k, (q, r) in enumerate(pairs):
+            o: dict[str, Any] = {}
+            for s, j in (("q", 2 * k), ("r", 2 * k + 1)):
+                o[f"{s}_points"], o[f"{s}_valid"], o[f"{s}_feats"] = parts[j]
+                o[f"{s}_coarse_idx"] = fps[j]
+            o["T_q_r"] = (d["pose"][q] @ torch.linalg.inv(d["pose"][r])).float()
+            o["has_gt"] = torch.tensor(True)
+            o["obj_id"] = d["obj_id"][q].clone()
+            out.append(o)
         return out
+
+    def sample(self, q: int, r: int, gen: torch.Generator) -> dict:
+        """The pair dict of query view ``q`` and reference view ``r``."""
+        return self.samples([(q, r)], gen)[0]
 
     def __iter__(self) -> Iterator[dict]:
         info = get_worker_info()
@@ -339,8 +350,14 @@ class CachedPairDataset(IterableDataset):
         epoch = self.epoch if self.shuffle else 0
         rng = np.random.default_rng([self.seed & 0xFFFFFFFFFFFF, epoch, self.rank, 0x5CAC])
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        chunk: list[tuple[int, int]] = []
         for i in range(self.pairs_per_epoch):
             q, r = self._draw(rng, epoch * self.pairs_per_epoch + i)
             if i % nw != wid:
                 continue
-            yield self.sample(q, r, gen)
+            chunk.append((q, r))
+            if len(chunk) == 16:
+                yield from self.samples(chunk, gen)
+                chunk = []
+        if chunk:
+            yield from self.samples(chunk, gen)

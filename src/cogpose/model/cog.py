@@ -352,7 +352,8 @@ class COG(nn.Module):
             m, P=Pc, Q=Qc, valid_p=vcp, valid_q=vcq, c_p=c_p, c_q=c_q, logit_p=l_p, logit_q=l_q, S_p=Sc_p, S_q=Sc_q
         )
         coarse["R_mm"], coarse["t_mm"] = self._denorm(m["R"], m["t"], norm)
-        coarse["ent"] = ent(m["M_pq"], vcp).detach()
+        with torch.no_grad():  # a diagnostic: no autograd graph
+            coarse["ent"] = ent(m["M_pq"], vcp)
         if timer is not None:
             timer("coarse")
 
@@ -374,7 +375,8 @@ class COG(nn.Module):
             f = dict(m, P=P, Q=Q, valid_p=vp, valid_q=vq, c_p=c_p, c_q=c_q, logit_p=l_p, logit_q=l_q, S_p=S_p, S_q=S_q)
             f["R"], f["t"] = R_tot, t_tot
             f["R_mm"], f["t_mm"] = self._denorm(R_tot, t_tot, norm)
-            f["ent"] = ent(m["M_pq"], vp).detach()
+            with torch.no_grad():
+                f["ent"] = ent(m["M_pq"], vp)
             fines.append(f)
             R_cur, t_cur = R_tot.detach(), t_tot.detach()
         if timer is not None:

@@ -10,7 +10,8 @@
 #   only 0.75 % of random rotation pairs lie under 30 deg, which is why the old recipe had to filter hard);
 # * fast path: pairs come from the per-view cache of points + frozen backbone features (data.cache), drawn by
 #   GT-rotation bin, so every bin is represented in every batch instead of whatever a streaming buffer offers;
-# * warm start from the shipped <= 45 deg checkpoint (train.init_from) and a short curriculum (<= 60 deg, then
+# * warm start from the first shipped checkpoint (<= 45 deg pairs; kept as assets/cog_ship45.pt, train.init_from)
+#   and a short curriculum (<= 60 deg, then
 #   <= 90, then everything) that keeps the easy bins in the mix (bin_weights);
 # * same network (small_conf, 0.44 M parameters), losses (supervised variant + GT correspondence loss) and
 #   512 / 128 points as the shipped recipe, so inference speed is unchanged.
@@ -33,7 +34,7 @@ data:
     max_rotation_deg: null
 train:
   threads: 1
-  init_from: src/cogpose/assets/cog_default.pt
+  init_from: src/cogpose/assets/cog_ship45.pt   # the first shipped checkpoint (<= 45 deg recipe)
   batch_size: 8
   max_steps: 5500
   lr: 2.0e-4

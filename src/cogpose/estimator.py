@@ -71,6 +71,8 @@ DEFAULT_POST: dict[str, Any] = {
     "verify": True,  # appearance- and visibility-aware verification (off: plain inlier share, as RANSAC)
     "polish": True,  # robust point-to-plane ICP on the observed clouds, from the best hypotheses
     "n_hypotheses": 256,  # from the fine plan; a quarter as many again from the coarse plan
+    "refit": False,  # re-fit each hypothesis on the matches it explains (LO-RANSAC; measured: no gain, so off)
+    "refit_tol": 0.08,  # consensus distance of the re-fit, x object size
     "verify_top": 16,  # hypotheses re-scored on all fine points (after a first pass on the coarse points)
     "polish_top": 3,  # hypotheses polished; the best after polishing wins
     "icp_iters": 15,
@@ -519,7 +521,7 @@ class PoseEstimator:
         Returns the chosen query -> reference poses ``R [B, 3, 3]``, ``t [B, 3]`` (float64, mm), their scores
         ``[B]`` and per-pair details for ``PoseResult.extra``.
         """
-        from cogpose.matching.hypotheses import sample_hypotheses, score_hypotheses
+        from cogpose.matching.hypotheses import refine_hypotheses, sample_hypotheses, score_hypotheses
 
         o = self.post
         dev = self.device
@@ -557,8 +559,12 @@ class PoseEstimator:
                     if int((w > 0).sum()) < 3:
                         continue
                     Rh, th, _ = sample_hypotheses(pp[None], qq[None], mj[None], w[None], nh, size[None], generator=gen)
-                    cands_R.append(Rh[0])
-                    cands_t.append(th[0])
+                    Rh, th = Rh[0], th[0]
+                    if o["refit"]:
+                        keep = vpp
+                        Rh, th, _ = refine_hypotheses(Rh, th, pp[keep], qq[mj[keep]], w[keep], o["refit_tol"] * size)
+                    cands_R.append(Rh)
+                    cands_t.append(th)
                     source += ["ransac_fine" if st is fine else "ransac_coarse"] * nh
             Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
             tau = o["tau"] * size
@@ -605,8 +611,11 @@ class PoseEstimator:
                 )  # fmt: skip
                 s3 = score_hypotheses(res.R, res.t, p, q, c_p[vp], c_q[vq], fp, fq, tau, vis)
                 j = int(s3.argmax())
-                best_R, best_t, best_s = res.R[j], res.t[j], float(s3[j])
-                won = source[int(ids[j])] + "+icp"
+                # a polish that clearly lowers the score is not taken (ICP slides away at small overlaps); one that
+                # keeps it about level is (it is the more precise pose)
+                if float(s3[j]) >= 0.8 * best_s:
+                    best_R, best_t, best_s = res.R[j], res.t[j], float(s3[j])
+                    won = source[int(ids[j])] + "+icp"
             R_out[b], t_out[b], s_out[b] = best_R.double(), best_t.double(), best_s
             infos.append({"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s})
         return R_out, t_out, s_out, infos

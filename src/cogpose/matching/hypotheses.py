@@ -4,7 +4,9 @@ The paper's inference solves one confidence-weighted Umeyama problem over the wh
 baselines most of the plan's matches are wrong (10-20 % inliers), and one weighted solve lets them outvote the
 right ones. As SAM-6D's hypothesis stage and RANSAC pipelines do, we instead
 
-1. **sample** many minimal sets of 3 matches (:func:`sample_hypotheses`): each query point's best reference
+1. **sample** many minimal sets of 3 matches (:func:`sample_hypotheses`) and re-fit each on its consensus set
+   (:func:`refine_hypotheses`, the local optimisation of LO-RANSAC: a pose from 3 noisy matches is off by tens of
+   degrees even when all three are right; the re-fit on every match it explains is not): each query point's best reference
    point under the plan (row argmax of ``M_pq``) is a match, drawn with probability proportional to
    ``max_j M_pq[i, j] * c_p[i]``; a triple is kept only if it is rigid (its pairwise distances agree on both
    sides within 10 % of the object size, the usual RANSAC pre-filter) and not degenerate; Kabsch gives its pose;
@@ -25,7 +27,7 @@ import torch
 
 from cogpose.geometry.alignment import weighted_umeyama
 
-__all__ = ["sample_hypotheses", "score_hypotheses", "free_space_violation"]
+__all__ = ["sample_hypotheses", "refine_hypotheses", "score_hypotheses", "free_space_violation"]
 
 
 def sample_hypotheses(
@@ -73,6 +75,36 @@ def sample_hypotheses(
     ok = torch.gather(err, 1, order) < rigidity
     ali = weighted_umeyama(p3.reshape(B * n, 3, 3), q3.reshape(B * n, 3, 3))
     return ali.R.view(B, n, 3, 3), ali.t.view(B, n, 3), ok
+
+
+def refine_hypotheses(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    P: torch.Tensor,
+    Qm: torch.Tensor,
+    w: torch.Tensor,
+    tol: torch.Tensor,
+    iters: int = 2,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Re-fit hypotheses ``R [H, 3, 3], t [H, 3]`` of ONE pair on their consensus sets.
+
+    ``P [N, 3]`` query points, ``Qm [N, 3]`` their matched reference points, ``w [N]`` match weights; a match
+    is in the consensus set of a hypothesis when ``|R p + t - q| < tol``. Each round solves the weighted Kabsch
+    problem on the consensus set (hypotheses with fewer than 3 consensus matches are kept as they are).
+    Returns the refined ``R, t`` and the consensus weight share ``[H]``.
+    """
+    H = R.shape[0]
+    Pb, Qb = P[None].expand(H, -1, -1), Qm[None].expand(H, -1, -1)
+    share = torch.zeros(H, dtype=P.dtype, device=P.device)
+    for _ in range(int(iters)):
+        res = (Pb @ R.transpose(-1, -2) + t[:, None] - Qb).norm(dim=-1)  # [H, N]
+        inl = (res < tol).to(P.dtype) * w[None]
+        ok = (res < tol).sum(-1) >= 3
+        share = inl.sum(-1) / w.sum().clamp_min(1e-9)
+        ali = weighted_umeyama(Pb, Qb, inl + 1e-12)
+        R = torch.where(ok[:, None, None], ali.R, R)
+        t = torch.where(ok[:, None], ali.t, t)
+    return R, t, share
 
 
 def free_space_violation(

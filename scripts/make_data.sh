@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Re-creates the data of the wide-baseline recipe and yardstick (nothing of it is in the repository):
+#   data/wide/val    264 images: the 11 held-out validation meshes x 2 layouts x 12 cameras (the yardstick,
+#                    benchmarks/bench_wide.py; ~3-6 CPU minutes)
+#   data/wide/train  1376 images: the 86 training meshes x 2 layouts x 8 cameras (~16 CPU minutes)
+# and the per-view caches of points + frozen backbone features beside them (cogpose cache-views; ~5 minutes,
+# 1.5 GB for train). Every step skips what is already there, so an interrupted run just continues.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+M=../shared/meshes/train
+$PY -m cogpose synth --meshes $M --split val --out data/wide/val --num-images 264 --views-per-object 24 \
+    --views-per-scene 12 --images-per-shard 48 --seed 11
+$PY -m cogpose synth --meshes $M --split train --out data/wide/train --num-images 1376 --views-per-object 16 \
+    --views-per-scene 8 --images-per-shard 96 --seed 21
+$PY -m cogpose cache-views data/wide/val data/wide/train

@@ -132,9 +132,10 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
                 continue
             q, r = p["query"], p["reference"]
             t0 = time.perf_counter()
-            status = "ok"
+            status, score = "ok", None
             try:
-                T = np.asarray(method.estimate(q, r).T, dtype=np.float64)
+                res = method.estimate(q, r)
+                T, score = np.asarray(res.T, dtype=np.float64), float(res.score)
             except CogposeError as exc:
                 T, status = np.full((4, 4), np.nan), f"failed: {exc}"
             dt = time.perf_counter() - t0
@@ -145,7 +146,7 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
             else:
                 rot, pos = 180.0, float("inf")
             rec = {"id": p["id"], "bin": p["bin"], "rotation_deg": p["rotation_deg"], "rot_err_deg": rot,
-                   "pos_err_mm": pos, "time_s": dt, "status": status, "obj_id": p["obj_id"]}  # fmt: skip
+                   "pos_err_mm": pos, "time_s": dt, "status": status, "obj_id": p["obj_id"], "score": score}  # fmt: skip
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
             done[p["id"]] = rec

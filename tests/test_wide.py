@@ -115,3 +115,24 @@ def test_bin_summary_rows():
     assert rows["0-30"]["pairs"] == 4 and rows["0-30"]["under_10"] == 0.5 and rows["0-30"]["under_30"] == 0.75
     assert rows["0-30"]["median_rot_deg"] == pytest.approx(12.5)
     assert rows["all"]["pairs"] == 5 and "30-60" not in rows
+
+
+def test_score_calibration_and_cli(tmp_path):
+    import json
+
+    from cogpose.cli import main as cli_main
+    from cogpose.eval.wide import score_calibration
+
+    rng = np.random.default_rng(0)
+    score = rng.random(200)
+    err = np.where(rng.random(200) < score, 2.0, 90.0)  # higher score, more often right
+    recs = [{"score": float(s), "rot_err_deg": float(e)} for s, e in zip(score, err)]
+    cal = score_calibration(recs, n_bins=4)
+    assert sum(cal["count"]) == 200 and len(cal["under_10"]) == 4
+    assert cal["under_10"][-1] > cal["under_10"][0] + 0.3
+    f = tmp_path / "r.jsonl"
+    f.write_text("\n".join(json.dumps(r) for r in recs))
+    assert cli_main(["analyze", "confidence", "--records", str(f), "--bins", "4", "--out", str(tmp_path / "c.png")]) == 0
+    assert (tmp_path / "c.png").stat().st_size > 5000 and (tmp_path / "c.json").is_file()
+    with pytest.raises(Exception, match="scores"):
+        score_calibration([{"score": None, "rot_err_deg": 1.0}])

@@ -26,8 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (one eval folder per t, refinement.json, refinement.png)")
     p.add_argument("--no-progress", action="store_true")
 
-    p = sub.add_parser("confidence", help="predicted confidence vs nearest-neighbour geometric / semantic distance")
-    p.add_argument("--runs", nargs="+", required=True, help="eval folders (with points/*.npz) or .npz files")
+    p = sub.add_parser("confidence", help="predicted confidence vs nearest-neighbour geometric / semantic distance; "
+                                          "with --records: share of correct poses per pose-score bin")
+    p.add_argument("--runs", nargs="+", default=None, help="eval folders (with points/*.npz) or .npz files")
+    p.add_argument("--records", nargs="+", default=None,
+                   help="per-pair records (benchmarks/bench_wide.py OUT/records/*.jsonl): pose-score calibration")
     p.add_argument("--bins", type=int, default=10, help="confidence bins over [0, 1] (default: %(default)s)")
     p.add_argument("--out", required=True, help="PNG file (a .json with the binned numbers is written beside it)")
 
@@ -54,7 +57,22 @@ def run(args: argparse.Namespace) -> int:
             print(f"t={r['t']}: AR {100 * r['AR']:.1f}  time/pair {tp}  (pairs {r['n_pairs']}, failed {r['n_failed']})")
         print(f"wrote {png}")
         return 0
+    if args.analysis == "confidence" and args.records:
+        from cogpose.eval.wide import plot_score_calibration, score_calibration
+
+        recs = [json.loads(line) for f in args.records for line in Path(f).read_text().splitlines() if line.strip()]
+        cal = score_calibration(recs, n_bins=args.bins)
+        png = plot_score_calibration(cal, args.out)
+        Path(png).with_suffix(".json").write_text(json.dumps(cal, indent=2) + "\n", encoding="utf-8")
+        for a, b, n, u10, u30 in zip(cal["edges"][:-1], cal["edges"][1:], cal["count"], cal["under_10"], cal["under_30"]):
+            print(f"score {a:.3f}-{b:.3f}: {n} pairs, < 10 deg {u10:.2f}, < 30 deg {u30:.2f}")
+        print(f"wrote {png}")
+        return 0
     if args.analysis == "confidence":
+        if not args.runs:
+            from cogpose.errors import InputError
+
+            raise InputError("analyze confidence: give --runs (point confidences) or --records (pose scores)")
         stats = A.confidence_statistics(A.load_point_files(args.runs), n_bins=args.bins)
         png = A.plot_confidence(stats, args.out)
         Path(png).with_suffix(".json").write_text(json.dumps(stats, indent=2) + "\n", encoding="utf-8")

@@ -22,7 +22,7 @@ from __future__ import annotations
 import collections
 import math
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -38,6 +38,8 @@ __all__ = [
     "symmetric_rotation_error",
     "bin_summary",
     "plot_error_vs_rotation",
+    "score_calibration",
+    "plot_score_calibration",
 ]
 
 #: GT relative rotation bins of the yardstick (degrees, [lo, hi))
@@ -326,6 +328,51 @@ def plot_error_vs_rotation(per_method: Mapping[str, Sequence[Mapping[str, Any]]]
     return path
 
 
-def iter_chunks(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
-    for s in range(0, len(items), size):
-        yield items[s : s + size]
+def score_calibration(records: Sequence[Mapping[str, Any]], n_bins: int = 5) -> dict:
+    """Share of correct poses per pose-score bin from per-pair records ``{"score", "rot_err_deg"}``.
+
+    Bins are quantiles of the scores (equal counts), so every bin is populated. Returns ``{"edges",
+    "count", "under_10", "under_30", "mean_score"}``: a calibrated score has ``under_10`` rising with the bin.
+    """
+    recs = [r for r in records if r.get("score") is not None and math.isfinite(float(r["score"]))]
+    if not recs:
+        raise InputError("records: no pose scores (run benchmarks/bench_wide.py with this version)")
+    sc = np.array([float(r["score"]) for r in recs])
+    err = np.array([float(r["rot_err_deg"]) for r in recs])
+    edges = np.unique(np.quantile(sc, np.linspace(0, 1, n_bins + 1)))
+    out: dict[str, list] = {"edges": edges.tolist(), "count": [], "under_10": [], "under_30": [], "mean_score": []}
+    for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        sel = (sc >= lo) & ((sc < hi) if k < len(edges) - 2 else (sc <= hi))
+        out["count"].append(int(sel.sum()))
+        out["under_10"].append(float((err[sel] < 10).mean()) if sel.any() else None)
+        out["under_30"].append(float((err[sel] < 30).mean()) if sel.any() else None)
+        out["mean_score"].append(float(sc[sel].mean()) if sel.any() else None)
+    return out
+
+
+def plot_score_calibration(cal: Mapping[str, Any], path: str | Path, title: str = "pose score calibration") -> Path:
+    """Bars: share of pairs under 10 / 30 deg per score bin (labelled by the bin's score range)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    edges = cal["edges"]
+    labels = [f"{a:.2f}-{b:.2f}\n(n={n})" for a, b, n in zip(edges[:-1], edges[1:], cal["count"])]
+    x = np.arange(len(labels))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.bar(x - 0.2, [v or 0 for v in cal["under_10"]], 0.4, label="< 10 deg")
+    ax.bar(x + 0.2, [v or 0 for v in cal["under_30"]], 0.4, label="< 30 deg")
+    ax.set_xticks(x, labels, fontsize=8)
+    ax.set_xlabel("pose score bin")
+    ax.set_ylabel("share of pairs")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend()
+    ax.set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -78,6 +78,14 @@ DEFAULT_POST: dict[str, Any] = {
     "icp_iters": 15,
     "dense_points": 1024,  # points per view for the polish (a fresh sample of the masked depth)
     "tau": 0.03,  # inlier distance of the verification, x object size (the reference cloud's extent)
+    # appearance term of the verification: "none", "all" (every backbone feature) or the name of one part of the
+    # backbone's output (backbone.parts). Measured on 40 held-out pairs of 30-180 deg (a seed-1 draw of the
+    # validation views; the yardstick uses seed 0), share of pairs whose best-scored hypothesis is < 15 deg off:
+    # all features 0.53, MobileNet parts 0.53, geometry only 0.65, XFeat part 0.63; with the free-space term
+    # cubed (visibility_power 3) geometry only and XFeat both 0.68. XFeat's local descriptors are kept: on a
+    # geometrically symmetric object only appearance can tell the two flips apart.
+    "appearance": "xfeat",
+    "visibility_power": 3.0,  # the free-space factor (share of non-violating points) enters the score to this power
 }
 PIPELINES = ("full", "paper")
 
@@ -515,6 +523,21 @@ class PoseEstimator:
             )
         return results
 
+    def _appearance_slice(self) -> slice | None:
+        """The slice of the backbone features used by the verification (``post["appearance"]``), or None."""
+        name = self.post["appearance"]
+        dim = int(getattr(self.backbone, "dim", 0))
+        if name == "none" or dim == 0:
+            return None
+        if name == "all":
+            return slice(0, dim)
+        start = 0
+        for part, d in getattr(self.backbone, "parts", []) or []:
+            if part == name:
+                return slice(start, start + d)
+            start += d
+        return slice(0, dim)  # a backbone without that part: all of its features
+
     def _post(self, out: dict, batch: dict, views: Sequence[tuple[Any, Any]] | None):
         """Hypotheses, verification and polish after the network (see :data:`DEFAULT_POST`).
 
@@ -570,9 +593,10 @@ class PoseEstimator:
             tau = o["tau"] * size
             F_p = F_q = vis = None
             if o["verify"]:
-                if batch["q_feats"].shape[-1] > 0:  # geometry-only models (feat_dim 0) verify by geometry alone
-                    F_p = torch.nn.functional.normalize(batch["q_feats"][b].float(), dim=-1)
-                    F_q = torch.nn.functional.normalize(batch["r_feats"][b].float(), dim=-1)
+                sl = self._appearance_slice()
+                if sl is not None:  # geometry-only models (feat_dim 0) verify by geometry alone
+                    F_p = torch.nn.functional.normalize(batch["q_feats"][b].float()[:, sl], dim=-1)
+                    F_q = torch.nn.functional.normalize(batch["r_feats"][b].float()[:, sl], dim=-1)
                 if views is not None:
                     qv, rv = views[b]
                     vis = {
@@ -581,6 +605,7 @@ class PoseEstimator:
                         "r_depth": torch.as_tensor(np.asarray(rv.depth), dtype=torch.float32, device=dev),
                         "r_K": torch.as_tensor(np.asarray(rv.K), dtype=torch.float32, device=dev),
                         "margin": torch.clamp(0.05 * size, min=8.0),
+                        "power": float(o["visibility_power"]),
                     }
             c_p, c_q = fine["c_p"][b].float(), fine["c_q"][b].float()
             # pass 1 on the coarse (FPS) points, pass 2 on all fine points for the best few

@@ -147,7 +147,9 @@ def score_hypotheses(
         P, Q: ``[N, 3]``, ``[M, 3]`` valid points (mm). c_p, c_q: ``[N]``, ``[M]`` confidences.
         F_p, F_q: ``[N, D]``, ``[M, D]`` unit-norm appearance features (None: geometry only).
         tau: inlier distance (mm, scalar tensor).
-        vis: optional ``{"q_depth" [Hq, Wq], "q_K" [3, 3], "r_depth", "r_K", "margin"}`` for the free-space test.
+        vis: optional ``{"q_depth" [Hq, Wq], "q_K" [3, 3], "r_depth", "r_K", "margin", "power"}`` for the
+            free-space test: the score is multiplied by the share of non-violating points (of both views) to
+            ``power`` (default 1).
 
     Returns:
         ``[H]`` scores.
@@ -169,5 +171,5 @@ def score_hypotheses(
         m = vis["margin"]
         v_q = free_space_violation(Xq, vis["q_depth"], vis["q_K"], m)
         v_r = free_space_violation(Xp, vis["r_depth"], vis["r_K"], m)
-        s = s * (1 - v_q) * (1 - v_r)
+        s = s * ((1 - v_q) * (1 - v_r)) ** float(vis.get("power", 1.0))
     return s.clamp(0, 1)

@@ -32,6 +32,11 @@ data:
     curriculum: [[0, 60.0], [2400, 90.0], [8000, 180.0]]
   reader:
     max_rotation_deg: null
+loss:
+  # steps 0-1613 of the shipped run used the paper's pseudo labels ("pseudo"); the run was stopped there and
+  # resumed with GT-overlap labels, because the pseudo labels stayed at ~0.82 on every point (phi_pose ~0.94 at
+  # alpha_g = 60) and the confidences never learned where the overlap is (see cogpose.losses.default_loss_conf)
+  conf_label: gt_overlap
 train:
   threads: 1
   init_from: src/cogpose/assets/cog_ship45.pt   # the first shipped checkpoint (<= 45 deg recipe)

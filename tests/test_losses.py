@@ -237,3 +237,28 @@ def test_gt_match_loss_is_off_by_default_and_trains_the_matching():
     lg = _gt_match_loss(st_good, P, Q, st["valid_p"], st["valid_q"], gt, None, 0.05)
     lu = _gt_match_loss(st_uniform, P, Q, st["valid_p"], st["valid_q"], gt, None, 0.05)
     assert lu > math.log(P.shape[1]) * 0.9 and lg < lu / 2
+
+
+def test_gt_overlap_confidence_labels():
+    """loss.conf_label=gt_overlap: the BCE targets are 1 exactly where the GT-moved point has a partner."""
+    torch.manual_seed(0)
+    m = COG({**TINY, "feat_dim": 6})
+    b = make_batch()
+    # cut the reference in half: query points whose GT partner is gone must get label 0
+    keep = b["r_points"][..., 0] > b["r_points"][..., 0].median(dim=1, keepdim=True).values
+    b["r_valid"] = keep
+    out = m(b)
+    from cogpose.losses import gt_pose_normalized
+
+    gt = gt_pose_normalized(b, out["norm"])
+    st = out["fine"][0]
+    conf = {**default_loss_conf, "supervised": True, "conf_label": "gt_overlap", "match_radius": 0.02}
+    _, kern = stage_losses(st, conf, gt, b["has_gt"])
+    P_gt = st["P"] @ gt[0].transpose(-1, -2) + gt[1].unsqueeze(1)
+    d = torch.cdist(P_gt, st["Q"]).masked_fill(~st["valid_q"][:, None, :], 1e9).min(-1).values
+    assert torch.equal(kern["z_p"], (d < 0.02).float())
+    assert 0.1 < float(kern["z_p"].mean()) < 0.9  # both labels occur
+    _, kern_pseudo = stage_losses(st, {**conf, "conf_label": "pseudo"}, gt, b["has_gt"])
+    assert not torch.equal(kern_pseudo["z_p"], kern["z_p"])
+    with pytest.raises(ValueError, match="conf_label"):
+        stage_losses(st, {**conf, "conf_label": "oracle"}, gt, b["has_gt"])

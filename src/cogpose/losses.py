@@ -65,6 +65,12 @@ default_loss_conf: dict[str, Any] = {
     # the shipped checkpoint to get a useful model within ~2k steps (see configs/train_cpu_ship.yaml).
     "gamma_match": 0.0,
     "match_radius": 0.02,  # normalised units (reference RMS radius = norm_radius = 0.1): 20 % of the radius
+    # targets of L_conf: "pseudo" (the paper: z = phi_cycl phi_pose phi_sem, detached) or, for pairs with a GT
+    # pose, "gt_overlap": 1 where the GT-moved point has a partner in the other cloud within match_radius, else 0
+    # (supervised variant only). Why: with alpha_g = 60 in normalised units phi_pose is ~0.94 on every point
+    # (measured in the wide-baseline run, runs/cpu_wide, steps 0-1600: mean label 0.82 at 30-50 % true overlap),
+    # so the pseudo labels never teach the confidences where the overlap is.
+    "conf_label": "pseudo",
     "coarse_weight": 1.0,
     "fine_weight": 1.0,
     "stego": {
@@ -200,6 +206,17 @@ def _stage_losses(stage, conf, gt, has_gt):
     # confidence (Eqs. 10-11): BCE against detached pseudo labels
     z_p = (phi_cycl_p * phi_pose_p * phi_sem_p).detach().clamp(0, 1)
     z_q = (phi_cycl_q * phi_pose_q * phi_sem_q).detach().clamp(0, 1)
+    if conf.get("conf_label", "pseudo") == "gt_overlap" and gt is not None:
+        R_gt, t_gt = gt
+        with torch.no_grad():
+            dg = pairwise_sq_dist(P @ R_gt.transpose(-1, -2) + t_gt.unsqueeze(1), Q)
+            dg = dg.masked_fill(~vq[:, None, :], _BIG).masked_fill(~vp[:, :, None], _BIG)
+            r2 = float(conf["match_radius"]) ** 2
+            hg = has_gt[:, None] if has_gt is not None else torch.ones_like(z_p[:, :1], dtype=torch.bool)
+            z_p = torch.where(hg, (dg.min(-1).values < r2).float(), z_p)
+            z_q = torch.where(hg, (dg.min(-2).values < r2).float(), z_q)
+    elif conf.get("conf_label", "pseudo") not in ("pseudo", "gt_overlap"):
+        raise ValueError(f"loss.conf_label must be 'pseudo' or 'gt_overlap', got {conf['conf_label']!r}")
     if "logit_p" in stage:
         bce_p = F.binary_cross_entropy_with_logits(stage["logit_p"].float(), z_p, reduction="none")
         bce_q = F.binary_cross_entropy_with_logits(stage["logit_q"].float(), z_q, reduction="none")

@@ -4,7 +4,8 @@ One pair = two 640 x 480 RGB-D views of a textured ellipsoid (~170 x 120 px on s
 casting; ``--views Q R`` uses two :meth:`RGBDView.from_folder` folders instead) through
 :meth:`cogpose.estimator.PoseEstimator.estimate` with the default backbone (``xfeat_mnv2``), 1024 / 256
 points. The stages are the estimator's own timings: ``preprocess`` (back-projection, sampling, FPS, crops),
-``features`` (backbone on both crops), ``coarse`` and ``fine`` (network + OT + Umeyama); on CUDA every stage
+``features`` (backbone on both crops), ``coarse`` and ``fine`` (network + OT + Umeyama), ``post`` (the default
+pipeline's hypotheses, verification and ICP polish; 0 with ``--pipeline paper``); on CUDA every stage
 boundary is synchronised. Each configuration runs in a fresh child process so its peak RSS is its own
 (``ru_maxrss``; the RSS after imports and model construction is shown as "base"). On CUDA the peak allocated
 GPU memory is given, and a batched run (``estimate_batch``) gives pairs per second.
@@ -25,7 +26,7 @@ import resource
 import statistics
 import time
 
-STAGES = ("preprocess", "features", "coarse", "fine", "total")
+STAGES = ("preprocess", "features", "coarse", "fine", "post", "total")
 
 
 def _rss_mib() -> float:
@@ -91,12 +92,12 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
 
     try:
         if config == "shipped":
-            est = PoseEstimator.from_pretrained(device=device)
+            est = PoseEstimator.from_pretrained(device=device, pipeline=opts["pipeline"])
         else:
             bb = build_backbone(opts["backbone"])
             conf = dict(default_conf if config == "default" else small_conf, feat_dim=bb.dim)
             torch.manual_seed(0)
-            est = PoseEstimator(COG(conf), bb, device=device)
+            est = PoseEstimator(COG(conf), bb, device=device, pipeline=opts["pipeline"])
         q, r = _views(opts["views"])
         n_params = sum(p.numel() for p in est.model.parameters())
         base = _rss_mib()
@@ -105,6 +106,8 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
         for _ in range(opts["warmup"]):
             est.estimate(q, r)
         rows = [est.estimate(q, r).timings for _ in range(opts["repeats"])]
+        for t in rows:
+            t.setdefault("post", 0.0)
         out = {
             "config": config,
             "device": device,
@@ -143,13 +146,14 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     ap.add_argument("--batch-size", type=int, default=32, help="batched GPU throughput run")
     ap.add_argument("--views", nargs=2, default=None, metavar=("QUERY_DIR", "REFERENCE_DIR"))
+    ap.add_argument("--pipeline", choices=["full", "paper"], default="full", help="estimator pipeline")
     args = ap.parse_args(argv)
     import torch
 
     devices = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     opts = {
         "backbone": args.backbone, "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads,
-        "batch_size": args.batch_size, "views": args.views,
+        "batch_size": args.batch_size, "views": args.views, "pipeline": args.pipeline,
     }  # fmt: skip
     ctx = mp.get_context("spawn")
     results = []

@@ -250,3 +250,16 @@ def test_pipelines_switches_and_identity_polish(views):
         PoseEstimator(model, pipeline="fast")
     with pytest.raises(InputError, match="post"):
         PoseEstimator(model, post={"polsh": False})
+
+
+def test_shipped_checkpoints_load_by_name():
+    from cogpose.estimator import resolve_checkpoint, shipped_checkpoints
+
+    names = shipped_checkpoints()
+    if "cog_default" not in names:
+        pytest.skip("no shipped checkpoint in this installation")
+    assert resolve_checkpoint("cog_default") == DEFAULT_CHECKPOINT
+    est = PoseEstimator.from_pretrained(names[0], device="cpu")
+    assert est.checkpoint.endswith(f"{names[0]}.pt")
+    with pytest.raises(CheckpointError, match="shipped checkpoint name"):
+        PoseEstimator.from_pretrained("no_such_model")

@@ -51,6 +51,8 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "read_checkpoint_info",
+    "resolve_checkpoint",
+    "shipped_checkpoints",
     "DEFAULT_CHECKPOINT",
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_FORMAT_VERSION",
@@ -130,6 +132,25 @@ class PoseResult:
 
 
 # ------------------------------------------------------------------------------------------ checkpoints
+def shipped_checkpoints() -> list[str]:
+    """Names of the checkpoints shipped in ``cogpose/assets`` (``cog_default``, ...)."""
+    return sorted(p.stem for p in DEFAULT_CHECKPOINT.parent.glob("*.pt"))
+
+
+def resolve_checkpoint(path: str | Path | None) -> str | Path | None:
+    """A checkpoint path, or the name of a shipped one (``"cog_ship45"`` -> ``cogpose/assets/cog_ship45.pt``)."""
+    if path is None or str(path) == "":
+        return path
+    p = Path(path)
+    if not p.exists() and p.suffix == "" and len(p.parts) == 1:
+        cand = DEFAULT_CHECKPOINT.parent / f"{p.name}.pt"
+        if cand.is_file():
+            return cand
+        raise CheckpointError(f"checkpoint '{path}': no such file, and not a shipped checkpoint name "
+                              f"(shipped: {', '.join(shipped_checkpoints()) or 'none'})")
+    return path
+
+
 def _major_minor(v: str) -> tuple[str, ...]:
     return tuple(str(v).split(".")[:2])
 
@@ -342,7 +363,8 @@ class PoseEstimator:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_pretrained(cls, path: str | Path | None = None, device: Any = None, **overrides: Any) -> "PoseEstimator":
-        """Load a checkpoint (default: :data:`DEFAULT_CHECKPOINT`, shipped in the package).
+        """Load a checkpoint (default: :data:`DEFAULT_CHECKPOINT`, shipped in the package). ``path`` may also be
+        the name of a shipped checkpoint (:func:`shipped_checkpoints`, e.g. ``"cog_ship45"``).
 
         ``overrides``: estimator options (``n_fine``, ``n_coarse``, ``image_size``, ``seed``, ``refine_iters``,
         ``autocast``, ``backbone_opts``) and model conf overrides (nested dicts merged into the stored conf,
@@ -352,6 +374,7 @@ class PoseEstimator:
         from cogpose.features import build_backbone
         from cogpose.model import COG
 
+        path = resolve_checkpoint(path)
         if path is None or str(path) == "":
             if not DEFAULT_CHECKPOINT.is_file():
                 raise CheckpointError(

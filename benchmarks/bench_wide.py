@@ -22,8 +22,8 @@ protocol's pairs whose reference is in another scene), pair by pair, with BOP's 
 Writes ``OUT/wide.md`` (the tables), ``OUT/wide.json``, ``OUT/error_vs_rotation.png`` and per-method records
 ``OUT/records/<method>.jsonl``, appended pair by pair: a rerun skips the pairs already recorded (``--fresh``
 starts over). A method spec may carry estimator options: ``cog:pipeline=paper``,
-``cog:post.polish=false,post.verify=false`` (:data:`cogpose.estimator.DEFAULT_POST`) or ``cog@runs/x.pt``
-(checkpoint path).
+``cog:post.polish=false+post.verify=false`` (options joined by ``+``; :data:`cogpose.estimator.DEFAULT_POST`)
+or ``cog@runs/x.pt`` (checkpoint path).
 """
 
 from __future__ import annotations
@@ -62,11 +62,11 @@ def _value(text: str) -> Any:
 
 
 def build(spec: str):
-    """``name[@checkpoint][:key=value,...]`` -> (label, method)."""
+    """``name[@checkpoint][:key=value+key=value...]`` -> (label, method)."""
     head, _, opts = spec.partition(":")
     name, _, ckpt = head.partition("@")
     kwargs: dict[str, Any] = {}
-    for k, _, v in (o.partition("=") for o in opts.split(",") if o):
+    for k, _, v in (o.partition("=") for o in opts.split("+") if o):
         if k.startswith("post."):  # estimator post-processing switches, e.g. post.polish=false
             kwargs.setdefault("post", {})[k[5:]] = _value(v)
         else:

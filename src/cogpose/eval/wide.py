@@ -293,8 +293,9 @@ def plot_error_vs_rotation(per_method: Mapping[str, Sequence[Mapping[str, Any]]]
 
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.8))
     edges = np.arange(0, 181, 15)
+    cmap = plt.get_cmap("tab10" if len(per_method) <= 10 else "tab20")
     for k, (name, recs) in enumerate(per_method.items()):
-        col = f"C{k % 10}"
+        col = cmap(k % cmap.N)
         g = np.array([r["rotation_deg"] for r in recs])
         e = np.array([r["rot_err_deg"] for r in recs])
         ax.scatter(g, e, s=6, alpha=0.25, color=col)

@@ -58,6 +58,8 @@ __all__ = [
     "iter_shard_samples",
     "ShardPairDataset",
     "RGB_KEYS",
+    "candidate_instances",
+    "decoded_view",
 ]
 
 RGB_KEYS = ("rgb.jpg", "rgb.png", "rgb.jpeg", "gray.tiff", "gray.png")
@@ -258,6 +260,42 @@ def iter_shard_samples(urls: Iterable[str], counters: collections.Counter | None
         yield from tarfile_samples([{"url": url}], handler=handler)
 
 
+def candidate_instances(meta: dict, min_visib_fract: float, min_px_visib: int) -> list[int]:
+    """Indices of the instances of a parsed sample (:func:`parse_meta`) visible enough to be used as views:
+    ``visib_fract >= min_visib_fract`` and ``px_count_visib >= min_px_visib`` (all of them without
+    ``gt_info``; an entry that cannot be read is left out)."""
+    out = []
+    for i, _g in enumerate(meta["gt"]):
+        if meta["gt_info"] is not None:
+            gi = meta["gt_info"][i]
+            try:
+                if float(gi.get("visib_fract", 1.0)) < min_visib_fract:
+                    continue
+                if int(gi.get("px_count_visib", min_px_visib)) < min_px_visib:
+                    continue
+            except (TypeError, ValueError, AttributeError):
+                continue
+        out.append(i)
+    return out
+
+
+def decoded_view(d: dict, inst: int, min_points: int) -> Any:
+    """Instance ``inst`` of a decoded sample (:func:`decode_sample`) as an :class:`~cogpose.data.views.RGBDView`
+    with its GT pose, or ``None`` when it has no visible mask or fewer than ``min_points`` valid depth pixels in
+    it. The view shares the sample's arrays (no copies)."""
+    from cogpose.data.views import RGBDView
+
+    mask = d["mask_visib"].get(inst)
+    if mask is None or int((mask & (d["depth"] > 0)).sum()) < min_points:
+        return None
+    scene_id, im_id = _parse_key(d["key"])
+    g = d["gt"][inst]
+    return RGBDView(
+        rgb=d["rgb"], depth=d["depth"], K=d["K"], mask=mask, pose=g["T"], obj_id=g["obj_id"],
+        scene_id=scene_id, im_id=im_id, gt_id=inst, name=f"{d['key']}/{inst}",
+    )
+
+
 # --------------------------------------------------------------------------------------------- dataset
 class ShardPairDataset(IterableDataset):
     """Training pairs streamed from BOP-webdataset shards (see the module docstring).
@@ -382,23 +420,10 @@ class ShardPairDataset(IterableDataset):
             epoch += 1
 
     def _candidates(self, meta: dict) -> list[int]:
-        out = []
-        for i, _g in enumerate(meta["gt"]):
-            if meta["gt_info"] is not None:
-                gi = meta["gt_info"][i]
-                try:
-                    if float(gi.get("visib_fract", 1.0)) < self.min_visib_fract:
-                        continue
-                    if int(gi.get("px_count_visib", self.min_px_visib)) < self.min_px_visib:
-                        continue
-                except (TypeError, ValueError, AttributeError):
-                    continue
-            out.append(i)
-        return out
+        return candidate_instances(meta, self.min_visib_fract, self.min_px_visib)
 
     def _epoch(self, epoch: int, wid: int, nw: int) -> Iterator[dict]:
         from cogpose.data.sampling import make_pair_sample
-        from cogpose.data.views import RGBDView
 
         rank, _ = self._dist()
         rng = np.random.default_rng([self.seed & 0xFFFFFFFFFFFF, epoch, rank, wid])
@@ -439,20 +464,14 @@ class ShardPairDataset(IterableDataset):
                 if lst is not None and (uid, inst) in lst:
                     lst.remove((uid, inst))
 
-        def view(uid: str, inst: int) -> RGBDView | None:
+        def view(uid: str, inst: int) -> Any:
             d = get_decoded(uid)
             if d is None:
                 return None
-            mask = d["mask_visib"].get(inst)
-            if mask is None or int((mask & (d["depth"] > 0)).sum()) < self.min_points:
+            v = decoded_view(d, inst, self.min_points)
+            if v is None:
                 self.counters["skipped_views"] += 1
-                return None
-            scene_id, im_id = _parse_key(d["key"])
-            g = d["gt"][inst]
-            return RGBDView(
-                rgb=d["rgb"], depth=d["depth"], K=d["K"], mask=mask, pose=g["T"], obj_id=g["obj_id"],
-                scene_id=scene_id, im_id=im_id, gt_id=inst, name=f"{d['key']}/{inst}",
-            )
+            return v
 
         index = -1
         for sample in iter_shard_samples(urls, self.counters):

@@ -34,10 +34,11 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from cogpose.errors import InputError
 
-__all__ = ["CACHE_VERSION", "build_view_cache", "load_view_cache", "CachedPairDataset", "cache_dir_for"]
+__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "CachedPairDataset", "cache_dir_for"]
 
 CACHE_VERSION = 1
-_BINS = (0.0, 30.0, 60.0, 90.0, 120.0, 180.01)
+#: GT relative rotation bins (deg, [lo, hi)) of the pair sampler; the wide-baseline yardstick uses the same ones
+ROTATION_BINS: tuple[tuple[float, float], ...] = ((0.0, 30.0), (30.0, 60.0), (60.0, 90.0), (90.0, 120.0), (120.0, 180.01))
 
 
 def cache_dir_for(shard_dir: str | Path, backbone: str) -> Path:
@@ -65,7 +66,14 @@ def build_view_cache(
     parameters are skipped.
     """
     from cogpose.data.sampling import crop_around_mask
-    from cogpose.data.shards import _parse_key, decode_sample, expand_shards, iter_shard_samples, parse_meta
+    from cogpose.data.shards import (
+        candidate_instances,
+        decode_sample,
+        decoded_view,
+        expand_shards,
+        iter_shard_samples,
+        parse_meta,
+    )
     from cogpose.geometry.pointcloud import backproject, random_subsample
     from cogpose.io import atomic_write_bytes
 
@@ -93,7 +101,7 @@ def build_view_cache(
             if bar is not None:
                 bar.update(1)
             continue
-        rec: dict[str, list] = {"points": [], "valid": [], "feats": [], "pose": [], "obj_id": [], "name": [], "image": []}
+        rec: dict[str, list] = {"points": [], "valid": [], "feats": [], "pose": [], "obj_id": [], "name": []}
         pending: list[tuple[np.ndarray, np.ndarray]] = []
 
         def flush() -> None:
@@ -111,37 +119,27 @@ def build_view_cache(
                 meta = parse_meta(sample)
             except InputError:
                 continue
-            cands = []
-            for i in range(len(meta["gt"])):
-                gi = (meta["gt_info"] or [{}] * len(meta["gt"]))[i]
-                if float(gi.get("visib_fract", 1.0)) >= min_visib_fract and int(gi.get("px_count_visib", min_px_visib)) >= min_px_visib:
-                    cands.append(i)
+            cands = candidate_instances(meta, min_visib_fract, min_px_visib)
             if not cands:
                 continue
             try:
                 d = decode_sample(sample, meta)
             except InputError:
                 continue
-            scene_id, im_id = _parse_key(d["key"])
             for i in cands:
-                mask = d["mask_visib"].get(i)
-                if mask is None:
+                view = decoded_view(d, i, min_points)
+                if view is None:
                     continue
-                pts, uv = backproject(d["depth"], d["K"], mask)
-                if len(pts) < min_points:
-                    continue
-                key = f"{d['key']}/{i}"
-                gen = torch.Generator().manual_seed(_stable_seed(seed, key))
+                pts, uv = backproject(view.depth, view.K, view.mask)
+                gen = torch.Generator().manual_seed(_stable_seed(seed, view.name))
                 sub = random_subsample(torch.from_numpy(pts), n_store, generator=gen)
-                idx = sub.idx.numpy()
-                crop, uv_crop = crop_around_mask(d["rgb"], mask, uv[idx], size=image_size)
+                crop, uv_crop = crop_around_mask(view.rgb, view.mask, uv[sub.idx.numpy()], size=image_size)
                 pending.append((crop, uv_crop))
                 rec["points"].append(sub.points.float())
                 rec["valid"].append(sub.valid)
-                rec["pose"].append(torch.from_numpy(np.asarray(d["gt"][i]["T"], dtype=np.float64)))
-                rec["obj_id"].append(int(d["gt"][i]["obj_id"]))
-                rec["name"].append(key)
-                rec["image"].append(im_id if im_id is not None else -1)
+                rec["pose"].append(torch.from_numpy(np.asarray(view.pose, dtype=np.float64)))
+                rec["obj_id"].append(int(view.obj_id))
+                rec["name"].append(view.name)
                 if len(pending) >= batch_size:
                     flush()
         flush()
@@ -150,12 +148,11 @@ def build_view_cache(
                 "points": torch.stack(rec["points"]), "valid": torch.stack(rec["valid"]),
                 "feats": torch.stack(rec["feats"]), "pose": torch.stack(rec["pose"]),
                 "obj_id": torch.tensor(rec["obj_id"], dtype=torch.int64), "name": rec["name"],
-                "image": torch.tensor(rec["image"], dtype=torch.int64),
             }  # fmt: skip
         else:
             obj = {"points": torch.zeros(0, n_store, 3), "valid": torch.zeros(0, n_store, dtype=torch.bool),
                    "feats": torch.zeros(0, n_store, 0, dtype=torch.float16), "pose": torch.zeros(0, 4, 4, dtype=torch.float64),
-                   "obj_id": torch.zeros(0, dtype=torch.int64), "name": [], "image": torch.zeros(0, dtype=torch.int64)}  # fmt: skip
+                   "obj_id": torch.zeros(0, dtype=torch.int64), "name": []}  # fmt: skip
         buf = io.BytesIO()
         torch.save(obj, buf)
         atomic_write_bytes(buf.getvalue(), target)
@@ -243,8 +240,8 @@ class CachedPairDataset(IterableDataset):
             raise InputError(f"n_coarse: must be in [1, n_fine={n_fine}], got {n_coarse}")
         if n_fine > self.data["points"].shape[1]:
             raise InputError(f"n_fine: {n_fine} exceeds the {self.data['points'].shape[1]} points stored per view")
-        if len(bin_weights) != len(_BINS) - 1 or min(bin_weights) < 0 or sum(bin_weights) <= 0:
-            raise InputError(f"bin_weights: expected {len(_BINS) - 1} non-negative weights, got {list(bin_weights)}")
+        if len(bin_weights) != len(ROTATION_BINS) or min(bin_weights) < 0 or sum(bin_weights) <= 0:
+            raise InputError(f"bin_weights: expected {len(ROTATION_BINS)} non-negative weights, got {list(bin_weights)}")
         self.n_fine, self.n_coarse = int(n_fine), int(n_coarse)
         self.pairs_per_epoch = int(pairs_per_epoch)
         self.seed, self.epoch, self.rank, self.world_size = int(seed), int(epoch), int(rank), int(world_size)
@@ -267,7 +264,7 @@ class CachedPairDataset(IterableDataset):
             ang = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
             a, b = np.triu_indices(len(idx), 1)
             lists = []
-            for lo, hi in zip(_BINS[:-1], _BINS[1:]):
+            for lo, hi in ROTATION_BINS:
                 sel = (ang[a, b] >= lo) & (ang[a, b] < hi)
                 lists.append(np.stack([idx[a[sel]], idx[b[sel]]], 1))
             self.by_obj_bin[int(o)] = lists
@@ -290,11 +287,11 @@ class CachedPairDataset(IterableDataset):
 
     def pair_counts(self) -> list[int]:
         """Number of candidate pairs per GT-rotation bin, over all objects."""
-        return [int(sum(len(l[k]) for l in self.by_obj_bin.values())) for k in range(len(_BINS) - 1)]
+        return [int(sum(len(l[k]) for l in self.by_obj_bin.values())) for k in range(len(ROTATION_BINS))]
 
     def _draw(self, rng: np.random.Generator, index: int) -> tuple[int, int]:
         max_deg = self.max_deg_at(index)
-        allowed = np.array([hi <= max_deg + 1e-6 or lo == 0.0 for lo, hi in zip(_BINS[:-1], _BINS[1:])])
+        allowed = np.array([hi <= max_deg + 1e-6 or lo == 0.0 for lo, hi in ROTATION_BINS])
         for _ in range(100):
             o = self.objects[int(rng.integers(len(self.objects)))]
             lists = self.by_obj_bin[o]

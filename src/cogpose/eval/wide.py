@@ -26,6 +26,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from cogpose.data.view_cache import ROTATION_BINS
 from cogpose.errors import InputError
 
 __all__ = [
@@ -42,8 +43,8 @@ __all__ = [
     "plot_score_calibration",
 ]
 
-#: GT relative rotation bins of the yardstick (degrees, [lo, hi))
-WIDE_BINS: tuple[tuple[float, float], ...] = ((0, 30), (30, 60), (60, 90), (90, 120), (120, 180.01))
+#: GT relative rotation bins of the yardstick (degrees, [lo, hi)): the training sampler's bins
+WIDE_BINS = ROTATION_BINS
 
 
 def bin_label(b: tuple[float, float]) -> str:
@@ -63,8 +64,7 @@ def load_shard_views(
     every instance with ``visib_fract >= min_visib_fract``. Views with fewer than ``min_points`` valid depth
     pixels in their mask are skipped. Views of one image share its arrays (no copies).
     """
-    from cogpose.data.shards import decode_sample, expand_shards, iter_shard_samples, parse_meta, _parse_key
-    from cogpose.data.views import RGBDView
+    from cogpose.data.shards import candidate_instances, decode_sample, decoded_view, expand_shards, iter_shard_samples, parse_meta
 
     views = []
     for sample in iter_shard_samples(expand_shards(shards)):
@@ -72,38 +72,22 @@ def load_shard_views(
             meta = parse_meta(sample)
         except InputError:
             continue
-        insts = [0] if targets_only else list(range(len(meta["gt"])))
-        keep = []
-        for i in insts:
-            if i >= len(meta["gt"]):
-                continue
-            if meta["gt_info"] is not None and float(meta["gt_info"][i].get("visib_fract", 1.0)) < min_visib_fract:
-                continue
-            keep.append(i)
+        keep = [i for i in candidate_instances(meta, min_visib_fract, 0) if i == 0 or not targets_only]
         if not keep:
             continue
         d = decode_sample(sample, meta)
-        scene_id, im_id = _parse_key(d["key"])
-        for i in keep:
-            mask = d["mask_visib"].get(i)
-            if mask is None or int((mask & (d["depth"] > 0)).sum()) < min_points:
-                continue
-            g = d["gt"][i]
-            views.append(
-                RGBDView(
-                    rgb=d["rgb"], depth=d["depth"], K=d["K"], mask=mask, pose=g["T"], obj_id=g["obj_id"],
-                    scene_id=scene_id, im_id=im_id, gt_id=i, name=f"{d['key']}/{i}",
-                )
-            )
+        views += [v for v in (decoded_view(d, i, min_points) for i in keep) if v is not None]
     if not views:
         raise InputError(f"shards {shards}: no annotated views found")
     return views
 
 
 def pair_rotation_deg(T_q_model: np.ndarray, T_r_model: np.ndarray) -> float:
-    """Angle (deg) of the GT relative rotation ``R_q R_r^T`` between two views of an object."""
-    R = np.asarray(T_q_model)[:3, :3] @ np.asarray(T_r_model)[:3, :3].T
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    """Angle (deg) of the GT relative rotation ``R_q R_r^T`` between two views of an object (the pair reader's
+    measure, :func:`cogpose.data.shards._rotation_angle_deg`)."""
+    from cogpose.data.shards import _rotation_angle_deg
+
+    return _rotation_angle_deg(np.asarray(T_q_model)[:3, :3], np.asarray(T_r_model)[:3, :3])
 
 
 def select_binned_pairs(
@@ -286,11 +270,9 @@ def plot_error_vs_rotation(per_method: Mapping[str, Sequence[Mapping[str, Any]]]
                            title: str = "rotation error vs GT relative rotation") -> Path:
     """One panel: for each method the median rotation error per 15-deg GT-rotation bin (line) over the pairs
     (dots), and a second panel with the share of pairs under 10 deg per yardstick bin."""
-    import matplotlib
+    from cogpose.eval.analysis import _plt, _save
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(13, 4.8))
     edges = np.arange(0, 181, 15)
     cmap = plt.get_cmap("tab10" if len(per_method) <= 10 else "tab20")
@@ -321,12 +303,7 @@ def plot_error_vs_rotation(per_method: Mapping[str, Sequence[Mapping[str, Any]]]
     ax2.set_ylabel("share of pairs under 10 deg")
     ax2.set_ylim(0, 1)
     ax2.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 def score_calibration(records: Sequence[Mapping[str, Any]], n_bins: int = 5) -> dict:
@@ -353,11 +330,9 @@ def score_calibration(records: Sequence[Mapping[str, Any]], n_bins: int = 5) -> 
 
 def plot_score_calibration(cal: Mapping[str, Any], path: str | Path, title: str = "pose score calibration") -> Path:
     """Bars: share of pairs under 10 / 30 deg per score bin (labelled by the bin's score range)."""
-    import matplotlib
+    from cogpose.eval.analysis import _plt, _save
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     edges = cal["edges"]
     labels = [f"{a:.2f}-{b:.2f}\n(n={n})" for a, b, n in zip(edges[:-1], edges[1:], cal["count"])]
     x = np.arange(len(labels))
@@ -371,9 +346,4 @@ def plot_score_calibration(cal: Mapping[str, Any], path: str | Path, title: str 
     ax.grid(alpha=0.3, axis="y")
     ax.legend()
     ax.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)

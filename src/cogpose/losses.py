@@ -177,9 +177,15 @@ def _stage_losses(stage, conf, gt, has_gt):
     else:
         lp_p, lp_q = phi_pose_p, phi_pose_q
 
+    label_mode = conf.get("conf_label", "pseudo")
+    if label_mode not in ("pseudo", "gt_overlap"):
+        raise ValueError(f"loss.conf_label must be 'pseudo' or 'gt_overlap', got {label_mode!r}")
+    use_match = float(conf.get("gamma_match", 0.0)) > 0 and gt is not None
+    # GT-moved query points vs reference points: one distance matrix for the match loss and the overlap labels
+    d2_gt = _gt_sq_dist(P, Q, vp, vq, gt) if gt is not None and (use_match or label_mode == "gt_overlap") else None
     match_term = None
-    if float(conf.get("gamma_match", 0.0)) > 0 and gt is not None:
-        match_term = _gt_match_loss(stage, P, Q, vp, vq, gt, has_gt, float(conf["match_radius"]))
+    if use_match:
+        match_term = _gt_match_loss(stage, P, Q, vp, vq, gt, has_gt, float(conf["match_radius"]), d2=d2_gt)
 
     # semantics (Eqs. 8-9)
     S_p, S_q = stage.get("S_p"), stage.get("S_q")
@@ -206,17 +212,11 @@ def _stage_losses(stage, conf, gt, has_gt):
     # confidence (Eqs. 10-11): BCE against detached pseudo labels
     z_p = (phi_cycl_p * phi_pose_p * phi_sem_p).detach().clamp(0, 1)
     z_q = (phi_cycl_q * phi_pose_q * phi_sem_q).detach().clamp(0, 1)
-    if conf.get("conf_label", "pseudo") == "gt_overlap" and gt is not None:
-        R_gt, t_gt = gt
-        with torch.no_grad():
-            dg = pairwise_sq_dist(P @ R_gt.transpose(-1, -2) + t_gt.unsqueeze(1), Q)
-            dg = dg.masked_fill(~vq[:, None, :], _BIG).masked_fill(~vp[:, :, None], _BIG)
-            r2 = float(conf["match_radius"]) ** 2
-            hg = has_gt[:, None] if has_gt is not None else torch.ones_like(z_p[:, :1], dtype=torch.bool)
-            z_p = torch.where(hg, (dg.min(-1).values < r2).float(), z_p)
-            z_q = torch.where(hg, (dg.min(-2).values < r2).float(), z_q)
-    elif conf.get("conf_label", "pseudo") not in ("pseudo", "gt_overlap"):
-        raise ValueError(f"loss.conf_label must be 'pseudo' or 'gt_overlap', got {conf['conf_label']!r}")
+    if label_mode == "gt_overlap" and d2_gt is not None:
+        r2 = float(conf["match_radius"]) ** 2
+        hg = has_gt[:, None] if has_gt is not None else torch.ones_like(z_p[:, :1], dtype=torch.bool)
+        z_p = torch.where(hg, (d2_gt.min(-1).values < r2).float(), z_p)
+        z_q = torch.where(hg, (d2_gt.min(-2).values < r2).float(), z_q)
     if "logit_p" in stage:
         bce_p = F.binary_cross_entropy_with_logits(stage["logit_p"].float(), z_p, reduction="none")
         bce_q = F.binary_cross_entropy_with_logits(stage["logit_q"].float(), z_q, reduction="none")
@@ -233,13 +233,20 @@ def _stage_losses(stage, conf, gt, has_gt):
     return terms, kernels
 
 
-def _gt_match_loss(stage, P, Q, vp, vq, gt, has_gt, radius: float) -> torch.Tensor:
-    """Mean ``-log M[i, j*(i)]`` over points whose GT-transformed position has a neighbour ``j*`` within
-    ``radius`` in the other cloud (both directions; rows without GT or without a match are ignored)."""
+@torch.no_grad()
+def _gt_sq_dist(P, Q, vp, vq, gt) -> torch.Tensor:
+    """Squared distances ``[B, N, M]`` of the GT-moved query points to the reference points (invalid = big)."""
     R_gt, t_gt = gt
-    P_gt = P @ R_gt.transpose(-1, -2) + t_gt.unsqueeze(1)  # query points in the reference frame
-    d2 = pairwise_sq_dist(P_gt, Q)
-    d2 = d2.masked_fill(~vq[:, None, :], _BIG).masked_fill(~vp[:, :, None], _BIG)
+    d2 = pairwise_sq_dist(P @ R_gt.transpose(-1, -2) + t_gt.unsqueeze(1), Q)  # query points in the reference frame
+    return d2.masked_fill(~vq[:, None, :], _BIG).masked_fill(~vp[:, :, None], _BIG)
+
+
+def _gt_match_loss(stage, P, Q, vp, vq, gt, has_gt, radius: float, d2: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean ``-log M[i, j*(i)]`` over points whose GT-transformed position has a neighbour ``j*`` within
+    ``radius`` in the other cloud (both directions; rows without GT or without a match are ignored).
+    ``d2``: :func:`_gt_sq_dist` when already computed."""
+    if d2 is None:
+        d2 = _gt_sq_dist(P, Q, vp, vq, gt)
     lp = stage["log_plan"].float()
     log_M_pq = lp.log_softmax(-1)
     log_M_qp = lp.transpose(1, 2).log_softmax(-1)

@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "synth": "cogpose.commands.synth",
     "cache-views": "cogpose.commands.cache_views",
     "train": "cogpose.commands.train",
+    "adapt": "cogpose.commands.adapt",
     "plot-training": "cogpose.commands.plot_training",
     "eval": "cogpose.commands.eval",
     "score": "cogpose.commands.score",

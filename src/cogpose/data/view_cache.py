@@ -65,7 +65,6 @@ def build_view_cache(
     Returns the cache folder (``out``, default :func:`cache_dir_for`). Shards already cached with the same
     parameters are skipped.
     """
-    from cogpose.data.sampling import crop_around_mask
     from cogpose.data.shards import (
         candidate_instances,
         decode_sample,
@@ -74,46 +73,15 @@ def build_view_cache(
         iter_shard_samples,
         parse_meta,
     )
-    from cogpose.geometry.pointcloud import backproject, random_subsample
-    from cogpose.io import atomic_write_bytes
 
     urls = expand_shards(shard_dir)
     out = Path(out) if out is not None else cache_dir_for(shard_dir, backbone_name)
-    out.mkdir(parents=True, exist_ok=True)
     params = {"version": CACHE_VERSION, "backbone": backbone_name, "n_store": int(n_store), "image_size": int(image_size),
               "min_visib_fract": float(min_visib_fract), "min_px_visib": int(min_px_visib), "seed": int(seed)}  # fmt: skip
-    meta_path = out / "cache_meta.json"
-    if meta_path.is_file():
-        old = json.loads(meta_path.read_text())
-        if old != params:
-            raise InputError(f"cache {out}: built with other parameters ({old}); remove it or pass another --out")
-    else:
-        meta_path.write_text(json.dumps(params, indent=1))
-    dev = next((p.device for p in backbone.parameters()), torch.device("cpu"))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(urls), desc=f"cache {Path(shard_dir).name}", unit="shard")
-    for url in urls:
-        target = out / (Path(url).stem + ".pt")
-        if target.is_file():
-            if bar is not None:
-                bar.update(1)
-            continue
-        rec: dict[str, list] = {"points": [], "valid": [], "feats": [], "pose": [], "obj_id": [], "name": []}
-        pending: list[tuple[np.ndarray, np.ndarray]] = []
-
-        def flush() -> None:
-            if not pending:
-                return
-            imgs = torch.from_numpy(np.stack([p[0] for p in pending])).to(dev)
-            uvs = torch.from_numpy(np.stack([p[1] for p in pending])).to(dev)
-            with torch.no_grad():
-                f = backbone(imgs, uvs).float().cpu()
-            rec["feats"].extend(f.to(torch.float16))
-            pending.clear()
-
+    _cache_meta(out, params)
+    for url, target in _missing_targets([(u, out / (Path(u).stem + ".pt")) for u in urls], f"cache {Path(shard_dir).name}",
+                                        "shard", progress):  # fmt: skip
+        writer = _ViewRecords(backbone, n_store, image_size, seed, batch_size)
         for sample in iter_shard_samples([url]):
             try:
                 meta = parse_meta(sample)
@@ -128,21 +96,73 @@ def build_view_cache(
                 continue
             for i in cands:
                 view = decoded_view(d, i, min_points)
-                if view is None:
-                    continue
-                pts, uv = backproject(view.depth, view.K, view.mask)
-                gen = torch.Generator().manual_seed(_stable_seed(seed, view.name))
-                sub = random_subsample(torch.from_numpy(pts), n_store, generator=gen)
-                crop, uv_crop = crop_around_mask(view.rgb, view.mask, uv[sub.idx.numpy()], size=image_size)
-                pending.append((crop, uv_crop))
-                rec["points"].append(sub.points.float())
-                rec["valid"].append(sub.valid)
-                rec["pose"].append(torch.from_numpy(np.asarray(view.pose, dtype=np.float64)))
-                rec["obj_id"].append(int(view.obj_id))
-                rec["name"].append(view.name)
-                if len(pending) >= batch_size:
-                    flush()
-        flush()
+                if view is not None:
+                    writer.add(view, view.pose, int(view.obj_id), view.name)
+        writer.save(target)
+    return out
+
+
+def _missing_targets(items: list[tuple[Any, Path]], desc: str, unit: str, progress: bool) -> Iterator[tuple[Any, Path]]:
+    """The ``(item, target file)`` pairs whose target does not exist yet (resume), with a progress bar over all."""
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(items), desc=desc, unit=unit)
+    for item, target in items:
+        if not target.is_file():
+            yield item, target
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+
+
+class _ViewRecords:
+    """Collects the cached record of views (points, valid, features, pose, obj_id, name) of one cache file;
+    backbone calls are batched (``batch_size`` views)."""
+
+    def __init__(self, backbone: torch.nn.Module, n_store: int, image_size: int, seed: int, batch_size: int):
+        self.backbone, self.n_store, self.image_size = backbone, int(n_store), int(image_size)
+        self.seed, self.batch_size = int(seed), int(batch_size)
+        self.dev = next((p.device for p in backbone.parameters()), torch.device("cpu"))
+        self.rec: dict[str, list] = {"points": [], "valid": [], "feats": [], "pose": [], "obj_id": [], "name": []}
+        self.pending: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def add(self, view: Any, pose: np.ndarray, obj_id: int, name: str) -> None:
+        """One view (``rgb, depth, K, mask`` attributes); ``pose [4, 4]`` (all NaN when unknown)."""
+        from cogpose.data.sampling import crop_around_mask
+        from cogpose.geometry.pointcloud import backproject, random_subsample
+
+        pts, uv = backproject(view.depth, view.K, view.mask)
+        gen = torch.Generator().manual_seed(_stable_seed(self.seed, name))
+        sub = random_subsample(torch.from_numpy(pts), self.n_store, generator=gen)
+        crop, uv_crop = crop_around_mask(view.rgb, view.mask, uv[sub.idx.numpy()], size=self.image_size)
+        self.pending.append((crop, uv_crop))
+        self.rec["points"].append(sub.points.float())
+        self.rec["valid"].append(sub.valid)
+        self.rec["pose"].append(torch.from_numpy(np.asarray(pose, dtype=np.float64)))
+        self.rec["obj_id"].append(int(obj_id))
+        self.rec["name"].append(name)
+        if len(self.pending) >= self.batch_size:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.pending:
+            return
+        imgs = torch.from_numpy(np.stack([p[0] for p in self.pending])).to(self.dev)
+        uvs = torch.from_numpy(np.stack([p[1] for p in self.pending])).to(self.dev)
+        with torch.no_grad():
+            f = self.backbone(imgs, uvs).float().cpu()
+        self.rec["feats"].extend(f.to(torch.float16))
+        self.pending.clear()
+
+    def save(self, target: Path) -> None:
+        """Write the record atomically to ``target`` (an empty record when no view was added)."""
+        from cogpose.io import atomic_write_bytes
+
+        self._flush()
+        rec, n = self.rec, self.n_store
         if rec["points"]:
             obj = {
                 "points": torch.stack(rec["points"]), "valid": torch.stack(rec["valid"]),
@@ -150,16 +170,74 @@ def build_view_cache(
                 "obj_id": torch.tensor(rec["obj_id"], dtype=torch.int64), "name": rec["name"],
             }  # fmt: skip
         else:
-            obj = {"points": torch.zeros(0, n_store, 3), "valid": torch.zeros(0, n_store, dtype=torch.bool),
-                   "feats": torch.zeros(0, n_store, 0, dtype=torch.float16), "pose": torch.zeros(0, 4, 4, dtype=torch.float64),
+            obj = {"points": torch.zeros(0, n, 3), "valid": torch.zeros(0, n, dtype=torch.bool),
+                   "feats": torch.zeros(0, n, 0, dtype=torch.float16), "pose": torch.zeros(0, 4, 4, dtype=torch.float64),
                    "obj_id": torch.zeros(0, dtype=torch.int64), "name": []}  # fmt: skip
         buf = io.BytesIO()
         torch.save(obj, buf)
         atomic_write_bytes(buf.getvalue(), target)
-        if bar is not None:
-            bar.update(1)
-    if bar is not None:
-        bar.close()
+
+
+def _cache_meta(out: Path, params: dict) -> None:
+    """Write ``out/cache_meta.json`` or check that an existing one has the same parameters."""
+    out.mkdir(parents=True, exist_ok=True)
+    meta_path = out / "cache_meta.json"
+    if meta_path.is_file():
+        old = json.loads(meta_path.read_text())
+        if old != params:
+            raise InputError(f"cache {out}: built with other parameters ({old}); remove it or pass another --out")
+    else:
+        meta_path.write_text(json.dumps(params, indent=1))
+
+
+def view_folders(root: str | Path) -> dict[str, list[Path]]:
+    """The view folders of an unlabeled collection ``ROOT/<object>/<view>/`` (each view folder as read by
+    :meth:`cogpose.data.views.RGBDView.from_folder`): ``{object name: [view folders, sorted]}``, objects with
+    at least two views only."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError(f"{root}: folder of object folders not found")
+    out = {}
+    for obj in sorted(p for p in root.iterdir() if p.is_dir()):
+        views = sorted(v for v in obj.iterdir() if v.is_dir() and (v / "depth.png").is_file())
+        if len(views) >= 2:
+            out[obj.name] = views
+    if not out:
+        raise InputError(
+            f"{root}: no object folder with two or more view folders (expected ROOT/<object>/<view>/ with "
+            "rgb.png, depth.png, mask.png, camera.json in each view folder)"
+        )
+    return out
+
+
+def build_folder_view_cache(
+    root: str | Path,
+    backbone: torch.nn.Module,
+    backbone_name: str,
+    out: str | Path,
+    n_store: int = 1024,
+    image_size: int = 224,
+    seed: int = 0,
+    batch_size: int = 16,
+    progress: bool = True,
+) -> Path:
+    """The view cache of an unlabeled collection ``ROOT/<object>/<view>/`` (:func:`view_folders`): the same
+    format as :func:`build_view_cache` with unknown poses (NaN), one file per object (resumable). A
+    ``reference_pose.json`` in a view folder is ignored: the collection is used without poses."""
+    from cogpose.data.views import RGBDView
+
+    objects = view_folders(root)
+    out = Path(out)
+    _cache_meta(out, {"version": CACHE_VERSION, "backbone": backbone_name, "n_store": int(n_store),
+                      "image_size": int(image_size), "seed": int(seed), "source": "view folders"})  # fmt: skip
+    nan_pose = np.full((4, 4), np.nan)
+    items = [((k, name, folders), out / f"shard-{k:06d}.pt") for k, (name, folders) in enumerate(objects.items())]
+    for (k, name, folders), target in _missing_targets(items, f"cache {Path(root).name}", "object", progress):
+        writer = _ViewRecords(backbone, n_store, image_size, seed, batch_size)
+        for folder in folders:
+            view = RGBDView.from_folder(folder)
+            writer.add(view, nan_pose, k + 1, f"{name}/{folder.name}")
+        writer.save(target)
     return out
 
 
@@ -216,6 +294,9 @@ class CachedPairDataset(IterableDataset):
         curriculum: ``[[pair_index, max_deg], ...]`` sorted by index: from global pair index ``pair_index``
             (``epoch * pairs_per_epoch + i``) on, ``max_deg`` replaces ``max_rotation_deg``.
         shuffle: False gives a fixed pair list for validation (the same pairs every epoch).
+        ignore_poses: label-free pairs (``cogpose adapt``): any two views of an object, drawn uniformly, and the
+            samples carry no ``T_q_r`` (``has_gt`` False), so no loss can read a pose. Views with unknown (NaN)
+            poses, as :func:`build_folder_view_cache` writes them, need it.
     """
 
     def __init__(
@@ -233,6 +314,7 @@ class CachedPairDataset(IterableDataset):
         curriculum: Sequence[Sequence[float]] | None = None,
         shuffle: bool = True,
         min_valid: int = 32,
+        ignore_poses: bool = False,
     ):
         super().__init__()
         self.data = cache if isinstance(cache, dict) else load_view_cache(cache)
@@ -249,6 +331,10 @@ class CachedPairDataset(IterableDataset):
         self.max_rotation_deg = float(max_rotation_deg)
         self.curriculum = sorted((int(a), float(b)) for a, b in (curriculum or []))
         self.shuffle = bool(shuffle)
+        self.ignore_poses = bool(ignore_poses)
+        if not self.ignore_poses and not bool(torch.isfinite(self.data["pose"]).all()):
+            raise InputError("view cache: some views have no pose (an unlabeled collection); use ignore_poses=True "
+                             "(data.cache.ignore_poses, as `cogpose adapt` does)")
         nvalid = self.data["valid"].sum(1)
         ok = (nvalid >= min_valid).numpy()
         # pairs of views of one object, by GT-rotation bin
@@ -263,6 +349,10 @@ class CachedPairDataset(IterableDataset):
             tr = np.einsum("aij,bij->ab", Ro, Ro)  # trace(R_a R_b^T)
             ang = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
             a, b = np.triu_indices(len(idx), 1)
+            if self.ignore_poses:  # one list of all pairs, in the first bin
+                pairs = np.stack([idx[a], idx[b]], 1)
+                self.by_obj_bin[int(o)] = [pairs] + [pairs[:0]] * (len(ROTATION_BINS) - 1)
+                continue
             lists = []
             for lo, hi in ROTATION_BINS:
                 sel = (ang[a, b] >= lo) & (ang[a, b] < hi)
@@ -292,6 +382,8 @@ class CachedPairDataset(IterableDataset):
     def _draw(self, rng: np.random.Generator, index: int) -> tuple[int, int]:
         max_deg = self.max_deg_at(index)
         allowed = np.array([hi <= max_deg + 1e-6 or lo == 0.0 for lo, hi in ROTATION_BINS])
+        if self.ignore_poses:
+            allowed = np.array([k == 0 for k in range(len(ROTATION_BINS))])
         for _ in range(100):
             o = self.objects[int(rng.integers(len(self.objects)))]
             lists = self.by_obj_bin[o]
@@ -331,8 +423,9 @@ class CachedPairDataset(IterableDataset):
             for s, j in (("q", 2 * k), ("r", 2 * k + 1)):
                 o[f"{s}_points"], o[f"{s}_valid"], o[f"{s}_feats"] = parts[j]
                 o[f"{s}_coarse_idx"] = fps[j]
-            o["T_q_r"] = (d["pose"][q] @ torch.linalg.inv(d["pose"][r])).float()
-            o["has_gt"] = torch.tensor(True)
+            if not self.ignore_poses:
+                o["T_q_r"] = (d["pose"][q] @ torch.linalg.inv(d["pose"][r])).float()
+            o["has_gt"] = torch.tensor(not self.ignore_poses)
             o["obj_id"] = d["obj_id"][q].clone()
             out.append(o)
         return out

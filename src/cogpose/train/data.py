@@ -228,7 +228,8 @@ class PairStream:
         if self._cache_data is None:
             folders = []
             for s in self.sources:
-                folder = cache_dir_for(s["path"], self.backbone_name)
+                # a source may be a cache folder itself (cache_meta.json), as `cogpose adapt` passes them
+                folder = s["path"] if (s["path"] / "cache_meta.json").is_file() else cache_dir_for(s["path"], self.backbone_name)
                 if not folder.is_dir():
                     raise InputError(
                         f"data.{self.split}: no view cache at {folder}; build it with "
@@ -250,6 +251,7 @@ class PairStream:
             max_rotation_deg=float(c.get("max_rotation_deg", 180.0)) if train else 180.0,
             curriculum=c.get("curriculum") if train else None,
             shuffle=train,
+            ignore_poses=bool(c.get("ignore_poses", False)) and train,
         )
         return ds
 

@@ -77,6 +77,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
             "bin_weights": [1.0, 1.0, 1.0, 1.0, 1.0],  # GT rotation bins 0-30, 30-60, 60-90, 90-120, 120-180
             "max_rotation_deg": 180.0,
             "curriculum": [],  # [[pair_index, max_deg], ...]: max_rotation_deg from that global pair index on
+            # label-free training pairs (cogpose adapt): any two views of an object, no T_q_r in the batch, so no
+            # loss term can see a pose; validation pairs keep their GT (monitoring only)
+            "ignore_poses": False,
         },
     },
     "backbone": {"name": "xfeat_mnv2"},  # cogpose.features.build_backbone(name, **rest)

@@ -186,6 +186,7 @@ def main() -> None:
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real", help="BOP folder for the cross-scene pairs ('' = skip)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="out/wide")
+    ap.add_argument("--bins", default="", help="only these bins, e.g. 0-30,30-60 (the same pairs as in the full run)")
     ap.add_argument("--fresh", action="store_true", help="discard the per-pair records of an earlier run")
     args = ap.parse_args()
     if args.threads:
@@ -201,6 +202,13 @@ def main() -> None:
               "obj_id": int(views[s["query"]].obj_id), "sym_R": syms.get(int(views[s["query"]].obj_id))}
              for s in sel]  # fmt: skip
     bins = [bin_label(b) for b in WIDE_BINS]
+    if args.bins:
+        wanted = [b.strip() for b in args.bins.split(",") if b.strip()]
+        unknown = [b for b in wanted if b not in bins]
+        if unknown:
+            raise SystemExit(f"--bins: unknown bin(s) {unknown}; the bins are {bins}")
+        pairs = [p for p in pairs if p["bin"] in wanted]
+        bins = wanted
     counts = {b: sum(1 for p in pairs if p["bin"] == b) for b in bins}
     sym_objs = [names[o] for o, R in syms.items() if len(R) > 1 and o not in degenerate]
     head = (f"{len(pairs)} held-out synthetic pairs of {len({p['obj_id'] for p in pairs})} unseen meshes "

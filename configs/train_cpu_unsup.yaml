@@ -12,21 +12,39 @@
 # no GT match loss (gamma_match: 0), and a longer small-rotation start of the curriculum (<= 30 deg for the first
 # 1500 steps) because the Chamfer pose loss only has a useful basin near the right pose (paper's EM-like view:
 # confidences and poses bootstrap each other, which needs pairs where the first poses are roughly right).
+#
+# Tried recipes (runs/cpu_unsup) and what the trainer's diagnostics said:
+# * steps 0-772, the paper's losses as written (Chamfer-RBF pose loss, pseudo confidence labels, no match loss),
+#   <= 30 deg pairs: the confidences did learn where the overlap is (ROC-AUC of the fine confidences against the GT
+#   overlap, benchmarks/diag_pseudo_labels.py, 0-30 deg val pairs: 0.59 untrained -> 0.87 at step 500), but the
+#   pose did not: the network's training rotation error went from 35 to 30 deg on pairs whose GT rotation is
+#   under 30 deg, i.e. no better than the identity, and the validation median was 47.6 deg at step 500. The pose
+#   loss reaches the matching only through the soft Umeyama solve, a weak path in a few hundred CPU steps (the
+#   supervised recipe needed a GT match loss to start learning at all, configs/train_cpu_ship.yaml).
+# * from step 772: pseudo-pose self-training (train.pseudo_pose): the estimator's own hypotheses + verification,
+#   run on the current network's plans with no GT, give a pose per pair (the untrained network's plans already
+#   give <10 deg poses on 95 % of the 0-30 deg yardstick pairs through that step); pairs it verifies with a score
+#   >= min_score get that pose as the target of the point-wise pose loss, the plan's match loss and the overlap
+#   labels. This is the paper's EM-like idea (pseudo labels from the current model, Sec. 3.2) carried from the
+#   confidences to the pose; no GT pose or correspondence enters any loss (test_view_cache.py checks it).
 base: train_cpu_wide.yaml
 run:
   dir: runs/cpu_unsup
   seed: 3
 data:
   cache:
-    # pair indices (batch 8): steps 0 / 1500 / 3500 / 6000
-    curriculum: [[0, 30.0], [12000, 60.0], [28000, 90.0], [48000, 180.0]]
+    # pair indices (batch 8): steps 0 / 1200 / 1800 / 2300 (steps 0-772 ran with [[0, 30], [12000, 60], ...])
+    curriculum: [[0, 30.0], [9600, 60.0], [14400, 90.0], [18400, 180.0]]
 loss:
-  supervised: false
-  gamma_match: 0.0
-  conf_label: pseudo
+  # steps 0-772: supervised: false, gamma_match: 0, conf_label: pseudo (the paper's unsupervised losses); from
+  # step 772 the same terms read the pseudo pose instead (train.pseudo_pose), never a GT pose
+  supervised: true
+  gamma_match: 1.0
+  conf_label: gt_overlap
 train:
   init_from: ""
-  max_steps: 8000
+  pseudo_pose: {enabled: true, min_score: 0.35, n_hypotheses: 128}
+  max_steps: 3000   # steps 0-772 ran with max_steps 8000 (cosine schedule)
   lr: 3.0e-4
   warmup_steps: 200
   val_every: 500

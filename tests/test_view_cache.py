@@ -133,3 +133,41 @@ def test_training_from_the_cache_runs_and_logs_the_inlier_ratio(shards, cache, t
     cfg["model"]["feat_dim"] = 0
     with pytest.raises(InputError, match="cache-views"):
         train(cfg, tmp_path / "run2")
+
+
+def test_pseudo_pose_self_training_reads_no_gt(shards, cache, tmp_path, monkeypatch):
+    """train.pseudo_pose: the losses see the estimator's pose, never the batch's GT (GT only in monitoring)."""
+    import cogpose.losses as L
+    from cogpose.train.logging import read_metrics
+    from cogpose.train.trainer import load_run_config, train
+
+    seen = []
+    real = L.compute_losses
+
+    def spy(out, batch, conf=None):
+        seen.append((batch["T_q_r"].clone(), batch["has_gt"].clone()))
+        return real(out, batch, conf)
+
+    monkeypatch.setattr(L, "compute_losses", spy)
+    repo = Path(__file__).resolve().parents[1]
+    run = tmp_path / "run"
+    cfg = load_run_config(repo / "configs" / "train_cpu_small.yaml", [
+        f"data.train=[{shards}]", "data.num_workers=0", "data.val=[]",
+        "data.cache={enabled: true, pairs_per_epoch: 6}", "data.reader={n_fine: 128, n_coarse: 32}",
+        "model.hidden_dim=16", "model.embedding.dim=16", "model.local_k=8", "model.coarse.num_blocks=1",
+        "model.fine.num_blocks=1", "model.semantic.dim=8", "loss.supervised=true", "loss.gamma_match=1.0",
+        "loss.conf_label=gt_overlap", "train.pseudo_pose={enabled: true, min_score: 0.0, n_hypotheses: 16}",
+        "train.threads=1", "train.batch_size=2", "train.progress=false", "train.max_steps=2", f"run.dir={run}",
+    ])  # fmt: skip
+    assert train(cfg, run)["step"] == 2
+    m = read_metrics(run / "metrics.csv")
+    assert all(0.0 <= v <= 1.0 for v in m["pseudo_accept"]) and all(math.isfinite(v) for v in m["pseudo_err_deg"])
+    assert len(seen) == 2
+    from cogpose.data.view_cache import CachedPairDataset
+
+    gts = [s["T_q_r"] for s in CachedPairDataset(cache, n_fine=128, n_coarse=32, pairs_per_epoch=6)]
+    for T, has in seen:
+        assert bool(has.all())  # min_score 0: every pseudo pose is used
+        # the pose the losses saw is the estimator's, not any GT of the data
+        assert all(not torch.allclose(T[i], g, atol=1e-3) for i in range(len(T)) for g in gts)
+

@@ -109,6 +109,13 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         # estimator checkpoint (e.g. src/cogpose/assets/cog_default.pt) whose weights start a new run (warm
         # start; its model conf must match model). Ignored when resuming: the run's own checkpoint wins.
         "init_from": "",
+        # pseudo-pose self-training (label-free; an extension of the paper's EM-like pseudo labels, see
+        # configs/train_cpu_unsup.yaml): every step, the estimator's hypotheses + verification (cogpose.estimator,
+        # no ICP, no free-space test: the cache holds no images) turn the current network's plans into a pose per
+        # pair, with no GT; pairs whose verification score is >= min_score get it as their T_q_r for the losses
+        # (loss.supervised / gamma_match / conf_label: gt_overlap then read the pseudo pose), the others none.
+        # The batch's own GT is removed before and only used for monitoring (pseudo_err_deg, rot_err_deg).
+        "pseudo_pose": {"enabled": False, "min_score": 0.3, "n_hypotheses": 128},
         "deterministic": False,
         "log_every": 1,
         "ckpt_every": 500,
@@ -298,6 +305,17 @@ class Trainer:
         if t.get("init_from") and not self.resume:
             self._init_from(model, str(t["init_from"]))
         self.model = model
+        self._pseudo = None
+        pp = dict(t.get("pseudo_pose") or {})
+        if pp.get("enabled"):
+            from cogpose.estimator import PoseEstimator
+
+            # the estimator only lends its hypotheses + verification (_post) to the training model's outputs
+            self._pseudo = PoseEstimator(
+                model, self.backbone, device=self.device, backbone_name=str(self.cfg["backbone"].get("name")),
+                post={"polish": False, "n_hypotheses": int(pp.get("n_hypotheses", 128))}, seed=seed,
+            )  # fmt: skip
+            self._pseudo_min = float(pp.get("min_score", 0.3))
         self.optimizer = make_optimizer(model, t)
         bname = str(self.cfg["backbone"].get("name", "xfeat_mnv2"))
         self.stream = PairStream(
@@ -489,11 +507,33 @@ class Trainer:
         with autocast_context(self.device, self.precision):
             add_features(batch, self.backbone)
             out = self.ddp(batch)
-            loss, terms = compute_losses(out, batch, self.cfg["loss"])
+            loss_batch, pseudo_terms = (batch, {}) if self._pseudo is None else self._pseudo_batch(out, batch)
+            loss, terms = compute_losses(out, loss_batch, self.cfg["loss"])
         terms = _float_terms(terms)
+        terms.update(pseudo_terms)
         if "T_q_r" in batch and bool(batch.get("has_gt", torch.ones(1)).all()):
             terms["inlier_ratio"] = float(match_inlier_ratio(out, batch).mean())
         return loss, terms, out
+
+    def _pseudo_batch(self, out: Mapping[str, Any], batch: dict[str, Any]) -> tuple[dict[str, Any], dict[str, float]]:
+        """``train.pseudo_pose``: the batch for the losses, with the estimator's pose (no GT) as ``T_q_r`` on the
+        pairs it verifies with a score >= ``min_score``; monitoring terms (GT used only there)."""
+        with torch.no_grad():
+            R_rq, t_rq, score, _ = self._pseudo._post(out, batch, None)
+            R_qr = R_rq.transpose(-1, -2)
+            T = torch.eye(4, dtype=torch.float64, device=R_rq.device).repeat(R_rq.shape[0], 1, 1)
+            T[:, :3, :3], T[:, :3, 3] = R_qr, -(R_qr @ t_rq.unsqueeze(-1)).squeeze(-1)
+        accept = score >= self._pseudo_min
+        loss_batch = {k: v for k, v in batch.items() if k not in ("T_q_r", "has_gt")}
+        loss_batch["T_q_r"] = T.float()
+        loss_batch["has_gt"] = accept
+        terms = {"pseudo_score": float(score.mean()), "pseudo_accept": float(accept.float().mean())}
+        if "T_q_r" in batch:
+            rot, _ = pose_errors(R_qr.float(), T[:, :3, 3].float(), batch["T_q_r"])
+            terms["pseudo_err_deg"] = float(rot.mean())
+            if bool(accept.any()):
+                terms["pseudo_err_accepted_deg"] = float(rot[accept].mean())
+        return loss_batch, terms
 
     def _handle_signal(self, signum: int, _frame: Any) -> None:
         self._stop_signal = signum

@@ -40,6 +40,17 @@ def _gray(value=90):
     return np.full((H, W, 3), value, np.uint8)
 
 
+def _view_of(pts, rgb=None):
+    """An RGBDView whose depth holds ``pts [N, 3]`` at their pixels (mask = valid depth)."""
+    from cogpose.data.views import RGBDView
+
+    uv, _ = project(pts, K)
+    ij = np.rint(uv).astype(int)
+    depth = np.zeros((H, W), np.float32)
+    depth[ij[:, 1], ij[:, 0]] = pts[:, 2]
+    return RGBDView(rgb=_gray() if rgb is None else rgb, depth=depth, K=K, mask=depth > 0)
+
+
 def _read_png(path):
     from PIL import Image
 
@@ -244,16 +255,9 @@ def test_render_aligned_clouds_png(tmp_path):
 # --------------------------------------------------------------------------------------------- all
 def test_make_pictures_from_result():
     pytest.importorskip("matplotlib")
-    from cogpose.data.views import RGBDView
     from cogpose.vis.report import make_pictures
 
-    pts = _blob(2000)
-    uv, _ = project(pts, K)
-    ij = np.rint(uv).astype(int)
-    depth = np.zeros((H, W), np.float32)
-    depth[ij[:, 1], ij[:, 0]] = pts[:, 2]
-    mask = depth > 0
-    view = RGBDView(rgb=_gray(), depth=depth, K=K, mask=mask)
+    view = _view_of(_blob(2000))
     p, _ = view.points()
     res = SimpleNamespace(T=np.eye(4), points_query=p, points_reference=p, conf_query=np.ones(len(p)),
                           conf_reference=np.ones(len(p)), score=0.9, extra={})
@@ -273,3 +277,42 @@ def test_box_ignores_mask_bleeding_onto_background():
     ext = lambda c: np.ptp(c, axis=0)  # noqa: E731
     assert ext(c_bleed)[2] < 1.3 * ext(c_clean)[2]
     assert np.ptp(box_corners(np.concatenate([pts, bleed]), robust=0.0), axis=0)[2] > 300  # robust=0 keeps all
+
+
+# --------------------------------------------------------------------------------------------- panel
+def test_crop_view_keeps_the_projection_exact():
+    from cogpose.vis.panel import crop_box, crop_view
+
+    pts = _blob(2000) + np.array([30.0, 15.0, 0.0])  # off-centre, so the crop is not the middle of the image
+    uv, _ = project(pts, K)
+    rgb = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    view = _view_of(pts, rgb)
+    w, h = crop_box([view.mask], min_size=(40, 30))
+    assert abs(w / h - 4 / 3) < 0.05 and w <= W and h <= H
+    c = crop_view(view, (w, h))
+    assert c.rgb.shape == (h, w, 3) and c.mask.shape == (h, w)
+    assert c.mask.sum() == view.mask.sum()  # the whole object is inside the crop
+    uv_c, _ = project(pts, c.K)
+    du, dv = np.round(uv - uv_c).astype(int)[0]
+    np.testing.assert_allclose(uv - uv_c, np.broadcast_to([du, dv], uv.shape), atol=1e-9)  # a pure shift
+    np.testing.assert_array_equal(c.rgb, rgb[dv : dv + h, du : du + w])
+    p0, _ = view.points()
+    p1, _ = c.points()
+    np.testing.assert_allclose(np.sort(p0, axis=0), np.sort(p1, axis=0), atol=1e-6)  # same 3D points
+    assert crop_box([view.mask], min_size=(4000, 3000)) == (W, H)  # never larger than the image
+
+
+def test_make_panel_holds_overlay_heatmap_and_matches():
+    from cogpose.vis.panel import make_panel
+
+    view = _view_of(_blob(2000))
+    p, _ = view.points()
+    res = SimpleNamespace(T=np.eye(4), points_query=p, points_reference=p, conf_query=np.ones(len(p)),
+                          conf_reference=np.ones(len(p)), score=0.9, extra={})
+    plain = make_panel(view, view, res, T_gt=np.eye(4), crop=False)
+    # rows: overlay | reference, the two heat maps + colour bar, the matches; all 2 W + gap wide
+    assert plain.shape == (H + 8 + (H + 8 + 14) + 8 + H, 2 * W + 8, 3)
+    titled = make_panel(view, view, res, T_gt=np.eye(4), title=["line one", "line two"], crop=False)
+    assert titled.shape[0] > plain.shape[0] and titled.shape[1] == plain.shape[1]
+    cropped = make_panel(view, view, res, T_gt=np.eye(4))
+    assert cropped.dtype == np.uint8 and cropped.shape[1] <= plain.shape[1]

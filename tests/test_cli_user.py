@@ -481,19 +481,38 @@ def test_checkpoint_from_another_version(capsys, pair, tmp_path, tiny_checkpoint
 def test_demo_with_checkpoint(capsys, tmp_path, tiny_checkpoint):
     """The demo end to end on the rendered pair (untrained model: only the plumbing is checked)."""
     pytest.importorskip("open3d")
+    pytest.importorskip("trimesh")
     from PIL import Image
 
     out = tmp_path / "demo"
     assert main(["demo", "--checkpoint", str(tiny_checkpoint), "--out", str(out), "--device", "cpu"]) == 0
     text = capsys.readouterr().out
-    assert "rotation" in text and "score" in text
+    assert "rotation" in text and "score" in text and "ycb_a_toy_airplane (CC-BY-4.0)" in text
     doc = json.loads((out / "result.json").read_text())
     for key in ("T_query_reference_estimated", "T_query_reference_true", "score", "rotation_error_deg",
                 "translation_error_mm", "timings"):
         assert key in doc
-    assert 30.0 <= doc["true_rotation_deg"] <= 40.0
+    assert doc["object"] == "ycb_a_toy_airplane" and doc["object_licence"] == "CC-BY-4.0"
+    assert "Calli" in doc["object_attribution"] and doc["object_held_out"]
+    T_true = np.asarray(doc["T_query_reference_true"])
+    angle = np.degrees(np.arccos(np.clip((np.trace(T_true[:3, :3]) - 1) / 2, -1, 1)))
+    assert 60.0 <= doc["true_rotation_deg"] <= 75.0 and abs(angle - doc["true_rotation_deg"]) < 1e-6
+    assert doc["rotation_error_deg"] >= 0 and doc["translation_error_mm"] >= 0
     with Image.open(out / "overlay.png") as im:
         assert im.size == (640, 480)
+    with Image.open(out / "panel.png") as im:  # overlay, confidence maps and matches in one picture
+        assert im.width > 600 and im.height > 3 * 240
+    assert not (out / "heatmap.png").exists()  # the separate pictures only with --all-pictures
+
+
+def test_demo_procedural_object_writes_the_picture_in_the_working_folder(capsys, monkeypatch, tmp_path,
+                                                                         tiny_checkpoint):
+    pytest.importorskip("open3d")
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", "--checkpoint", str(tiny_checkpoint), "--object", "procedural", "--seed", "3",
+                 "--device", "cpu"]) == 0
+    assert "proc_000002" in capsys.readouterr().out
+    assert (tmp_path / "cogpose_demo.png").stat().st_size > 10_000 and not (tmp_path / "result.json").exists()
 
 
 def test_demo_without_shipped_checkpoint_fails_clearly(capsys, monkeypatch, tmp_path):
@@ -502,7 +521,7 @@ def test_demo_without_shipped_checkpoint_fails_clearly(capsys, monkeypatch, tmp_
     monkeypatch.setattr(estimator, "DEFAULT_CHECKPOINT", tmp_path / "cog_default.pt")
     monkeypatch.chdir(tmp_path)
     _err(capsys, ["demo", "--device", "cpu"], "checkpoint", "--checkpoint")
-    assert not (tmp_path / "cogpose_demo_overlay.png").exists()
+    assert not (tmp_path / "cogpose_demo.png").exists()
 
 
 def test_info_reports_checkpoint(capsys, monkeypatch, tmp_path, tiny_checkpoint):
@@ -525,13 +544,16 @@ def test_info_reports_checkpoint(capsys, monkeypatch, tmp_path, tiny_checkpoint)
 def test_demo_pair_truth_and_determinism():
     """The demo pair's known T_q_r maps the reference surface onto the query surface; same seed, same pair."""
     pytest.importorskip("open3d")
+    pytest.importorskip("trimesh")
     import torch
 
     from cogpose.checks import check_pair
-    from cogpose.demo_scene import DEMO_K, make_demo_pair
+    from cogpose.demo_scene import DEMO_K, ROTATION_RANGE_DEG, make_demo_pair
 
+    assert ROTATION_RANGE_DEG[0] >= 60.0
     a = make_demo_pair(1)
-    assert 30.0 <= a.rotation_deg <= 40.0
+    assert ROTATION_RANGE_DEG[0] <= a.rotation_deg <= ROTATION_RANGE_DEG[1]
+    assert a.object_name == "ycb_a_toy_airplane" and a.licence == "CC-BY-4.0"
     assert a.query.rgb.shape == (480, 640, 3) and np.array_equal(a.query.K, DEMO_K)
     check_pair(a.query, a.reference)
     qp, _ = a.query.points()
@@ -539,13 +561,33 @@ def test_demo_pair_truth_and_determinism():
     moved = rp @ a.T_q_r[:3, :3].T + a.T_q_r[:3, 3]
     d = torch.cdist(torch.from_numpy(moved[::7]).double(), torch.from_numpy(qp).double()).min(1).values.numpy()
     assert np.median(d) < 2.0  # mm: the overlap region coincides (sensor noise only)
-    wrong = moved + np.array([15.0, 0.0, 0.0])  # the truth shifted by 15 mm
+    wrong = moved + np.array([0.0, 0.0, 20.0])  # the truth shifted by 20 mm along the viewing direction
     d_wrong = torch.cdist(torch.from_numpy(wrong[::7]).double(), torch.from_numpy(qp).double()).min(1).values.numpy()
     assert np.median(d_wrong) > 5 * np.median(d)
     b = make_demo_pair(1)
     assert np.array_equal(a.query.depth, b.query.depth) and np.array_equal(a.T_q_r, b.T_q_r)
     c = make_demo_pair(2)
     assert not np.allclose(a.T_q_r, c.T_q_r)
+
+
+def test_demo_object_is_shipped_complete_small_and_held_out():
+    """The demo scan: textured, licensed with attribution, small, not a training mesh of the shipped checkpoint."""
+    pytest.importorskip("trimesh")
+    from PIL import Image
+
+    from cogpose.demo_scene import DEMO_MESH_DIR, load_demo_object
+    from cogpose.synth.objects import split_of
+
+    names = {p.name for p in DEMO_MESH_DIR.iterdir()}
+    assert {"model.obj", "model.mtl", "texture.png", "object.json", "ATTRIBUTION.md"} <= names
+    assert sum(p.stat().st_size for p in DEMO_MESH_DIR.iterdir()) < 1_000_000
+    with Image.open(DEMO_MESH_DIR / "texture.png") as im:
+        assert max(im.size) <= 256
+    assert "CC-BY-4.0" in (DEMO_MESH_DIR / "ATTRIBUTION.md").read_text()
+    obj, meta = load_demo_object()
+    assert obj.colour_kind == "texture" and len(obj.faces) <= 8000
+    assert 300.0 < obj.diameter < 500.0  # mm (bounding-box diagonal): metres were converted
+    assert split_of(meta["name"]) == "val"  # held out by name hash from the training meshes
 
 
 @pytest.mark.data

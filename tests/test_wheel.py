@@ -3,7 +3,8 @@
 ``python -m build --wheel`` on a copy of the source tree gives a wheel holding the package, the shipped
 checkpoint and the training configs; it is installed with the versions of ``requirements.lock`` (pip
 constraints, torch from the lock) into a fresh venv in a temporary folder outside the checkout, where
-``cogpose info``, ``cogpose demo --out DIR`` and a shipped config must work. Slow: the install takes minutes.
+``cogpose info``, ``cogpose demo --out DIR`` (on the shipped demo scan) and a shipped config must work. Slow: the
+install takes minutes.
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     (wheel,) = dist.glob("cogpose-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     assert "cogpose/assets/cog_default.pt" in names
+    demo_files = ("model.obj", "model.mtl", "texture.png", "object.json", "ATTRIBUTION.md")
+    demo_object = {f"cogpose/assets/demo_object/{f}" for f in demo_files}
+    assert demo_object <= names, sorted(demo_object - names)
     shipped = {n for n in names if n.startswith("cogpose/configs/") and n.endswith(".yaml")}
     in_repo = {"cogpose/configs/" + p.relative_to(REPO / "configs").as_posix() for p in (REPO / "configs").rglob("*.yaml")}
     assert in_repo and in_repo <= shipped, sorted(in_repo - shipped)
@@ -85,6 +89,8 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     assert "error vs truth" in res.stdout
     doc = json.loads((out / "result.json").read_text())
     assert 0.0 <= doc["score"] <= 1.0 and len(doc["T_query_reference_estimated"]) == 4
+    assert doc["object"] == "ycb_a_toy_airplane" and doc["true_rotation_deg"] >= 60.0
+    assert (out / "panel.png").stat().st_size > 10_000
 
     # the documented config path resolves to the shipped copy outside a checkout
     res = _run([cogpose, "train", "--config", "configs/train_cpu_small.yaml", "--print-config"], cwd=work, env=env,

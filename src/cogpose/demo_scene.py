@@ -1,26 +1,44 @@
-"""The embedded demo pair: a procedurally generated, textured object seen by two cameras.
+"""The embedded demo pair: a real scanned, textured object shipped in the package, seen by two cameras.
 
-Nothing is downloaded: the object is :func:`cogpose.synth.procedural.procedural_object` number
-:data:`DEMO_OBJECT` (a composite shape with a smooth-noise solid texture, about 16 cm across, without
-rotational symmetry), resting on a textured table and rendered by the synth package's CPU ray caster
+Nothing is downloaded. The default object is the YCB 072-a toy airplane scan in ``cogpose/assets/demo_object/``
+(``model.obj`` / ``model.mtl`` / ``texture.png``, 8000 faces, about 26 cm across, no rotational symmetry;
+CC-BY-4.0, see ``ATTRIBUTION.md`` there). It is one of the meshes held out from the shipped checkpoint's
+training set (the validation split of :func:`cogpose.synth.objects.split_of`). ``which="procedural"`` gives the
+earlier demo object instead, :func:`cogpose.synth.procedural.procedural_object` number :data:`DEMO_OBJECT` (a
+composite shape with a smooth-noise solid texture, about 16 cm across).
+
+The object rests on a textured table and is rendered by the synth package's CPU ray caster
 (:func:`cogpose.synth.renderer.render_scene`) at 640 x 480 with Kinect-like intrinsics (fx = fy = 575,
-principal point near the centre). The reference camera looks at the object from 45 deg elevation at ~60 cm; the
-query camera is the reference camera rig rotated about the object's centre by 30..40 deg (axis near the vertical,
-random with ``seed``) and moved up to 8 % closer or further, so the true relative pose ``T_q_r`` is a moderate rotation plus a translation.
+principal point near the centre). The reference camera looks at the object from 45 deg elevation; the query
+camera is the reference camera rig rotated about the object's centre by :data:`ROTATION_RANGE_DEG` (60..75 deg,
+axis near the vertical, random with ``seed``, kept where the query camera stays 20..70 deg above the table) and
+moved up to 8 % closer or further, so the true relative pose ``T_q_r`` is a wide rotation plus a translation.
 Depth gets the synth package's sensor model at half strength (noise, missing pixels at edges) when OpenCV is
 installed, and Gaussian axial noise otherwise.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["DEMO_OBJECT", "DEMO_K", "DemoPair", "make_demo_pair", "look_at"]
+__all__ = [
+    "DEMO_OBJECT", "DEMO_K", "DEMO_MESH_DIR", "OBJECTS", "DEFAULT_OBJECT", "ROTATION_RANGE_DEG", "DemoPair",
+    "load_demo_object", "make_demo_pair", "look_at",
+]
 
-#: procedural object index of the demo object.
+#: procedural object index of the ``object="procedural"`` demo object.
 DEMO_OBJECT = 2
+#: the shipped scan: model.obj / model.mtl / texture.png, object.json (name, licence, attribution), ATTRIBUTION.md
+DEMO_MESH_DIR = Path(__file__).resolve().parent / "assets" / "demo_object"
+#: choices of ``make_demo_pair(which=...)`` / ``cogpose demo --object``
+OBJECTS = ("airplane", "procedural")
+DEFAULT_OBJECT = "airplane"
+#: range of the true relative rotation (deg) between the reference and the query camera
+ROTATION_RANGE_DEG = (60.0, 75.0)
 #: demo intrinsics (640 x 480).
 DEMO_K = np.array([[575.0, 0.0, 319.5], [0.0, 575.0, 239.5], [0.0, 0.0, 1.0]])
 WIDTH, HEIGHT = 640, 480
@@ -28,13 +46,20 @@ WIDTH, HEIGHT = 640, 480
 
 @dataclass
 class DemoPair:
-    """Query / reference :class:`~cogpose.data.views.RGBDView` with the true ``T_q_r`` (reference -> query, mm)."""
+    """Query / reference :class:`~cogpose.data.views.RGBDView` with the true ``T_q_r`` (reference -> query, mm).
+
+    ``rotation_deg`` is the angle of the true relative rotation; ``licence`` / ``attribution`` describe the object
+    and ``held_out`` says whether the shipped checkpoint saw it (empty for the procedural one, made by code).
+    """
 
     query: object
     reference: object
     T_q_r: np.ndarray
     rotation_deg: float
     object_name: str
+    licence: str = ""
+    attribution: str = ""
+    held_out: str = ""
 
 
 def look_at(position: np.ndarray, target: np.ndarray, up: tuple[float, float, float] = (0.0, 0.0, 1.0)) -> np.ndarray:
@@ -71,25 +96,62 @@ def _depth_noise(depth: np.ndarray, normals: np.ndarray, rng: np.random.Generato
         return np.where(depth > 0, noisy, 0.0).astype(np.float32)
 
 
-def make_demo_pair(seed: int = 0, object_index: int = DEMO_OBJECT, noise: bool = True) -> DemoPair:
-    """Render the demo query / reference pair (deterministic for a given ``seed``; ~1 s on a CPU).
+def load_demo_object(mesh_dir: str | Path = DEMO_MESH_DIR):
+    """The shipped demo scan as a :class:`~cogpose.synth.objects.SynthObject` (mm) and its ``object.json`` dict."""
+    from cogpose.errors import InputError, require
+    from cogpose.synth.objects import MeshEntry, load_mesh_entry
+
+    require("trimesh", "data")  # the OBJ reader: a clear install hint instead of a traceback
+    mesh_dir = Path(mesh_dir)
+    try:
+        meta = json.loads((mesh_dir / "object.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"demo object: cannot read {mesh_dir / 'object.json'} ({exc}); "
+                         "is the package complete?") from exc
+    obj = load_mesh_entry(MeshEntry(str(meta["name"]), mesh_dir / "model.obj"), obj_id=1, units=str(meta["units"]))
+    if obj.colour_kind != "texture":
+        raise InputError(f"demo object: {mesh_dir / 'model.obj'} loaded without its texture (texture.png missing?)")
+    return obj, meta
+
+
+def _orbit(rng: np.random.Generator) -> np.ndarray:
+    """Rotation (world frame) of the query rig about the object centre: 60..75 deg about a near-vertical axis."""
+    angle = np.deg2rad(rng.uniform(*ROTATION_RANGE_DEG))
+    axis = np.array([0.0, 0.0, 1.0]) + 0.5 * np.append(rng.standard_normal(2), 0.0)
+    return _axis_angle(axis, angle)
+
+
+def make_demo_pair(seed: int = 0, which: str = DEFAULT_OBJECT, noise: bool = True) -> DemoPair:
+    """Render the demo query / reference pair (deterministic for a given ``seed``; ~1-2 s on a CPU).
 
     Args:
-        seed: picks the relative rotation (axis, 30..40 deg), the distance change and the sensor noise.
-        object_index: procedural object number (default :data:`DEMO_OBJECT`).
+        seed: picks the relative rotation (axis, 60..75 deg), the distance change and the sensor noise.
+        which: ``"airplane"`` (default: the shipped YCB scan) or ``"procedural"`` (procedural object
+            :data:`DEMO_OBJECT`).
         noise: apply the depth sensor model.
 
     Returns:
         :class:`DemoPair` whose views carry their GT model -> camera poses (``view.pose``).
     """
     from cogpose.data.views import RGBDView
-    from cogpose.synth.procedural import procedural_object
+    from cogpose.errors import InputError
     from cogpose.synth.renderer import Light, render_scene
 
     rng = np.random.default_rng([20260, int(seed)])
-    obj = procedural_object(int(object_index))
-    # object resting on the table z = 0 in a fixed, asymmetric orientation
-    R_w_m = _axis_angle(np.array([0.3, -0.5, 0.8]), 0.9)
+    if which == "airplane":
+        obj, meta = load_demo_object()
+        # the scan frame has z up and the object standing on its wheels: keep it upright
+        R_w_m = _axis_angle(np.array([0.0, 0.0, 1.0]), np.deg2rad(20.0))
+        licence, attribution, held_out = (str(meta.get(k, "")) for k in ("licence", "attribution", "held_out"))
+    elif which == "procedural":
+        from cogpose.synth.procedural import procedural_object
+
+        obj = procedural_object(DEMO_OBJECT)
+        # resting on the table z = 0 in a fixed, asymmetric orientation
+        R_w_m = _axis_angle(np.array([0.3, -0.5, 0.8]), 0.9)
+        licence = attribution = held_out = ""
+    else:
+        raise InputError(f"demo object: expected one of {', '.join(OBJECTS)}, got {which!r}")
     v = obj.vertices.astype(np.float64) @ R_w_m.T
     c = 0.5 * (v.max(0) + v.min(0))
     T_w_m = np.eye(4)
@@ -101,16 +163,18 @@ def make_demo_pair(seed: int = 0, object_index: int = DEMO_OBJECT, noise: bool =
     elev, azim = np.deg2rad(45.0), np.deg2rad(-60.0)
     pos_r = centre + dist * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
     T_r_w = look_at(pos_r, centre)
-    # query camera: rotate the reference camera about the object centre (world frame) by 30..40 deg
-    angle = np.deg2rad(rng.uniform(30.0, 40.0))
-    axis = np.array([0.0, 0.0, 1.0]) + 0.5 * np.append(rng.standard_normal(2), 0.0)  # mostly about the vertical
-    R_orbit = _axis_angle(axis, angle)
-    # rotate the whole reference camera (position and orientation) about the object centre, then move it
-    # along its viewing direction: the relative rotation is exactly the orbit angle
+    # query camera: rotate the whole reference camera (position and orientation) about the object centre, then
+    # move it along its viewing direction: the relative rotation is exactly the orbit angle. An orbit that would
+    # take the camera below 20 deg or above 70 deg elevation is drawn again (deterministic for a seed).
     T_w_r = np.linalg.inv(T_r_w)
+    for _ in range(100):
+        R_orbit = _orbit(rng)
+        p = R_orbit @ (T_w_r[:3, 3] - centre)
+        if 20.0 <= np.degrees(np.arcsin(p[2] / np.linalg.norm(p))) <= 70.0:
+            break
     T_w_q = np.eye(4)
     T_w_q[:3, :3] = R_orbit @ T_w_r[:3, :3]
-    T_w_q[:3, 3] = centre + R_orbit @ (T_w_r[:3, 3] - centre)
+    T_w_q[:3, 3] = centre + p
     T_w_q[:3, 3] += T_w_q[:3, 2] * dist * rng.uniform(-0.08, 0.08)
     T_q_w = np.linalg.inv(T_w_q)
     light_w = np.array([0.4, -0.3, 0.87])
@@ -155,4 +219,4 @@ def make_demo_pair(seed: int = 0, object_index: int = DEMO_OBJECT, noise: bool =
     T_q_r = query.pose @ np.linalg.inv(reference.pose)
     cos = np.clip((np.trace(T_q_r[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
     return DemoPair(query=query, reference=reference, T_q_r=T_q_r, rotation_deg=float(np.degrees(np.arccos(cos))),
-                    object_name=obj.name)
+                    object_name=obj.name, licence=licence, attribution=attribution, held_out=held_out)

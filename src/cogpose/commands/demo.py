@@ -1,8 +1,10 @@
 """``cogpose demo``: estimate the pose of the embedded demo pair and compare it with the known truth.
 
-The pair (:mod:`cogpose.demo_scene`) is rendered on the fly from a procedural textured object, so the demo needs
-no data. It prints the estimated reference -> query transform, the score and the rotation / translation error
-against the true relative pose, and writes the pose overlay (estimate blue, truth white).
+The pair (:mod:`cogpose.demo_scene`) is rendered on the fly from a real scanned, textured object shipped in the
+package (the YCB toy airplane, CC-BY-4.0; the shipped checkpoint never saw it), the query camera turned by 60..75
+deg, so the demo needs no data. It prints the estimated reference -> query transform, the score and the rotation
+/ translation error against the true relative pose, and writes one picture with the pose overlay (estimate blue,
+truth white), the confidence maps and the matches.
 """
 
 from __future__ import annotations
@@ -13,16 +15,23 @@ from pathlib import Path
 
 import numpy as np
 
-HELP = "run COG on a built-in rendered pair (no data needed): prints pose, score and error, writes an overlay"
+HELP = "run COG on a built-in rendered pair (no data needed): prints pose, score and error, writes a picture"
 
-DEFAULT_OVERLAY = "cogpose_demo_overlay.png"
+DEFAULT_PANEL = "cogpose_demo.png"
+PANEL_FILE = "panel.png"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="DIR", default=None,
-                        help=f"write DIR/result.json and DIR/overlay.png (default: only ./{DEFAULT_OVERLAY})")
+                        help=f"write DIR/result.json, DIR/{PANEL_FILE} (overlay, confidence maps and matches in one "
+                             f"picture) and DIR/overlay.png (default: only the picture, as ./{DEFAULT_PANEL})")
     parser.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda when available)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the demo pair (relative pose, noise)")
+    from cogpose.demo_scene import DEFAULT_OBJECT, OBJECTS
+
+    parser.add_argument("--object", choices=list(OBJECTS), default=DEFAULT_OBJECT,
+                        help="airplane (default): the shipped YCB 072-a toy airplane scan; procedural: the earlier "
+                             "procedurally generated object")
     parser.add_argument("--pipeline", choices=["full", "paper"], default="full",
                         help="full (default): the network, then hypotheses, verification and an ICP polish; "
                              "paper: exactly the paper's inference (one coarse and one fine pass)")
@@ -40,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from cogpose.commands.estimate import dumps, overlap_fraction, pose_errors
     from cogpose.demo_scene import make_demo_pair
     from cogpose.vis.common import atomic_write_bytes, encode_png
+    from cogpose.vis.panel import make_panel
     from cogpose.vis.report import PICTURE_FILES, make_pictures
 
     device = resolve_device(args.device)
@@ -50,10 +60,12 @@ def run(args: argparse.Namespace) -> int:
     estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed, pipeline=args.pipeline)
     t_load = time.perf_counter() - t1
     t0 = time.perf_counter()
-    pair = make_demo_pair(args.seed)
+    pair = make_demo_pair(args.seed, which=args.object)
     t_render = time.perf_counter() - t0
     check_pair(pair.query, pair.reference)
-    print(f"demo pair: {pair.object_name} rendered at 640x480, true relative rotation {pair.rotation_deg:.1f} deg "
+    licence = f" ({pair.licence})" if pair.licence else ""
+    print(f"demo pair: {pair.object_name}{licence} rendered at 640x480, true relative rotation "
+          f"{pair.rotation_deg:.1f} deg "
           f"({t_render:.1f} s); model {estimator.backbone_name} backbone, {estimator.checkpoint}")
     result = estimator.estimate(pair.query, pair.reference)
     T = np.asarray(result.T, dtype=np.float64)
@@ -67,14 +79,20 @@ def run(args: argparse.Namespace) -> int:
     print(f"score {float(result.score):.3f}  overlap {overlap_fraction(result.conf_query):.2f}")
     print(f"error vs truth: rotation {rot_err:.2f} deg, translation {trans_err:.1f} mm")
 
-    which = list(PICTURE_FILES) if (args.out and args.all_pictures) else ["overlay"]
-    pics = make_pictures(pair.query, pair.reference, result, T_gt=pair.T_q_r, which=which)
+    title = [f"cogpose demo: {pair.object_name}{licence}, seed {args.seed}, true relative rotation "
+             f"{pair.rotation_deg:.1f} deg",
+             f"error vs truth: rotation {rot_err:.2f} deg, translation {trans_err:.1f} mm; "
+             f"score {float(result.score):.3f} ({estimator.backbone_name}, {args.pipeline} pipeline)"]
+    panel = make_panel(pair.query, pair.reference, result, T_gt=pair.T_q_r, title=title)
     files: dict[Path, bytes] = {}
     if args.out:
         out = Path(args.out)
         doc = {
             "convention": "x_query = R @ x_reference + t (reference camera -> query camera, millimetres)",
             "object": pair.object_name,
+            "object_licence": pair.licence or None,
+            "object_attribution": pair.attribution or None,
+            "object_held_out": pair.held_out or None,
             "seed": args.seed,
             "T_query_reference_estimated": T.tolist(),
             "T_query_reference_true": pair.T_q_r.tolist(),
@@ -89,10 +107,12 @@ def run(args: argparse.Namespace) -> int:
             "device": str(device),
         }
         files[out / "result.json"] = (dumps(doc) + "\n").encode("utf-8")
-        for name, img in pics.items():
+        files[out / PANEL_FILE] = encode_png(panel)
+        which = list(PICTURE_FILES) if args.all_pictures else ["overlay"]
+        for name, img in make_pictures(pair.query, pair.reference, result, T_gt=pair.T_q_r, which=which).items():
             files[out / PICTURE_FILES[name]] = encode_png(img)
     else:
-        files[Path(DEFAULT_OVERLAY)] = encode_png(pics["overlay"])
+        files[Path(DEFAULT_PANEL)] = encode_png(panel)
     for path, data in files.items():
         atomic_write_bytes(data, path)
     if args.out and args.save_views:

@@ -65,8 +65,8 @@ def run(args: argparse.Namespace) -> int:
     check_pair(pair.query, pair.reference)
     licence = f" ({pair.licence})" if pair.licence else ""
     print(f"demo pair: {pair.object_name}{licence} rendered at 640x480, true relative rotation "
-          f"{pair.rotation_deg:.1f} deg "
-          f"({t_render:.1f} s); model {estimator.backbone_name} backbone, {estimator.checkpoint}")
+          f"{pair.rotation_deg:.1f} deg ({t_render:.1f} s); model {estimator.backbone_name} backbone, "
+          f"{estimator.checkpoint}")
     result = estimator.estimate(pair.query, pair.reference)
     T = np.asarray(result.T, dtype=np.float64)
     rot_err, trans_err = pose_errors(T, pair.T_q_r)

@@ -43,7 +43,11 @@ loss:
   conf_label: gt_overlap
 train:
   init_from: ""
-  pseudo_pose: {enabled: true, min_score: 0.35, n_hypotheses: 128}
+  # min_score 0.6: on 96 training pairs <= 60 deg, the stage-1 network's pseudo poses (with the ICP polish) had a
+  # median error of 12.7 deg over all pairs, and 4.0 deg (62 % < 10 deg) over the 39 % with a score >= 0.6
+  # (0.35: 88 % accepted, median 12.0 deg; 0.65: 24 %, 2.6 deg); errors there are not symmetry-aware, so the
+  # true ones are lower. (Steps 772-839 ran with min_score 0.35 and no polish; discarded, restarted at 772.)
+  pseudo_pose: {enabled: true, min_score: 0.6, n_hypotheses: 128, polish: true}
   max_steps: 3000   # steps 0-772 ran with max_steps 8000 (cosine schedule)
   lr: 3.0e-4
   warmup_steps: 200

@@ -110,12 +110,13 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         # start; its model conf must match model). Ignored when resuming: the run's own checkpoint wins.
         "init_from": "",
         # pseudo-pose self-training (label-free; an extension of the paper's EM-like pseudo labels, see
-        # configs/train_cpu_unsup.yaml): every step, the estimator's hypotheses + verification (cogpose.estimator,
-        # no ICP, no free-space test: the cache holds no images) turn the current network's plans into a pose per
+        # configs/train_cpu_unsup.yaml): every step, the estimator's hypotheses + verification + ICP polish
+        # (cogpose.estimator; ICP on the pair's own points, no free-space test: the cache holds no images) turn
+        # the current network's plans into a pose per
         # pair, with no GT; pairs whose verification score is >= min_score get it as their T_q_r for the losses
         # (loss.supervised / gamma_match / conf_label: gt_overlap then read the pseudo pose), the others none.
         # The batch's own GT is removed before and only used for monitoring (pseudo_err_deg, rot_err_deg).
-        "pseudo_pose": {"enabled": False, "min_score": 0.3, "n_hypotheses": 128},
+        "pseudo_pose": {"enabled": False, "min_score": 0.6, "n_hypotheses": 128, "polish": True},
         "deterministic": False,
         "log_every": 1,
         "ckpt_every": 500,
@@ -313,7 +314,7 @@ class Trainer:
             # the estimator only lends its hypotheses + verification (_post) to the training model's outputs
             self._pseudo = PoseEstimator(
                 model, self.backbone, device=self.device, backbone_name=str(self.cfg["backbone"].get("name")),
-                post={"polish": False, "n_hypotheses": int(pp.get("n_hypotheses", 128))}, seed=seed,
+                post={"polish": bool(pp.get("polish", True)), "n_hypotheses": int(pp.get("n_hypotheses", 128))}, seed=seed,
             )  # fmt: skip
             self._pseudo_min = float(pp.get("min_score", 0.3))
         self.optimizer = make_optimizer(model, t)
@@ -518,8 +519,12 @@ class Trainer:
     def _pseudo_batch(self, out: Mapping[str, Any], batch: dict[str, Any]) -> tuple[dict[str, Any], dict[str, float]]:
         """``train.pseudo_pose``: the batch for the losses, with the estimator's pose (no GT) as ``T_q_r`` on the
         pairs it verifies with a score >= ``min_score``; monitoring terms (GT used only there)."""
+        post_batch = dict(batch)
+        for side in ("q", "r"):  # the ICP polish runs on the pair's own points when there are no denser ones
+            post_batch.setdefault(f"{side}_dense", batch[f"{side}_points"])
+            post_batch.setdefault(f"{side}_dense_valid", batch[f"{side}_valid"])
         with torch.no_grad():
-            R_rq, t_rq, score, _ = self._pseudo._post(out, batch, None)
+            R_rq, t_rq, score, _ = self._pseudo._post(out, post_batch, None)
             R_qr = R_rq.transpose(-1, -2)
             T = torch.eye(4, dtype=torch.float64, device=R_rq.device).repeat(R_rq.shape[0], 1, 1)
             T[:, :3, :3], T[:, :3, 3] = R_qr, -(R_qr @ t_rq.unsqueeze(-1)).squeeze(-1)

@@ -448,7 +448,10 @@ class PoseEstimator:
         return sample
 
     @torch.inference_mode()
-    def _run(self, samples: Sequence[dict], t_pre: float, views: Sequence[tuple[Any, Any]] | None = None) -> list[PoseResult]:
+    def _run(self, samples: Sequence[dict], t_pre: float, views: Sequence[tuple[Any, Any]] | None = None,
+             init: tuple[torch.Tensor, torch.Tensor] | None = None) -> list[PoseResult]:
+        """The network (+ post) on prepared samples. ``init``: starting poses query -> reference (mm, ``R [B, 3, 3]``,
+        ``t [B, 3]``): the coarse phase is skipped and the fine phase starts there (:meth:`refine`)."""
         dev = self.device
         B = len(samples)
         batch = {k: torch.stack([s[k] for s in samples]).to(dev) for k in samples[0] if torch.is_tensor(samples[0][k])}
@@ -467,7 +470,12 @@ class PoseEstimator:
                 _sync(dev)
                 marks[stage] = time.perf_counter()
 
-            out = self.model(batch, refine_iters=self.refine_iters, timer=timer)
+            if init is None:
+                out = self.model(batch, refine_iters=self.refine_iters, timer=timer)
+            else:
+                init = (init[0].to(dev).double(), init[1].to(dev).double())
+                out = self.model(batch, refine_iters=self.refine_iters, timer=timer, init=init)
+                out["start"] = {"R_mm": init[0], "t_mm": init[1]}  # stands in for the coarse pose after the network
             scores = self.model.score(out)
         _sync(dev)
         t2 = time.perf_counter()
@@ -490,7 +498,8 @@ class PoseEstimator:
 
         R_qr = R_rq.transpose(-1, -2)
         t_qr = -(R_qr @ t_rq.unsqueeze(-1)).squeeze(-1)
-        Rc, tc = out["coarse"]["R_mm"].double(), out["coarse"]["t_mm"].double()
+        start = out["coarse"] if out["coarse"] is not None else out["start"]
+        Rc, tc = start["R_mm"].double(), start["t_mm"].double()
         Rc_qr = Rc.transpose(-1, -2)
         tc_qr = -(Rc_qr @ tc.unsqueeze(-1)).squeeze(-1)
         last = out["fine"][-1] if out["fine"] else out["coarse"]
@@ -517,6 +526,7 @@ class PoseEstimator:
                 "R_coarse": Rc_qr[b].cpu().numpy(),
                 "t_coarse": tc_qr[b].cpu().numpy(),
                 "refine_iters": len(out["fine"]),
+                "start": "coarse" if out["coarse"] is not None else "init",
                 "uv_query": batch["q_pix"][b].cpu().numpy()[vq] if "q_pix" in batch else None,
                 "uv_reference": batch["r_pix"][b].cpu().numpy()[vr] if "r_pix" in batch else None,
                 "ent": float(last["ent"][b]),
@@ -572,13 +582,15 @@ class PoseEstimator:
         o = self.post
         dev = self.device
         fine = out["fine"][-1] if out["fine"] else out["coarse"]
-        coarse = out["coarse"]
+        coarse = out["coarse"]  # None when the fine phase started from an initial pose (out["start"], refine())
+        start = coarse if coarse is not None else out["start"]
         norm = out["norm"]
         sc = norm["scale"][:, None, None].float()
         P = fine["P"].float() * sc + norm["center_p"][:, None].float()  # query points (mm)
         Q = fine["Q"].float() * sc + norm["center_q"][:, None].float()
-        Pc = coarse["P"].float() * sc + norm["center_p"][:, None].float()
-        Qc = coarse["Q"].float() * sc + norm["center_q"][:, None].float()
+        if coarse is not None:
+            Pc = coarse["P"].float() * sc + norm["center_p"][:, None].float()
+            Qc = coarse["Q"].float() * sc + norm["center_q"][:, None].float()
         B = P.shape[0]
         gen = torch.Generator(device="cpu").manual_seed(self.seed)
         R_out = torch.zeros(B, 3, 3, dtype=torch.float64, device=dev)
@@ -587,14 +599,15 @@ class PoseEstimator:
         infos = []
         for b in range(B):
             vp, vq = fine["valid_p"][b], fine["valid_q"][b]
-            vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
             p, q = P[b][vp], Q[b][vq]
             cq_ = q.mean(0)
             size = 2 * (q - cq_).norm(dim=-1).max().clamp_min(1.0)  # extent of the reference cloud (mm)
-            cands_R = [out["R"][b].float()[None], coarse["R_mm"][b].float()[None]]
-            cands_t = [out["t"][b].float()[None], coarse["t_mm"][b].float()[None]]
-            source = ["network", "coarse"]
-            if o["hypotheses"]:
+            cands_R = [out["R"][b].float()[None], start["R_mm"][b].float()[None]]
+            cands_t = [out["t"][b].float()[None], start["t_mm"][b].float()[None]]
+            source = ["network", "coarse" if coarse is not None else "init"]
+            if coarse is not None:
+                vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
+            if o["hypotheses"] and coarse is not None:
                 for st, pp, qq, vpp, vqq, nh in (
                     (fine, P[b], Q[b], vp, vq, int(o["n_hypotheses"])),
                     (coarse, Pc[b], Qc[b], vcp, vcq, max(int(o["n_hypotheses"]) // 4, 1)),
@@ -632,12 +645,15 @@ class PoseEstimator:
                     }
             c_p, c_q = fine["c_p"][b].float(), fine["c_q"][b].float()
             # pass 1 on the coarse (FPS) points, pass 2 on all fine points for the best few
-            pc, qc_ = Pc[b][vcp], Qc[b][vcq]
-            cfp = None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp]
-            cfq = None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq]
-            s1 = score_hypotheses(Rc, tc, pc, qc_, coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
-                                  cfp, cfq, tau, vis)  # fmt: skip
-            top = s1.topk(min(int(o["verify_top"]), len(s1))).indices
+            if coarse is not None:
+                pc, qc_ = Pc[b][vcp], Qc[b][vcq]
+                cfp = None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp]
+                cfq = None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq]
+                s1 = score_hypotheses(Rc, tc, pc, qc_, coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
+                                      cfp, cfq, tau, vis)  # fmt: skip
+                top = s1.topk(min(int(o["verify_top"]), len(s1))).indices
+            else:  # from an initial pose: two candidates (network, init), scored on all fine points at once
+                top = torch.arange(len(Rc), device=Rc.device)
             fp = None if F_p is None else F_p[vp]
             fq = None if F_q is None else F_q[vq]
             s2 = score_hypotheses(Rc[top], tc[top], p, q, c_p[vp], c_q[vq], fp, fq, tau, vis)
@@ -696,6 +712,41 @@ class PoseEstimator:
                 samples.append(self._prepare(pair[0], pair[1]))
             results.extend(self._run(samples, time.perf_counter() - t0, [tuple(p) for p in chunk]))
         return results
+
+    def refine(self, query: Any, reference: Any, T_init: Any) -> PoseResult:
+        """:meth:`estimate` starting from a known pose ``T_init`` (``[4, 4]`` reference camera -> query camera,
+        mm), e.g. the previous frame's pose when tracking (:mod:`cogpose.track`).
+
+        What runs: the point sampling and the backbone as in :meth:`estimate`; the coarse phase is skipped and the
+        network's fine phase (``refine_iters`` passes, at least one) starts from ``T_init``. With the full pipeline
+        the verification then scores two candidates, the fine phase's pose (``"network"``) and ``T_init`` itself
+        (``"init"``), on all fine points, and the ICP polish starts from both; the winner is chosen by the same
+        rule as in :meth:`estimate` (``extra["hypothesis"]``: ``network`` / ``init``, ``+icp`` when polished). No
+        RANSAC hypotheses are drawn. ``score`` is the same verification score as :meth:`estimate`'s, so the two
+        compare. ``extra["start"]`` is ``"init"`` (``"coarse"`` for :meth:`estimate`).
+        """
+        T = np.asarray(T_init, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise InputError(f"T_init: expected a finite 4x4 matrix, got shape {T.shape}")
+        T_rq = np.linalg.inv(T)  # the network's direction: query -> reference
+        init = (torch.from_numpy(T_rq[None, :3, :3].copy()), torch.from_numpy(T_rq[None, :3, 3].copy()))
+        t0 = time.perf_counter()
+        sample = self._prepare(query, reference)
+        return self._run([sample], time.perf_counter() - t0, [(query, reference)], init=init)[0]
+
+    def estimate_multi(self, query: Any, references: Sequence[Any], **kwargs: Any):
+        """Object pose in the query camera from several references, each with ``pose = T_r_model``: the best by
+        score wins, optionally fused with the ones that agree -> :class:`cogpose.multiref.MultiPoseResult`
+        (keyword options: :func:`cogpose.multiref.estimate_multi`)."""
+        from cogpose.multiref import estimate_multi
+
+        return estimate_multi(self, query, references, **kwargs)
+
+    def track(self, frames: Iterable[Any], reference: Any, **kwargs: Any):
+        """Poses of a sequence of query views against one reference (:func:`cogpose.track.track_sequence`)."""
+        from cogpose.track import track_sequence
+
+        return track_sequence(self, frames, reference, **kwargs)
 
     def __repr__(self) -> str:
         return (

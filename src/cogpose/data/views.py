@@ -7,7 +7,8 @@ Folder layout (the one SAM-6D's example data uses; read by :meth:`RGBDView.from_
     DIR/depth.png             16-bit single-channel PNG, depth_mm = value * depth_scale, 0 = no measurement
     DIR/mask.png              object mask, any non-zero pixel is object (8-bit 0/255 when written)
     DIR/camera.json           {"cam_K": [fx, 0, cx, 0, fy, cy, 0, 0, 1], "depth_scale": s}
-    DIR/reference_pose.json   optional {"T_cam_model": 4x4 row-major nested list, mm} (GT model->camera)
+    DIR/reference_pose.json   optional {"T_cam_model": 4x4 row-major nested list, mm} (GT model->camera); also
+                              {"R": 3x3 | 9, "t": 3} or BOP {"cam_R_m2c", "cam_t_m2c"} (cogpose.checks.parse_pose)
     DIR/view.json             optional {"obj_id", "scene_id", "im_id", "gt_id", "name"}
 
 Conventions (docs/ARCHITECTURE.md): rgb ``uint8 [H, W, 3]``, depth ``float32 [H, W]`` in mm, mask
@@ -393,10 +394,9 @@ class RGBDView:
         pose = None
         pose_path = root / "reference_pose.json"
         if pose_path.is_file():
-            pj = _read_json(pose_path)
-            if not isinstance(pj, dict) or "T_cam_model" not in pj:
-                raise InputError(f"{pose_path}: expected {{\"T_cam_model\": 4x4}}")
-            pose = _check_pose(pj["T_cam_model"], str(pose_path))
+            from cogpose.checks import parse_pose  # every accepted form: T_cam_model 4x4, R + t, BOP cam_R_m2c...
+
+            pose = parse_pose(_read_json(pose_path), str(pose_path))
             sources["pose"] = str(pose_path)
         meta: dict[str, Any] = {}
         meta_path = root / "view.json"

@@ -37,7 +37,8 @@ Pipeline:
 
 Outputs (``forward(batch) -> dict``):
 
-    "coarse": stage dict, "fine": [stage dict per refinement iteration],
+    "coarse": stage dict (None when the fine phase started from a given ``init`` pose),
+    "fine": [stage dict per refinement iteration],
     "R" [B, 3, 3], "t" [B, 3]: final pose query -> reference in input units (q ~= R p + t),
     "norm": {"center_p" [B, 3], "center_q" [B, 3], "scale" [B]},
     "semantic": {"S_p", "S_q" (not detached, coarse points), "F_p", "F_q", "valid_p", "valid_q"} or None.
@@ -308,11 +309,16 @@ class COG(nn.Module):
         batch: Mapping[str, torch.Tensor],
         refine_iters: int | None = None,
         timer: Callable[[str], None] | None = None,
+        init: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> dict:
         """Run coarse + fine phases on a collated pair batch (see the module docstring).
 
         ``refine_iters`` overrides the number of fine passes; ``timer(stage)`` (optional) is called after the
         ``"coarse"`` and ``"fine"`` stages (used by the estimator for per-stage timings).
+
+        ``init = (R [B, 3, 3], t [B, 3])``: a starting pose query -> reference in input units (``q ~= R p + t``,
+        e.g. the previous frame's pose when tracking). The coarse phase is then skipped (``out["coarse"]`` is
+        ``None``) and the fine phase(s) start from ``init`` instead of the coarse pose.
         """
         conf = self.conf
         norm = self.normalize(batch)
@@ -346,6 +352,20 @@ class COG(nn.Module):
         # rigid-invariant sinusoids of the sparse sets, computed once and shared by both phases
         sin_p = self.coarse.embedding.sinusoids(Pc, vcp)
         sin_q = self.coarse.embedding.sinusoids(Qc, vcq)
+        if init is not None:
+            R0 = init[0].to(P.device).float()
+            # normalised coordinates: Q_n = R P_n + (R c_p + t - c_q) / s
+            t0 = ((R0 @ norm["center_p"].unsqueeze(-1)).squeeze(-1) + init[1].to(P.device).float()
+                  - norm["center_q"]) / norm["scale"].unsqueeze(-1)
+            if timer is not None:
+                timer("coarse")
+            fines = self._fine_passes(P, Q, F_p, F_q, vp, vq, idx_p, idx_q, sin_p, sin_q, S_p, S_q, norm, R0, t0,
+                                      refine_iters)
+            if not fines:
+                raise ValueError("init: starting from a given pose needs at least one fine pass (refine_iters >= 1)")
+            if timer is not None:
+                timer("fine")
+            return self._output(None, fines, norm, semantic)
         G_p, G_q, c_p, c_q, l_p, l_q = self.coarse(Pc, Qc, Fc_p, Fc_q, vcp, vcq, sin_p, sin_q)
         m = self._match(self.coarse, G_p, G_q, Sc_p, Sc_q, c_p, c_q, Pc, Qc, vcp, vcq)
         coarse = dict(
@@ -358,11 +378,20 @@ class COG(nn.Module):
             timer("coarse")
 
         # ---- fine phase(s)
-        if refine_iters is None:
-            refine_iters = conf.train_refine_iters if self.training else conf.refine_iters
         R_cur, t_cur = coarse["R"], coarse["t"]
         if conf.detach_coarse_pose:
             R_cur, t_cur = R_cur.detach(), t_cur.detach()
+        fines = self._fine_passes(P, Q, F_p, F_q, vp, vq, idx_p, idx_q, sin_p, sin_q, S_p, S_q, norm, R_cur, t_cur,
+                                  refine_iters)
+        if timer is not None:
+            timer("fine")
+        return self._output(coarse, fines, norm, semantic)
+
+    def _fine_passes(self, P, Q, F_p, F_q, vp, vq, idx_p, idx_q, sin_p, sin_q, S_p, S_q, norm, R_cur, t_cur,
+                     refine_iters) -> list[dict]:
+        """The fine phase ``refine_iters`` times from the normalised pose ``(R_cur, t_cur)`` -> stage dicts."""
+        if refine_iters is None:
+            refine_iters = self.conf.train_refine_iters if self.training else self.conf.refine_iters
         fines = []
         for _ in range(int(refine_iters)):
             with torch.autocast(device_type=P.device.type, enabled=False):
@@ -379,8 +408,10 @@ class COG(nn.Module):
                 f["ent"] = ent(m["M_pq"], vp)
             fines.append(f)
             R_cur, t_cur = R_tot.detach(), t_tot.detach()
-        if timer is not None:
-            timer("fine")
+        return fines
+
+    @staticmethod
+    def _output(coarse: dict | None, fines: list[dict], norm: dict, semantic: dict | None) -> dict:
         last = fines[-1] if fines else coarse
         return {
             "coarse": coarse, "fine": fines, "R": last["R_mm"], "t": last["t_mm"],

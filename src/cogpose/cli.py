@@ -25,6 +25,7 @@ from cogpose.errors import CogposeError
 COMMANDS: dict[str, str] = {
     "demo": "cogpose.commands.demo",
     "estimate": "cogpose.commands.estimate",
+    "track": "cogpose.commands.track",
     "info": "cogpose.commands.info",
     "selfcheck": "cogpose.commands.selfcheck",
     "export-view": "cogpose.commands.export_view",

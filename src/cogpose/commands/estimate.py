@@ -31,7 +31,12 @@ OVERLAP_CONF = 0.5
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--query", required=True, metavar="DIR", help="query view folder")
-    parser.add_argument("--reference", required=True, metavar="DIR", help="reference view folder")
+    parser.add_argument("--reference", required=True, metavar="DIR", action="append",
+                        help="reference view folder; repeat it for several references of the object, each with its "
+                             "reference_pose.json: the best-scored one wins (docs/USAGE.md, several references)")
+    parser.add_argument("--fuse", action="store_true",
+                        help="with several references: average the pose over the references that agree with the "
+                             "winner, weighted by score (default: the winner's pose)")
     parser.add_argument("--out", metavar="FILE", default=None,
                         help="write the result JSON here (default: print it to stdout)")
     parser.add_argument("--vis", metavar="PNG", default=None, help="write the pose overlay picture here")
@@ -254,6 +259,12 @@ def _check_output_paths(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     from cogpose.checks import check_pair, load_pose_file, resolve_device
 
+    if isinstance(args.reference, list):  # --reference may be repeated
+        if len(args.reference) > 1:
+            from cogpose.commands.estimate_multi import run_multi
+
+            return run_multi(args)
+        args.reference = args.reference[0]
     _check_output_paths(args)
     device = resolve_device(args.device)
     query = load_view(args.query, args.mask, "query")
@@ -283,14 +294,27 @@ def run(args: argparse.Namespace) -> int:
     doc = build_result_json(query, reference, result, estimator, device, report, T_r_model, sources)
     doc["timings"].setdefault("load_model", t_load)
 
+    T_gt = None
+    if query.pose is not None and T_r_model is not None:
+        T_gt = np.asarray(doc["ground_truth"]["T_query_reference"])
+    lines = [f"score {doc['score']:.3f}  overlap {doc['overlap']:.2f}  "
+             f"t = {np.round(np.asarray(doc['T_query_reference'])[:3, 3], 1).tolist()} mm"]
+    if "ground_truth" in doc:
+        gt = doc["ground_truth"]
+        lines.append(f"error vs GT: rotation {gt['rotation_error_deg']:.2f} deg, translation {gt['translation_error_mm']:.1f} mm")
+    write_and_report(args, query, reference, result, T_gt, doc, lines)
+    return 0
+
+
+def write_and_report(args: argparse.Namespace, query: Any, reference: Any, result: Any, T_gt: np.ndarray | None,
+                     doc: dict, lines: list[str]) -> None:
+    """Write the pictures of ``--vis`` / ``--vis-dir`` and the JSON of ``--out`` (all only now, atomically); with
+    ``--out`` print ``lines`` and what was written, without it print the JSON."""
     files: dict[Path, bytes] = {}
     if args.vis or args.vis_dir:
         from cogpose.vis.common import encode_png
         from cogpose.vis.report import PICTURE_FILES, make_pictures
 
-        T_gt = None
-        if query.pose is not None and T_r_model is not None:
-            T_gt = np.asarray(doc["ground_truth"]["T_query_reference"])
         which = list(PICTURE_FILES) if args.vis_dir else ["overlay"]
         pics = make_pictures(query, reference, result, T_gt=T_gt, which=which)
         if args.vis:
@@ -303,14 +327,10 @@ def run(args: argparse.Namespace) -> int:
         files[Path(args.out)] = (text + "\n").encode("utf-8")
     _write_outputs(files)
     if args.out:
-        T = np.asarray(doc["T_query_reference"])
-        print(f"score {doc['score']:.3f}  overlap {doc['overlap']:.2f}  t = {np.round(T[:3, 3], 1).tolist()} mm")
-        if "ground_truth" in doc:
-            gt = doc["ground_truth"]
-            print(f"error vs GT: rotation {gt['rotation_error_deg']:.2f} deg, translation {gt['translation_error_mm']:.1f} mm")
+        for line in lines:
+            print(line)
         print(f"wrote {args.out}" + "".join(f", {p}" for p in files if str(p) != str(args.out)))
     else:
         print(text)
         for p in files:
             print(f"wrote {p}", file=sys.stderr)
-    return 0

@@ -277,6 +277,14 @@ def test_track_cli_frames_folder(capsys, tmp_path, sequence, tiny_checkpoint):
     with Image.open(out / "overlay.gif") as gif:
         assert gif.n_frames == 4
 
+    # a reference without reference_pose.json: camera-to-camera poses only, no CSV
+    write_views(frames[:2], tmp_path / "two")
+    (ref / "reference_pose.json").unlink()
+    assert main(["track", "--frames", str(tmp_path / "two"), "--reference", str(ref), "--out", str(tmp_path / "np"),
+                 "--checkpoint", str(tiny_checkpoint), "--device", "cpu", "--no-progress", "--no-gif"]) == 0
+    assert "no BOP CSV" in capsys.readouterr().out and not (tmp_path / "np" / "poses.csv").exists()
+    assert json.loads((tmp_path / "np" / "poses.jsonl").read_text().splitlines()[1])["T_query_model"] is None
+
     from test_cli_user import _err
 
     _err(capsys, argv[:2] + [str(tmp_path / "nothing")] + argv[3:], "nothing", "not found")

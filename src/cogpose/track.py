@@ -41,8 +41,8 @@ __all__ = [
     "DEFAULT_REINIT_SCORE",
 ]
 
-#: a tracked frame scoring below this is estimated again from scratch (correct synthetic poses score 0.35-0.6,
-#: lost ones below 0.1; docs/USAGE.md)
+#: a tracked frame scoring below this is estimated again from scratch: catches a lost track (a view of the far
+#: side or of another object scores < 0.06), not every wrong pose (docs/USAGE.md, section 9)
 DEFAULT_REINIT_SCORE = 0.2
 
 
@@ -115,6 +115,11 @@ class TrackResult:
             "mean_score": float(np.mean([f.score for f in self.frames])) if self.frames else None,
             "min_score": float(min(f.score for f in self.frames)) if self.frames else None,
         }  # fmt: skip
+        # the first frame and re-initialised ones run the whole pipeline, tracked ones only the fine phase + polish
+        s["seconds_per_frame_by_mode"] = {
+            m: float(np.mean([f.time_s for f in self.frames if f.mode == m]))
+            for m in ("init", "track", "reinit") if any(f.mode == m for f in self.frames)
+        }
         errs = [f for f in self.frames if f.rotation_error_deg is not None]
         if errs:
             s["max_rotation_error_deg"] = max(f.rotation_error_deg for f in errs)

@@ -120,9 +120,11 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_bytes((dumps(doc) + "\n").encode("utf-8"), out / "summary.json")
     files["summary"] = str(out / "summary.json")
     n = summ["frames"]
-    print(f"{n} frames in {summ['total_s']:.2f} s: {summ['fps']:.2f} frames/s ({summ['seconds_per_frame']:.3f} s per "
-          f"frame; with loading and pictures {doc['fps_wall']:.2f} frames/s); re-initialised {summ['n_reinit']} "
-          f"(score < {reinit:g}), mean score {summ['mean_score']:.3f}, min {summ['min_score']:.3f}")
+    per_mode = ", ".join(f"{m} {t:.3f}" for m, t in summ["seconds_per_frame_by_mode"].items())
+    print(f"{n} frames in {summ['total_s']:.2f} s: {summ['fps']:.2f} frames/s (s per frame: {per_mode}; with "
+          f"loading and pictures {doc['fps_wall']:.2f} frames/s)")
+    print(f"re-initialised {summ['n_reinit']} (score < {reinit:g}), mean score {summ['mean_score']:.3f}, "
+          f"min {summ['min_score']:.3f}")
     if "max_rotation_error_deg" in summ:
         print(f"object pose error vs GT: median {summ['median_rotation_error_deg']:.2f} deg / "
               f"{summ['median_translation_error_mm']:.1f} mm, max {summ['max_rotation_error_deg']:.2f} deg / "

@@ -105,7 +105,8 @@ class PoseResult:
         points_query: ``[N, 3]`` query points (mm, query camera frame).
         points_reference: ``[M, 3]`` reference points (mm, reference camera frame).
         timings: seconds per stage (``preprocess``, ``features``, ``coarse``, ``fine``, ``total``).
-        extra: method-specific details. COG: ``R_coarse, t_coarse`` (coarse pose, same direction), ``uv_query``,
+        extra: method-specific details. COG: ``R_coarse, t_coarse`` (coarse pose, same direction; the initial
+            pose for :meth:`PoseEstimator.refine`, where ``start`` is ``"init"`` instead of ``"coarse"``), ``uv_query``,
             ``uv_reference`` (pixel (u, v) of the points), ``ent``, ``delta_marginal``, ``mean_conf`` (fine
             stage diagnostics), ``matches [K, 2]`` (query index, reference index: the argmax of each row of
             ``M_pq``) with ``match_scores`` (``M_pq`` maximum x query confidence), ``semantic_query`` /
@@ -474,7 +475,8 @@ class PoseEstimator:
                 out = self.model(batch, refine_iters=self.refine_iters, timer=timer)
             else:
                 init = (init[0].to(dev).double(), init[1].to(dev).double())
-                out = self.model(batch, refine_iters=self.refine_iters, timer=timer, init=init)
+                iters = None if self.refine_iters is None else max(1, int(self.refine_iters))  # >= 1 fine pass
+                out = self.model(batch, refine_iters=iters, timer=timer, init=init)
                 out["start"] = {"R_mm": init[0], "t_mm": init[1]}  # stands in for the coarse pose after the network
             scores = self.model.score(out)
         _sync(dev)

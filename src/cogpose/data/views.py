@@ -6,7 +6,8 @@ Folder layout (the one SAM-6D's example data uses; read by :meth:`RGBDView.from_
     DIR/rgb.png               colour image, 8-bit RGB (gray or RGBA are converted); rgb.jpg is accepted too
     DIR/depth.png             16-bit single-channel PNG, depth_mm = value * depth_scale, 0 = no measurement
     DIR/mask.png              object mask, any non-zero pixel is object (8-bit 0/255 when written)
-    DIR/camera.json           {"cam_K": [fx, 0, cx, 0, fy, cy, 0, 0, 1], "depth_scale": s}
+    DIR/camera.json           {"cam_K": [fx, 0, cx, 0, fy, cy, 0, 0, 1], "depth_scale": s}; or instead a ROS
+                              camera_info.yaml or OpenCV calibration.yaml/.json (cogpose.data.camera)
     DIR/reference_pose.json   optional {"T_cam_model": 4x4 row-major nested list, mm} (GT model->camera)
     DIR/view.json             optional {"obj_id", "scene_id", "im_id", "gt_id", "name"}
 
@@ -21,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -200,24 +200,6 @@ def _read_json(path: Path) -> Any:
         raise InputError(f"{path}: invalid JSON ({exc})") from exc
 
 
-def _read_camera_json(path: Path) -> tuple[np.ndarray, float]:
-    cam = _read_json(path)
-    if not isinstance(cam, dict):
-        raise InputError(f"{path}: expected a JSON object with cam_K and depth_scale")
-    if "cam_K" not in cam:
-        raise InputError(f"{path}: cam_K missing")
-    K = check_intrinsics(cam["cam_K"], f"{path}: cam_K")
-    if "depth_scale" not in cam or cam["depth_scale"] is None:
-        raise InputError(f"{path}: depth_scale missing (depth_mm = depth.png value * depth_scale)")
-    try:
-        s = float(cam["depth_scale"])
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{path}: depth_scale is not a number: {cam['depth_scale']!r}") from exc
-    if not math.isfinite(s) or s <= 0:
-        raise InputError(f"{path}: depth_scale must be a positive finite number, got {s}")
-    return K, s
-
-
 # ----------------------------------------------------------------------------------------------- the view
 @dataclass
 class RGBDView:
@@ -352,21 +334,28 @@ class RGBDView:
 
     # ------------------------------------------------------------------ folder layout
     @classmethod
-    def from_folder(cls, path: str | Path, mask: "np.ndarray | str | Path | None" = None, min_points: int = MIN_MASK_POINTS) -> "RGBDView":
+    def from_folder(cls, path: str | Path, mask: "np.ndarray | str | Path | None" = None, min_points: int = MIN_MASK_POINTS,
+                    camera: str | Path | None = None) -> "RGBDView":
         """Load ``rgb.png, depth.png, mask.png, camera.json`` (+ optional ``reference_pose.json, view.json``).
 
         Args:
             path: the folder.
             mask: overrides ``mask.png``: a ``bool [H, W]`` array or a mask image path.
             min_points: minimum number of valid depth pixels inside the mask.
+            camera: intrinsics file overriding the folder's; by default the first of
+                :data:`cogpose.data.camera.CAMERA_FILES` (``camera.json``, ``camera_info.yaml``,
+                ``calibration.yaml``, ...) present in the folder.
         """
+        from cogpose.data.camera import CAMERA_FILES, find_camera_file, read_camera_file
+
         root = Path(path)
         if not root.is_dir():
             raise InputError(f"{root}: view folder not found")
         rgb_path = root / "rgb.png"
         if not rgb_path.is_file() and (root / "rgb.jpg").is_file():
             rgb_path = root / "rgb.jpg"
-        depth_path, cam_path = root / "depth.png", root / "camera.json"
+        depth_path = root / "depth.png"
+        cam_path = Path(camera) if camera is not None else find_camera_file(root) or root / "camera.json"
         required = [rgb_path, depth_path, cam_path]
         mask_path: Path | None = None
         if mask is None:
@@ -377,9 +366,14 @@ class RGBDView:
             required.append(mask_path)
         missing = [str(p) for p in required if not p.is_file()]
         if missing:
-            raise InputError(f"{missing[0]}: file not found" + (f" (also missing: {', '.join(missing[1:])})" if len(missing) > 1 else ""))
-        K, depth_scale = _read_camera_json(cam_path)
-        depth = read_depth(depth_path, depth_scale)
+            msg = f"{missing[0]}: file not found" + (f" (also missing: {', '.join(missing[1:])})" if len(missing) > 1 else "")
+            if camera is None and str(cam_path) in missing:
+                msg += f"; intrinsics may also be in {', '.join(CAMERA_FILES[1:])}"
+            raise InputError(msg)
+        cam = read_camera_file(cam_path)
+        K = cam.K
+        depth = read_depth(depth_path, cam.depth_scale)
+        cam.check_size(depth.shape, str(depth_path))
         rgb = read_rgb(rgb_path)
         if mask_path is not None:
             mask_arr = read_mask(mask_path)
@@ -389,7 +383,8 @@ class RGBDView:
             if mask_arr.dtype != np.bool_:
                 mask_arr = mask_arr > 0
             mask_src = "mask"
-        sources = {"rgb": str(rgb_path), "depth": str(depth_path), "mask": mask_src, "K": f"{cam_path}: cam_K"}
+        k_src = f"{cam_path}: {'cam_K' if cam.format == 'camera.json' else 'intrinsics'}"
+        sources = {"rgb": str(rgb_path), "depth": str(depth_path), "mask": mask_src, "K": k_src}
         pose = None
         pose_path = root / "reference_pose.json"
         if pose_path.is_file():

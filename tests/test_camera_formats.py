@@ -219,3 +219,13 @@ def test_view_folder_without_any_camera_file(tmp_path):
     msg = str(exc.value)
     assert "camera.json: file not found" in msg and all(n in msg for n in CAMERA_FILES[1:])
 
+
+def test_cli_estimate_takes_camera_files(capsys, tmp_path):
+    from cogpose.cli import main
+
+    root = _view_folder(tmp_path)
+    bad = _write(tmp_path, "cam.yaml", "nothing: here\n")
+    code = main(["estimate", "--query", str(root), "--reference", str(root), "--device", "cpu",
+                 "--query-camera", str(bad)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "cam.yaml: no intrinsics found" in err[0] and "ROS CameraInfo" in err[0]

@@ -37,6 +37,7 @@ COMMANDS: dict[str, str] = {
     "score": "cogpose.commands.score",
     "bench": "cogpose.commands.bench",
     "analyze": "cogpose.commands.analyze",
+    "segment": "cogpose.commands.segment",
 }
 
 

@@ -51,6 +51,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="query mask instead of QUERY/mask.png: an image or a COCO-RLE JSON")
     parser.add_argument("--reference-mask", metavar="FILE", default=None,
                         help="reference mask instead of REFERENCE/mask.png: an image or a COCO-RLE JSON")
+    for role in ("query", "reference"):
+        parser.add_argument(f"--{role}-box", metavar="X0,Y0,X1,Y1", default=None,
+                            help=f"segment the {role} object from depth inside this box (pixels, corners inclusive) "
+                                 f"instead of reading a mask (cogpose segment); overrides {role.upper()}/mask.png")
+        parser.add_argument(f"--{role}-point", metavar="U,V", default=None,
+                            help=f"segment the {role} object under this pixel from depth (cogpose segment)")
+        parser.add_argument(f"--{role}-camera", metavar="FILE", default=None,
+                            help=f"{role} intrinsics file instead of the folder's camera.json / camera_info.yaml / "
+                                 "calibration.yaml (ROS CameraInfo and OpenCV YAML/JSON accepted)")
     parser.add_argument("--allow-scale-mismatch", action="store_true",
                         help="only warn when the two clouds differ in size by more than 3x")
     parser.add_argument("--seed", type=int, default=0, help="seed of the point sampling (default 0)")
@@ -106,21 +115,50 @@ def load_mask_file(path: str | Path, shape: tuple[int, int] | None = None) -> np
     return mask
 
 
-def load_view(folder: str | Path, mask_file: str | Path | None = None, role: str = "query"):
-    """Load a view folder (optionally with another mask file) as a validated :class:`RGBDView`."""
+def mask_source(role: str, mask_file: Any = None, box: Any = None, point: Any = None) -> str | None:
+    """What the ``role`` view's mask comes from, for the result JSON (``None``: the folder's ``mask.png``)."""
+    if box is not None:
+        return f"depth segmentation of --{role}-box {box}"
+    if point is not None:
+        return f"depth segmentation of --{role}-point {point}"
+    return str(mask_file) if mask_file else None
+
+
+def load_view(folder: str | Path, mask_file: str | Path | None = None, role: str = "query",
+              camera: str | Path | None = None, box: Any = None, point: Any = None):
+    """Load a view folder (optionally with another mask file, camera file or a box / point prompt) as a validated
+    :class:`RGBDView`. A prompt segments the object from depth (:mod:`cogpose.data.segment`) and replaces
+    ``mask.png``; a prompt together with a mask file is an error."""
     from cogpose.data.views import MIN_MASK_POINTS, RGBDView
 
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: {role} view folder not found")
+    mask_opt = "--mask" if role == "query" else "--reference-mask"
+    if box is not None and point is not None:
+        raise InputError(f"--{role}-box and --{role}-point: give one prompt, not both")
+    if (box is not None or point is not None) and mask_file is not None:
+        raise InputError(f"{mask_opt} {mask_file} and --{role}-{'box' if box is not None else 'point'}: give a mask "
+                         "file or a prompt, not both")
+    if box is not None or point is not None:
+        from cogpose.data.segment import segment_folder
+
+        seg = segment_folder(folder, box=box, point=point, camera=camera, box_name=f"--{role}-box",
+                             point_name=f"--{role}-point")
+        view = RGBDView.from_folder(folder, mask=seg.mask, min_points=0, camera=camera)
+        view.sources["mask"] = mask_source(role, box=box, point=point)
+        return view.validate(min_points=MIN_MASK_POINTS)
     if mask_file is None:
-        return RGBDView.from_folder(folder)
+        if not (folder / "mask.png").is_file():
+            raise InputError(f"{folder / 'mask.png'}: file not found (give {mask_opt} FILE, or segment the object "
+                             f"from depth with --{role}-box X0,Y0,X1,Y1 or --{role}-point U,V)")
+        return RGBDView.from_folder(folder, camera=camera)
     mask_file = Path(mask_file)
     depth_path = folder / "depth.png"
     if not depth_path.is_file():
         raise InputError(f"{depth_path}: file not found")
     mask = load_mask_file(mask_file, _image_size(depth_path))
-    view = RGBDView.from_folder(folder, mask=mask, min_points=0)
+    view = RGBDView.from_folder(folder, mask=mask, min_points=0, camera=camera)
     view.sources["mask"] = str(mask_file)
     return view.validate(min_points=MIN_MASK_POINTS)
 
@@ -256,8 +294,9 @@ def run(args: argparse.Namespace) -> int:
 
     _check_output_paths(args)
     device = resolve_device(args.device)
-    query = load_view(args.query, args.mask, "query")
-    reference = load_view(args.reference, args.reference_mask, "reference")
+    query = load_view(args.query, args.mask, "query", args.query_camera, args.query_box, args.query_point)
+    reference = load_view(args.reference, args.reference_mask, "reference", args.reference_camera,
+                          args.reference_box, args.reference_point)
     T_r_model = None
     pose_source = None
     if args.reference_pose:
@@ -277,8 +316,11 @@ def run(args: argparse.Namespace) -> int:
     t_load = time.perf_counter() - t0
     result = estimator.estimate(query, reference)
     sources = {"query": str(args.query), "reference": str(args.reference),
-               "query_mask": str(args.mask) if args.mask else None,
-               "reference_mask": str(args.reference_mask) if args.reference_mask else None,
+               "query_mask": mask_source("query", args.mask, args.query_box, args.query_point),
+               "reference_mask": mask_source("reference", args.reference_mask, args.reference_box,
+                                             args.reference_point),
+               "query_camera": str(args.query_camera) if args.query_camera else None,
+               "reference_camera": str(args.reference_camera) if args.reference_camera else None,
                "reference_pose_source": pose_source}
     doc = build_result_json(query, reference, result, estimator, device, report, T_r_model, sources)
     doc["timings"].setdefault("load_model", t_load)

@@ -16,13 +16,13 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 @pytest.fixture(scope="module")
 def collection(tmp_path_factory) -> Path:
-    """ROOT/<object>/<view>/: two procedural objects, four views each (two demo pairs), no poses used."""
+    """ROOT/<object>/<view>/: the demo's two objects, four views each (two demo pairs), no poses used."""
     from cogpose.demo_scene import make_demo_pair
 
     root = tmp_path_factory.mktemp("adapt") / "views"
-    for obj in (2, 5):
+    for obj in ("airplane", "procedural"):
         for seed in (0, 1):
-            pair = make_demo_pair(seed=seed, object_index=obj)
+            pair = make_demo_pair(seed=seed, which=obj)
             pair.query.to_folder(root / f"obj{obj}" / f"s{seed}_q")
             pair.reference.to_folder(root / f"obj{obj}" / f"s{seed}_r")
     return root
@@ -47,7 +47,7 @@ def test_folder_cache_has_no_poses_and_pairs_carry_none(collection, tmp_path):
     from cogpose.data.view_cache import CachedPairDataset, build_folder_view_cache, load_view_cache, view_folders
     from cogpose.features import build_backbone
 
-    assert sorted(view_folders(collection)) == ["obj2", "obj5"]
+    assert sorted(view_folders(collection)) == ["objairplane", "objprocedural"]
     out = build_folder_view_cache(collection, build_backbone("xfeat_mnv2").eval(), "xfeat_mnv2", tmp_path / "c",
                                   n_store=128, image_size=112, progress=False)  # fmt: skip
     data = load_view_cache(out)

@@ -34,7 +34,7 @@ def demo():
     pytest.importorskip("cv2")
     from cogpose.demo_scene import make_demo_pair
 
-    return make_demo_pair(seed=0)
+    return make_demo_pair(seed=0, which="procedural")
 
 
 @pytest.fixture()

@@ -128,6 +128,23 @@ def test_adapt_runs_resumes_and_exports(collection, tiny_ckpt, tmp_path):
     assert len(list(csv.DictReader(open(run / "metrics.csv")))) == 3
 
 
+def test_adapt_pseudo_pose_mode(collection, tiny_ckpt, tmp_path):
+    from cogpose.features import build_backbone
+    from cogpose.train.adapt import PSEUDO_POSE_LOSS, adapt, adapt_config, prepare_sources
+
+    run = tmp_path / "run"
+    caches = prepare_sources([collection], run, lambda: build_backbone("xfeat_mnv2").eval(), "xfeat_mnv2",
+                             n_store=256, image_size=112, progress=False)  # fmt: skip
+    cfg = adapt_config(tiny_ckpt, caches, run, steps=1, batch_size=2, pseudo_pose=True,
+                       overrides=["train.progress=false", "train.threads=1", "train.pseudo_pose.min_score=0.0"])
+    assert all(cfg["loss"][k] == v for k, v in PSEUDO_POSE_LOSS.items()) and cfg["train"]["pseudo_pose"]["enabled"]
+    assert adapt(cfg)["step"] == 1
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    assert float(rows[0]["pseudo_accept"]) == 1.0 and rows[0]["rot_err_deg"] in ("nan", "")
+    with pytest.raises(InputError, match="label-free"):  # the paper's unsupervised pose loss with pseudo poses on
+        adapt_config(tiny_ckpt, caches, run, pseudo_pose=True, overrides=["loss.supervised=false"])
+
+
 def test_adapt_refuses_losses_that_need_gt(tiny_ckpt, tmp_path):
     from cogpose.train.adapt import adapt_config
 

@@ -21,6 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=5e-5)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    parser.add_argument("--pseudo-pose", action="store_true",
+                        help="pseudo-pose self-training: the estimator's own verified poses feed the pose, match and "
+                             "overlap terms (no GT either way; see cogpose.train.adapt)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
@@ -52,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     if args.no_progress:
         overrides.append("train.progress=false")
     cfg = adapt_config(ckpt_path, caches, args.run_dir, val=args.val, steps=args.steps, lr=args.lr,
-                       batch_size=args.batch_size, overrides=overrides)
+                       batch_size=args.batch_size, overrides=overrides, pseudo_pose=args.pseudo_pose)
     summary = adapt(cfg, resume=args.resume)
     print(json.dumps({k: summary.get(k) for k in ("step", "max_steps", "interrupted", "wall_s", "run_dir", "exported")},
                      default=str))

@@ -9,7 +9,10 @@ object. Nothing of a pose enters the loss:
   ``T_q_r``;
 * the loss is the paper's unsupervised one (``supervised: false``: Chamfer-RBF pose loss; ``conf_label:
   pseudo``: the pseudo confidence labels ``z = phi_cycl phi_pose phi_sem``; ``gamma_match: 0``: no GT match
-  loss), whatever the checkpoint was trained with; :func:`adapt_config` refuses overrides that would need GT.
+  loss), whatever the checkpoint was trained with; :func:`adapt_config` refuses overrides that would need GT;
+* or, with ``pseudo_pose=True`` (``--pseudo-pose``), pseudo-pose self-training (``train.pseudo_pose``): the
+  estimator's hypotheses + verification + ICP on the current plans give a pose per pair, and the pairs it
+  verifies well train the point-wise pose, match and overlap terms with it (the pairs still carry no GT).
 
 Optional validation shards (``val``) with GT poses are read for monitoring only, as in training.
 
@@ -38,6 +41,9 @@ __all__ = ["prepare_sources", "adapt_config", "adapt", "UNSUPERVISED_LOSS"]
 
 #: the loss entries that make a run label-free (forced on top of the checkpoint's loss conf)
 UNSUPERVISED_LOSS: dict[str, Any] = {"supervised": False, "gamma_match": 0.0, "conf_label": "pseudo"}
+#: ``pseudo_pose=True``: the same terms as the supervised recipe, fed by the estimator's own verified poses
+#: (``train.pseudo_pose``: no GT exists in the batch, ``ignore_poses`` removes it), see configs/train_cpu_unsup.yaml
+PSEUDO_POSE_LOSS: dict[str, Any] = {"supervised": True, "gamma_match": 1.0, "conf_label": "gt_overlap"}
 
 
 def _kind(path: Path) -> str:
@@ -102,6 +108,7 @@ def adapt_config(
     lr: float = 5e-5,
     batch_size: int = 8,
     overrides: Sequence[str] = (),
+    pseudo_pose: bool = False,
 ) -> dict[str, Any]:
     """The trainer config of an adaptation run: the checkpoint's network, backbone, point counts and loss
     weights, the unsupervised loss (:data:`UNSUPERVISED_LOSS`), label-free pairs of ``caches``, warm start from
@@ -121,7 +128,7 @@ def adapt_config(
         "run": {"dir": str(run_dir), "seed": 0},
         "backbone": {"name": ckpt["backbone"], **dict(ckpt.get("backbone_opts") or {})},
         "model": dict(ckpt["model_conf"]),
-        "loss": deep_merge(loss, UNSUPERVISED_LOSS),
+        "loss": deep_merge(loss, PSEUDO_POSE_LOSS if pseudo_pose else UNSUPERVISED_LOSS),
         "data": {
             "train": [str(c) for c in caches], "val": [str(v) for v in val], "num_workers": 0,
             "reader": {"n_fine": int(meta.get("n_fine", 1024)), "n_coarse": int(meta.get("n_coarse", 256))},
@@ -132,6 +139,7 @@ def adapt_config(
             "device": "auto", "init_from": str(path), "max_steps": int(steps), "lr": float(lr), "batch_size": int(batch_size),
             "warmup_steps": min(20, max(int(steps) // 10, 1)), "schedule": "cosine", "min_lr_ratio": 0.1,
             "ckpt_every": 50, "keep_last": 2, "val_every": max(int(steps) // 2, 1), "val_pairs": 64, "precision": "fp32",
+            "pseudo_pose": {"enabled": bool(pseudo_pose)},
         },
     })  # fmt: skip
     cfg = apply_overrides(cfg, list(overrides))
@@ -142,7 +150,9 @@ def adapt_config(
 
 def _check_label_free(cfg: dict[str, Any]) -> None:
     loss, cache = cfg["loss"], cfg["data"]["cache"]
-    bad = [f"loss.{k}={loss.get(k)!r}" for k, v in UNSUPERVISED_LOSS.items() if loss.get(k) != v]
+    # with pseudo-pose self-training the pose-reading terms read the estimator's pose (no GT is in the batch)
+    want = PSEUDO_POSE_LOSS if (cfg["train"].get("pseudo_pose") or {}).get("enabled") else UNSUPERVISED_LOSS
+    bad = [f"loss.{k}={loss.get(k)!r}" for k, v in want.items() if loss.get(k) != v]
     if not cache.get("ignore_poses") or not cache.get("enabled"):
         bad.append("data.cache.ignore_poses / data.cache.enabled must stay true")
     if bad:

@@ -8,16 +8,19 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 VARIANTS=${VARIANTS:-"A4 S4 U4 C4 D4"}
+STEPS=${STEPS:-300}          # train.max_steps of every variant (cpu_short.yaml: 300)
+RUNS=${RUNS:-runs/ablations}
+OUT=${OUT:-out/ablations}
 methods=""
 for v in $VARIANTS; do
     delta=$(ls configs/ablations/${v}_*.yaml | head -1)
-    run=runs/ablations/$v
+    run=$RUNS/$v
     if [ ! -f $run/final.pt ]; then
         $PY -m cogpose train --config configs/train_cpu_unsup.yaml --config configs/ablations/cpu_short.yaml \
-            --config "$delta" --run-dir $run train.progress=false train.threads=1 --resume
+            --config "$delta" --run-dir $run train.progress=false train.threads=1 train.max_steps=$STEPS --resume
         $PY -m cogpose train --config configs/train_cpu_unsup.yaml --run-dir $run --export $run/final.pt
     fi
     methods="$methods,cog@$run/final.pt:pipeline=paper"
 done
 $PY benchmarks/bench_wide.py --shards data/wide/val --per-bin 40 --bins 0-30,30-60 --ycbv '' --threads 1 \
-    --out out/ablations --methods "cog_untrained:pipeline=paper${methods}"
+    --out $OUT --methods "cog_untrained:pipeline=paper${methods}"

@@ -263,3 +263,18 @@ def test_shipped_checkpoints_load_by_name():
     assert est.checkpoint.endswith(f"{names[0]}.pt")
     with pytest.raises(CheckpointError, match="shipped checkpoint name"):
         PoseEstimator.from_pretrained("no_such_model")
+
+
+def test_unsupervised_checkpoint_is_shipped_label_free():
+    """cog_unsupervised loads by name; its recorded recipe trained from random weights with GT in no loss."""
+    from cogpose.estimator import load_checkpoint, resolve_checkpoint, shipped_checkpoints
+
+    if "cog_unsupervised" not in shipped_checkpoints():
+        pytest.skip("no cog_unsupervised checkpoint in this installation")
+    path = resolve_checkpoint("cog_unsupervised")
+    meta = load_checkpoint(path)["meta"]
+    assert not meta["train"].get("init_from")  # no warm start from a GT-trained checkpoint
+    assert meta["train"]["pseudo_pose"]["enabled"]  # the pose-reading loss terms read the estimator's poses
+    assert meta["loss"]["gamma_match"] > 0 and meta["loss"]["conf_label"] == "gt_overlap"
+    est = PoseEstimator.from_pretrained("cog_unsupervised", device="cpu")
+    assert est.checkpoint.endswith("cog_unsupervised.pt") and est.n_fine == meta["n_fine"]

@@ -345,14 +345,14 @@ class CachedPairDataset(IterableDataset):
             idx = np.nonzero((obj == o) & ok)[0]
             if len(idx) < 2:
                 continue
-            Ro = R[idx]
-            tr = np.einsum("aij,bij->ab", Ro, Ro)  # trace(R_a R_b^T)
-            ang = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
             a, b = np.triu_indices(len(idx), 1)
-            if self.ignore_poses:  # one list of all pairs, in the first bin
+            if self.ignore_poses:  # one list of all pairs, in the first bin (always allowed by _draw)
                 pairs = np.stack([idx[a], idx[b]], 1)
                 self.by_obj_bin[int(o)] = [pairs] + [pairs[:0]] * (len(ROTATION_BINS) - 1)
                 continue
+            Ro = R[idx]
+            tr = np.einsum("aij,bij->ab", Ro, Ro)  # trace(R_a R_b^T)
+            ang = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
             lists = []
             for lo, hi in ROTATION_BINS:
                 sel = (ang[a, b] >= lo) & (ang[a, b] < hi)
@@ -382,8 +382,6 @@ class CachedPairDataset(IterableDataset):
     def _draw(self, rng: np.random.Generator, index: int) -> tuple[int, int]:
         max_deg = self.max_deg_at(index)
         allowed = np.array([hi <= max_deg + 1e-6 or lo == 0.0 for lo, hi in ROTATION_BINS])
-        if self.ignore_poses:
-            allowed = np.array([k == 0 for k in range(len(ROTATION_BINS))])
         for _ in range(100):
             o = self.objects[int(rng.integers(len(self.objects)))]
             lists = self.by_obj_bin[o]

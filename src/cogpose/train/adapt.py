@@ -122,7 +122,7 @@ def adapt_config(
     path = resolve_checkpoint(checkpoint)
     ckpt = load_checkpoint(path)
     meta = dict(ckpt.get("meta") or {})
-    loss = {k: v for k, v in dict(meta.get("loss") or {}).items()}
+    loss = dict(meta.get("loss") or {})
     cfg = default_config()
     cfg = deep_merge(cfg, {
         "run": {"dir": str(run_dir), "seed": 0},

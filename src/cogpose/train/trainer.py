@@ -306,19 +306,20 @@ class Trainer:
         if t.get("init_from") and not self.resume:
             self._init_from(model, str(t["init_from"]))
         self.model = model
+        bname = str(self.cfg["backbone"].get("name", "xfeat_mnv2"))
         self._pseudo = None
-        pp = dict(t.get("pseudo_pose") or {})
-        if pp.get("enabled"):
+        # an override may replace the whole section: missing entries keep their defaults
+        pp = {**TRAIN_DEFAULTS["train"]["pseudo_pose"], **dict(t.get("pseudo_pose") or {})}
+        if pp["enabled"]:
             from cogpose.estimator import PoseEstimator
 
             # the estimator only lends its hypotheses + verification (_post) to the training model's outputs
             self._pseudo = PoseEstimator(
-                model, self.backbone, device=self.device, backbone_name=str(self.cfg["backbone"].get("name")),
-                post={"polish": bool(pp.get("polish", True)), "n_hypotheses": int(pp.get("n_hypotheses", 128))}, seed=seed,
+                model, self.backbone, device=self.device, backbone_name=bname,
+                post={"polish": bool(pp["polish"]), "n_hypotheses": int(pp["n_hypotheses"])}, seed=seed,
             )  # fmt: skip
-            self._pseudo_min = float(pp.get("min_score", 0.3))
+            self._pseudo_min = float(pp["min_score"])
         self.optimizer = make_optimizer(model, t)
-        bname = str(self.cfg["backbone"].get("name", "xfeat_mnv2"))
         self.stream = PairStream(
             self.cfg["data"], "train", self.micro_bs, self.dist.rank, world, seed,
             pin_memory=self.device.type == "cuda", backbone_name=bname,
@@ -523,18 +524,18 @@ class Trainer:
         for side in ("q", "r"):  # the ICP polish runs on the pair's own points when there are no denser ones
             post_batch.setdefault(f"{side}_dense", batch[f"{side}_points"])
             post_batch.setdefault(f"{side}_dense_valid", batch[f"{side}_valid"])
+        from cogpose.geometry.transforms import make_transform
+
         with torch.no_grad():
             R_rq, t_rq, score, _ = self._pseudo._post(out, post_batch, None)
-            R_qr = R_rq.transpose(-1, -2)
-            T = torch.eye(4, dtype=torch.float64, device=R_rq.device).repeat(R_rq.shape[0], 1, 1)
-            T[:, :3, :3], T[:, :3, 3] = R_qr, -(R_qr @ t_rq.unsqueeze(-1)).squeeze(-1)
+            R_qr, t_qr = rq_to_qr(R_rq, t_rq)
         accept = score >= self._pseudo_min
         loss_batch = {k: v for k, v in batch.items() if k not in ("T_q_r", "has_gt")}
-        loss_batch["T_q_r"] = T.float()
+        loss_batch["T_q_r"] = make_transform(R_qr, t_qr).float()
         loss_batch["has_gt"] = accept
         terms = {"pseudo_score": float(score.mean()), "pseudo_accept": float(accept.float().mean())}
         if "T_q_r" in batch:
-            rot, _ = pose_errors(R_qr.float(), T[:, :3, 3].float(), batch["T_q_r"])
+            rot, _ = pose_errors(R_qr.float(), t_qr.float(), batch["T_q_r"])
             terms["pseudo_err_deg"] = float(rot.mean())
             if bool(accept.any()):
                 terms["pseudo_err_accepted_deg"] = float(rot[accept].mean())

@@ -1,46 +1,68 @@
-"""Training throughput on this CPU: the shipped recipe's streaming path vs the view-cache fast path, side by side.
+"""Training throughput on this CPU: the old streaming path vs the view-cache fast path, side by side in one run.
 
     .venv/bin/python benchmarks/bench_train_throughput.py --shards data/wide/train --steps 30 --threads 1
 
-Both runs use the same network (configs/train_cpu_ship.yaml: small_conf, batch 8, 512 / 128 points, supervised
-losses + GT correspondence loss), the same shards and the same number of torch threads, one after the other in one
-process:
+Every row trains the shipped recipe's network and losses (``configs/train_cpu_wide.yaml``: small_conf, global
+batch 8, 512 / 128 points, supervised losses + GT correspondence loss, GT-overlap confidence labels) on the same
+shards with the same number of torch threads per process, one row after the other:
 
-* ``stream``: the old path: ``ShardPairDataset`` decodes images, back-projects, samples and crops every pair in a
-  DataLoader worker, and the frozen backbone runs at every step;
-* ``cache``: ``data.cache``: pairs are drawn from the per-view cache (``cogpose cache-views``), no image decoding and
-  no backbone pass.
+* ``stream``: the old path: ``ShardPairDataset`` decodes images, back-projects, samples and crops every pair in
+  one DataLoader worker process, and the frozen backbone runs at every step in the training process;
+* ``cache``: ``data.cache``: pairs are drawn from the per-view cache (``cogpose cache-views``), no image decoding
+  and no backbone pass, one process;
+* ``cache x N ranks`` (``--ranks N``, default 2): the cache path data-parallel over ``N`` CPU processes
+  (``torchrun``, gloo, the same global batch of 8 split over the ranks: the recipe and its optimisation are
+  unchanged). On a 2-core machine this is how the fast path uses both cores; the stream path already occupies
+  two (its loader worker and the training process).
 
 Reports training pairs per second (median over the steps after ``--warmup``), the time per step split into data
-wait and compute, and the ratio.
+wait and compute, and the ratios to ``stream``. Wall-clock numbers depend on what else runs on the machine: run it
+on a quiet machine, or read only the ratios of one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
+RECIPE = REPO / "configs" / "train_cpu_wide.yaml"
 
 
-def run(kind: str, shards: str, steps: int, threads: int, extra: list[str]) -> dict:
+def _overrides(kind: str, shards: str, steps: int, threads: int) -> list[str]:
+    over = [f"data.train=[{shards}]", "data.val=[]", f"train.max_steps={steps}", f"train.threads={threads}",
+            "train.progress=false", "train.ckpt_every=0", "train.val_every=0", "train.tensorboard=false",
+            "data.reader.max_rotation_deg=null", "train.init_from=null"]  # fmt: skip
+    if kind == "stream":
+        over += ["data.cache.enabled=false", "data.num_workers=1"]
+    else:
+        over += ["data.cache.enabled=true", "data.num_workers=0"]
+    return over
+
+
+def run(kind: str, shards: str, steps: int, threads: int, ranks: int = 1) -> dict:
+    """Train ``steps`` steps of the recipe in a temporary run directory -> its metrics columns."""
     from cogpose.train.logging import read_metrics
     from cogpose.train.trainer import load_run_config, train
 
-    over = [f"data.train=[{shards}]", "data.val=[]", f"train.max_steps={steps}", f"train.threads={threads}",
-            "train.progress=false", "train.ckpt_every=0", "train.val_every=0", "train.tensorboard=false",
-            "data.reader.max_rotation_deg=null"]  # fmt: skip
-    if kind == "cache":
-        over += ["data.cache.enabled=true", "data.num_workers=0"]
+    over = _overrides(kind, shards, steps, threads)
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = load_run_config(REPO / "configs" / "train_cpu_ship.yaml", over + [f"run.dir={tmp}"] + extra)
-        train(cfg, tmp)
-        m = read_metrics(Path(tmp) / "metrics.csv")
-    return m
+        if ranks == 1:
+            cfg = load_run_config(RECIPE, over + [f"run.dir={tmp}"])
+            train(cfg, tmp)
+        else:
+            env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+            cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}",
+                   "-m", "cogpose", "train", "--config", str(RECIPE), "--run-dir", tmp, *over]  # fmt: skip
+            subprocess.run(cmd, check=True, env=env, cwd=REPO, stdout=subprocess.DEVNULL)
+        return read_metrics(Path(tmp) / "metrics.csv")
 
 
 def main() -> None:
@@ -48,24 +70,29 @@ def main() -> None:
     ap.add_argument("--shards", default="data/wide/train")
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    ap.add_argument("--ranks", type=int, default=2, help="processes of the data-parallel cache row (0: no such row)")
     args = ap.parse_args()
+    torch.set_num_threads(args.threads)
     rows = {}
-    for kind in ("stream", "cache"):
-        m = run(kind, args.shards, args.steps, args.threads, [])
+    kinds = [("stream", 1), ("cache", 1)] + ([(f"cache x {args.ranks} ranks", args.ranks)] if args.ranks > 1 else [])
+    for name, ranks in kinds:
+        m = run(name.split()[0], args.shards, args.steps, args.threads, ranks)
         sl = slice(args.warmup, None)
-        rows[kind] = {
+        rows[name] = {
             "pairs_per_s": statistics.median(m["pairs_per_s"][sl]),
             "step_s": statistics.median(m["time_step_s"][sl]),
             "data_s": statistics.median(m["time_data_s"][sl]),
         }
-        print(f"{kind}: {rows[kind]['pairs_per_s']:.2f} pairs/s, {rows[kind]['step_s']:.3f} s/step "
-              f"({rows[kind]['data_s']:.3f} s of it waiting for data)", flush=True)
-    ratio = rows["cache"]["pairs_per_s"] / rows["stream"]["pairs_per_s"]
-    print("\n| path | training pairs / s | s / step | of which data wait (s) |\n|---|---|---|---|")
+        r = rows[name]
+        print(f"{name}: {r['pairs_per_s']:.2f} pairs/s, {r['step_s']:.3f} s/step ({r['data_s']:.3f} s of it waiting "
+              "for data)", flush=True)
+    base = rows["stream"]["pairs_per_s"]
+    print("\n| path | training pairs / s | s / step | of which data wait (s) | vs stream |\n|---|---|---|---|---|")
     for k, r in rows.items():
-        print(f"| {k} | {r['pairs_per_s']:.2f} | {r['step_s']:.3f} | {r['data_s']:.3f} |")
-    print(f"\nratio cache / stream: {ratio:.2f}x ({args.steps} steps each, {args.threads} thread(s), batch 8, 512/128 points)")
+        print(f"| {k} | {r['pairs_per_s']:.2f} | {r['step_s']:.3f} | {r['data_s']:.3f} | {r['pairs_per_s'] / base:.2f}x |")
+    print(f"\n({args.steps} steps each, {args.threads} torch thread(s) per process, global batch 8, 512/128 points, "
+          f"recipe {RECIPE.relative_to(REPO)})")
 
 
 if __name__ == "__main__":

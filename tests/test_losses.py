@@ -232,8 +232,9 @@ def test_gt_match_loss_is_off_by_default_and_trains_the_matching():
     j = torch.cdist(P_gt, Q).argmin(-1)
     good = torch.full(st["log_plan"].shape, -30.0)
     good.scatter_(2, j.unsqueeze(-1), 0.0)
-    st_good = {**st, "log_plan": good}
-    st_uniform = {**st, "log_plan": torch.zeros_like(good)}
+    # a replaced plan: drop the model's cached log M (the loss then derives them from log_plan)
+    st_good = {**st, "log_plan": good, "log_M_pq": None, "log_M_qp": None}
+    st_uniform = {**st, "log_plan": torch.zeros_like(good), "log_M_pq": None, "log_M_qp": None}
     lg = _gt_match_loss(st_good, P, Q, st["valid_p"], st["valid_q"], gt, None, 0.05)
     lu = _gt_match_loss(st_uniform, P, Q, st["valid_p"], st["valid_q"], gt, None, 0.05)
     assert lu > math.log(P.shape[1]) * 0.9 and lg < lu / 2

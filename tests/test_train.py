@@ -340,3 +340,22 @@ def test_export_for_inference_loads_in_the_estimator(tiny_shards, tmp_path):
         assert torch.equal(v.cpu(), ck["model"][k]), k
     again = export_for_inference(run, tmp_path / "again.pt")  # from a run folder
     assert torch.load(again, weights_only=False)["meta"]["train_step"] == 2
+
+
+def test_trainable_prefixes_freeze_the_rest(tiny_shards, tmp_path):
+    from cogpose.errors import InputError
+    from cogpose.train.trainer import Trainer
+
+    cfg = tiny_config(tiny_shards, tmp_path / "run", "train.max_steps=3", "train.lr=1e-2", "train.val_every=0",
+                      "data.val=[]", "train.trainable=[fine.conf_head]")
+    t = Trainer(cfg, tmp_path / "run")
+    t._setup()
+    before = {k: v.detach().clone() for k, v in t.model.state_dict().items()}
+    t._run()
+    after = t.model.state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith("fine.conf_head.") for k in moved), sorted(moved)
+    # a prefix that names nothing is an error, not a silently frozen model
+    bad = tiny_config(tiny_shards, tmp_path / "run2", "train.trainable=[fine.confhead]")
+    with pytest.raises(InputError, match="fine.confhead"):
+        Trainer(bad, tmp_path / "run2")._setup()

@@ -162,7 +162,7 @@ def _stage_losses(stage, conf, gt, has_gt):
     # pose: Chamfer RBF (Eqs. 6-7); ||P_i - Q_pred_j|| = ||P_pred_i - Q_j|| for a rigid motion
     P_pred = P @ R.transpose(-1, -2) + t.unsqueeze(1)
     d2 = pairwise_sq_dist(P_pred, Q)
-    d2 = d2.masked_fill(~vq[:, None, :], _BIG).masked_fill(~vp[:, :, None], _BIG)
+    d2 = d2.masked_fill(~(vp[:, :, None] & vq[:, None, :]), _BIG)  # one pass over [B, N, M]
     phi_pose_p = torch.exp(-ag * d2.min(-1).values)
     phi_pose_q = torch.exp(-ag * d2.min(-2).values)
     if conf["supervised"] and gt is not None:
@@ -238,18 +238,23 @@ def _gt_sq_dist(P, Q, vp, vq, gt) -> torch.Tensor:
     """Squared distances ``[B, N, M]`` of the GT-moved query points to the reference points (invalid = big)."""
     R_gt, t_gt = gt
     d2 = pairwise_sq_dist(P @ R_gt.transpose(-1, -2) + t_gt.unsqueeze(1), Q)  # query points in the reference frame
-    return d2.masked_fill(~vq[:, None, :], _BIG).masked_fill(~vp[:, :, None], _BIG)
+    return d2.masked_fill(~(vp[:, :, None] & vq[:, None, :]), _BIG)  # one pass over [B, N, M]
 
 
 def _gt_match_loss(stage, P, Q, vp, vq, gt, has_gt, radius: float, d2: torch.Tensor | None = None) -> torch.Tensor:
     """Mean ``-log M[i, j*(i)]`` over points whose GT-transformed position has a neighbour ``j*`` within
     ``radius`` in the other cloud (both directions; rows without GT or without a match are ignored).
-    ``d2``: :func:`_gt_sq_dist` when already computed."""
+    ``d2``: :func:`_gt_sq_dist` when already computed. ``log M`` is the stage's ``log_M_pq`` / ``log_M_qp`` when
+    present (the model's, which belong to its ``log_plan``; drop them when replacing ``log_plan``), else derived
+    from ``log_plan``."""
     if d2 is None:
         d2 = _gt_sq_dist(P, Q, vp, vq, gt)
-    lp = stage["log_plan"].float()
-    log_M_pq = lp.log_softmax(-1)
-    log_M_qp = lp.transpose(1, 2).log_softmax(-1)
+    log_M_pq, log_M_qp = stage.get("log_M_pq"), stage.get("log_M_qp")
+    if log_M_pq is None or log_M_qp is None:  # argmax / softmax modes (and stage dicts from elsewhere)
+        lp = stage["log_plan"].float()
+        log_M_pq = lp.log_softmax(-1)
+        log_M_qp = lp.transpose(1, 2).log_softmax(-1)
+    log_M_pq, log_M_qp = log_M_pq.float(), log_M_qp.float()
     hg = torch.ones(P.shape[0], dtype=torch.bool, device=P.device) if has_gt is None else has_gt
     out = P.sum() * 0
     n = 0

@@ -163,6 +163,10 @@ def pairwise_sq_dist(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Squared Euclidean distances ``[B, N, D] x [B, M, D] -> [B, N, M]`` (clamped at 0)."""
     xx = (x * x).sum(-1, keepdim=True)
     yy = (y * y).sum(-1).unsqueeze(-2)
+    if x.ndim == 3 and y.ndim == 3:
+        # |x|^2 + |y|^2 - 2 x.y in one fused product-accumulate (3 passes over [B, N, M] instead of 5: this sits
+        # in the training losses and the kNN of every forward)
+        return torch.baddbmm(xx + yy, x, y.transpose(-1, -2), alpha=-2).clamp_min_(0)
     d = xx + yy - 2 * x @ y.transpose(-1, -2)
     return d.clamp_min(0)
 

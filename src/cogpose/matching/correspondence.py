@@ -38,6 +38,10 @@ class Correspondence(NamedTuple):
     log_plan: torch.Tensor  # [B, N, M] (for argmax/softmax: the row-normalised log scores)
     w_p: torch.Tensor  # [B, N] target marginals / pose weights
     w_q: torch.Tensor  # [B, M]
+    # log M_pq [B, N, M] / log M_qp [B, M, N] of the OT modes, kept for the losses (None for argmax / softmax):
+    # the GT match loss needs exactly these, and recomputing them costs two [B, N, M] log-softmax passes + backward
+    log_M_pq: torch.Tensor | None = None
+    log_M_qp: torch.Tensor | None = None
 
 
 def _masked(log_K, valid_p, valid_q):
@@ -124,9 +128,11 @@ def soft_correspondence(
         # matchability: mass sent to real points, normalised to mean 1 over valid points
         w_p = normalized_marginals(log_plan.exp().sum(-1), valid_p)
         w_q = normalized_marginals(log_plan.exp().sum(-2), valid_q)
-    M_pq = log_plan.log_softmax(-1).exp()
-    M_qp = log_plan.transpose(1, 2).log_softmax(-1).exp()
-    return Correspondence(M_pq, M_qp, log_plan, w_p, w_q)
+    log_M_pq = log_plan.log_softmax(-1)
+    # column-normalised along dim 1, then viewed as [B, M, N]: the same values as transpose(1, 2).log_softmax(-1)
+    # without the strided softmax over a transposed view (~1.5x slower forward + backward on CPU)
+    log_M_qp = log_plan.log_softmax(1).transpose(1, 2)
+    return Correspondence(log_M_pq.exp(), log_M_qp.exp(), log_plan, w_p, w_q, log_M_pq, log_M_qp)
 
 
 def soft_matches(M: torch.Tensor, X: torch.Tensor) -> torch.Tensor:

@@ -64,7 +64,8 @@ def log_sinkhorn(
     log_K = _float(log_K)
     dtype = log_K.dtype
     w_row, w_col = w_row.to(dtype), w_col.to(dtype)
-    if valid_row is not None or valid_col is not None:
+    all_valid = (valid_row is None or bool(valid_row.all())) and (valid_col is None or bool(valid_col.all()))
+    if not all_valid:  # (no [B, N, M] masking pass when nothing is padded, the usual case in training)
         vr = torch.ones(B, N, dtype=torch.bool, device=log_K.device) if valid_row is None else valid_row
         vc = torch.ones(B, M, dtype=torch.bool, device=log_K.device) if valid_col is None else valid_col
         mask = vr.unsqueeze(-1) & vc.unsqueeze(-2)
@@ -75,8 +76,9 @@ def log_sinkhorn(
     log_wc = w_col.clamp_min(_TINY).log()
     u = torch.zeros(B, N, dtype=dtype, device=log_K.device)
     v = torch.zeros(B, M, dtype=dtype, device=log_K.device)
-    for _ in range(iters):
-        u = log_wr - torch.logsumexp(log_K + v.unsqueeze(1), dim=2)
+    for it in range(iters):
+        # v = 0 before the first update: log_K itself, without a [B, N, M] addition
+        u = log_wr - torch.logsumexp(log_K if it == 0 else log_K + v.unsqueeze(1), dim=2)
         v = log_wc - torch.logsumexp(log_K + u.unsqueeze(2), dim=1)
     return log_K + u.unsqueeze(2) + v.unsqueeze(1)
 

@@ -2,8 +2,8 @@
 
 * :class:`GeometricSelfAttention` - GeoTransformer's RPE self-attention:
   ``a_ij = softmax_j((q_i . k_j + q_i . W_p r_ij) / sqrt(d_h))``, values from the features only. With the
-  embedding in factored form ``r_ij = W_d s_d[i,j] + W_a s_a[i,j] + b`` the position term is computed as
-  ``((W_p W_d)^T q_i) . s_d[i,j] + ((W_p W_a)^T q_i) . s_a[i,j]`` (the bias term ``q_i . W_p b`` is constant
+  embedding in factored form ``r_ij = W_d s_d[i,j] + W_a s_a[i,j] + b = W s[i,j] + b`` (``W = [W_d | W_a]``,
+  ``s = [s_d | s_a]``) the position term is computed as ``((W_p W)^T q_i) . s[i,j]`` (the bias term ``q_i . W_p b`` is constant
   over ``j`` and cancels in the softmax), so neither ``r`` nor a per-layer ``[B, H, N, N, d_h]`` tensor is
   formed; the parameter-free sinusoids are shared by all layers.
 * :class:`CrossAttention` - plain multi-head attention from one cloud to the other.
@@ -69,12 +69,9 @@ class GeometricSelfAttention(nn.Module):
         dh = D // self.h
         Wp = self.p.weight.view(self.h, dh, D)  # [H, d_h, d]
         if isinstance(r, FactoredEmbedding):
-            A_d = torch.einsum("hcd,de->hce", Wp, r.W_d).to(q.dtype)  # [H, d_h, e]
-            A_a = torch.einsum("hcd,de->hce", Wp, r.W_a).to(q.dtype)
-            q_d = torch.einsum("bhnc,hce->bhne", q, A_d)  # [B, H, N, e]
-            q_a = torch.einsum("bhnc,hce->bhne", q, A_a)
-            bias = torch.einsum("bhne,bnme->bhnm", q_d, r.s_d.to(q.dtype))
-            bias = bias + torch.einsum("bhne,bnme->bhnm", q_a, r.s_a.to(q.dtype))
+            A = torch.einsum("hcd,de->hce", Wp, r.W).to(q.dtype)  # [H, d_h, 2e]
+            q_s = torch.einsum("bhnc,hce->bhne", q, A)  # [B, H, N, 2e]
+            bias = torch.einsum("bhne,bnme->bhnm", q_s, r.s.to(q.dtype))
         else:  # materialised r [B, N, N, d]
             q_r = torch.einsum("bhnc,hcd->bhnd", q, Wp.to(q.dtype))
             bias = torch.einsum("bhnd,bnmd->bhnm", q_r, r.to(q.dtype))

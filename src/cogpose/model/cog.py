@@ -171,7 +171,7 @@ class CoarsePhase(nn.Module):
         if self.feat_in is not None:
             h_p = h_p + self.feat_in(F_p.to(h_p.dtype))
             h_q = h_q + self.feat_in(F_q.to(h_q.dtype))
-        r_p, r_q = self.embedding.factored(*sin_p), self.embedding.factored(*sin_q)
+        r_p, r_q = self.embedding.factored(sin_p), self.embedding.factored(sin_q)
         for self_l, cross_l in zip(self.self_layers, self.cross_layers):
             h_p, h_q = self_l(h_p, r=r_p, key_valid=vp), self_l(h_q, r=r_q, key_valid=vq)
             # symmetric update (both directions read the features before the block; GeoTransformer is sequential)
@@ -216,7 +216,7 @@ class FinePhase(nn.Module):
         svp, svq = _gather(vp, idx_p), _gather(vq, idx_q)
         if self.embedding is not None:
             # the sparse set is the coarse FPS subset: its (rigid-invariant) sinusoids are shared with the coarse phase
-            r_p, r_q = self.embedding.factored(*sin_p), self.embedding.factored(*sin_q)
+            r_p, r_q = self.embedding.factored(sin_p), self.embedding.factored(sin_q)
         else:
             r_p = r_q = None
         for self_l, cross_l, dense_l in zip(self.self_layers, self.cross_layers, self.dense_layers):
@@ -265,6 +265,7 @@ class COG(nn.Module):
         return {
             "R": ali.R, "t": ali.t, "M_pq": corr.M_pq, "M_qp": corr.M_qp, "log_plan": corr.log_plan,
             "ot_w_p": corr.w_p, "ot_w_q": corr.w_q, "w_p": w_p, "w_q": w_q,
+            "log_M_pq": corr.log_M_pq, "log_M_qp": corr.log_M_qp,
         }  # fmt: skip
 
     @staticmethod
@@ -445,7 +446,7 @@ def pose_score(stage: Mapping[str, torch.Tensor], alpha: float = 60.0) -> torch.
         Pp = P @ R.transpose(-1, -2) + t.unsqueeze(1)
         d2 = pairwise_sq_dist(Pp, Q)  # [B, N, M]
     big = torch.finfo(d2.dtype).max / 4
-    d2 = d2.masked_fill(~vq[:, None, :], big).masked_fill(~vp[:, :, None], big)
+    d2 = d2.masked_fill(~(vp[:, :, None] & vq[:, None, :]), big)  # one pass over [B, N, M]
     phi_p = torch.exp(-alpha * d2.min(-1).values.clamp(max=1e4))
     phi_q = torch.exp(-alpha * d2.min(-2).values.clamp(max=1e4))
     sp = (stage["c_p"].float() * phi_p * vp).sum(-1) / vp.sum(-1).clamp_min(1)

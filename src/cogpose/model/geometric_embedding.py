@@ -44,15 +44,16 @@ __all__ = [
 class FactoredEmbedding(NamedTuple):
     """The structure embedding kept in factored form ``r_ij = W_d s_d[i, j] + W_a s_a[i, j] (+ bias)``.
 
-    ``s_d, s_a [B, N, N, e]`` are parameter-free sinusoids (no gradient), ``W_d, W_a [d, e]`` the shared
-    projections. :class:`cogpose.model.attention.GeometricSelfAttention` contracts the query with ``W_p W_d``
-    first, so ``r`` itself is never formed and nothing of size ``[B, N, N, d]`` is kept for backward.
+    ``s = [s_d | s_a]  [B, N, N, 2e]``: the parameter-free distance and angle sinusoids side by side (no
+    gradient); ``W = [W_d | W_a]  [d, 2e]`` the shared projections, so ``r_ij = W s[i, j]``.
+    :class:`cogpose.model.attention.GeometricSelfAttention` contracts the query with ``W_p W`` first, so ``r``
+    itself is never formed and nothing of size ``[B, N, N, d]`` is kept for backward. Keeping both halves in one
+    tensor makes the position term one batched product per layer (forward and backward) instead of two: the
+    products are small (``[H, 2e] x [2e, N]`` per point), so their count is what costs on a CPU.
     """
 
-    s_d: torch.Tensor
-    s_a: torch.Tensor
-    W_d: torch.Tensor
-    W_a: torch.Tensor
+    s: torch.Tensor
+    W: torch.Tensor
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -116,8 +117,8 @@ class GeometricStructureEmbedding(nn.Module):
         self.proj_a = nn.Linear(emb_dim, dim)
 
     @torch.no_grad()
-    def sinusoids(self, points: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Parameter-free part: ``(s_d [B, N, N, d], mean_l s_a [B, N, N, d])`` (no gradient needed)."""
+    def sinusoids(self, points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Parameter-free part ``s = [s_d | mean_l s_a]  [B, N, N, 2e]`` (no gradient needed)."""
         points = points.float()
         B, N, _ = points.shape
         ref = points.unsqueeze(1) - points.unsqueeze(2)  # [B, N(i), N(j), 3] = p_j - p_i
@@ -134,17 +135,20 @@ class GeometricStructureEmbedding(nn.Module):
             angle = torch.atan2(cross, dot)  # [B, N, N] in [0, pi]
             s_a += self.embedding(angle * self.factor_a)
         s_a /= k
-        return s_d, s_a
+        # built contiguous and joined once (writing the sinusoids into strided halves is ~2x slower on CPU)
+        return torch.cat([s_d, s_a], dim=-1)
 
-    def factored(self, s_d: torch.Tensor, s_a: torch.Tensor) -> FactoredEmbedding:
-        """Wrap precomputed sinusoids (which may be shared between modules) with this module's projections."""
-        return FactoredEmbedding(s_d, s_a, self.proj_d.weight, self.proj_a.weight)
+    def factored(self, s: torch.Tensor) -> FactoredEmbedding:
+        """Wrap precomputed sinusoids ``s [B, N, N, 2e]`` (which may be shared between modules) with this module's
+        projections."""
+        return FactoredEmbedding(s, torch.cat([self.proj_d.weight, self.proj_a.weight], dim=1))
 
     def forward(self, points: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         """Materialised embedding ``r [B, N, N, d]`` (for inspection and tests; the model uses :meth:`factored`)."""
-        s_d, s_a = self.sinusoids(points, valid)
+        s = self.sinusoids(points, valid)
+        e = self.embedding.dim
         dtype = self.proj_d.weight.dtype
-        return self.proj_d(s_d.to(dtype)) + self.proj_a(s_a.to(dtype))
+        return self.proj_d(s[..., :e].to(dtype)) + self.proj_a(s[..., e:].to(dtype))
 
 
 class LocalGeometryEncoder(nn.Module):

@@ -117,6 +117,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         # (loss.supervised / gamma_match / conf_label: gt_overlap then read the pseudo pose), the others none.
         # The batch's own GT is removed before and only used for monitoring (pseudo_err_deg, rot_err_deg).
         "pseudo_pose": {"enabled": False, "min_score": 0.6, "n_hypotheses": 128, "polish": True},
+        # parameter-name prefixes to train (e.g. [coarse.conf_head, fine.conf_head] to adapt only the confidence
+        # heads); every other model parameter is frozen. Empty: train everything.
+        "trainable": [],
         "deterministic": False,
         "log_every": 1,
         "ckpt_every": 500,
@@ -233,6 +236,27 @@ def build_model(cfg: Mapping[str, Any], device: torch.device) -> torch.nn.Module
     return COG(dict(cfg)).to(device)
 
 
+def freeze_except(model: torch.nn.Module, prefixes: list[str] | tuple[str, ...]) -> int:
+    """``train.trainable``: freeze every parameter whose name starts with none of ``prefixes`` (empty: no-op).
+
+    Returns the number of trainable parameters; a prefix that matches nothing is an error (a typo would
+    otherwise freeze the whole model silently)."""
+    prefixes = [str(p) for p in prefixes]
+    named = list(model.named_parameters())
+    if not prefixes:
+        return sum(p.numel() for _, p in named if p.requires_grad)
+    for pre in prefixes:
+        if not any(n.startswith(pre) for n, _ in named):
+            heads = sorted({n.split(".")[0] + "." + n.split(".")[1] for n, _ in named if n.count(".") >= 1})
+            raise InputError(f"train.trainable: '{pre}' matches no model parameter (e.g. {', '.join(heads[:8])})")
+    n = 0
+    for name, p in named:
+        keep = any(name.startswith(pre) for pre in prefixes)
+        p.requires_grad_(keep)
+        n += p.numel() if keep else 0
+    return n
+
+
 def make_optimizer(model: torch.nn.Module, tcfg: Mapping[str, Any]) -> torch.optim.Optimizer:
     params = [p for p in model.parameters() if p.requires_grad]
     kind = str(tcfg["optimizer"]).lower()
@@ -305,6 +329,7 @@ class Trainer:
         model = build_model(self.cfg["model"], self.device)
         if t.get("init_from") and not self.resume:
             self._init_from(model, str(t["init_from"]))
+        freeze_except(model, t.get("trainable") or [])
         self.model = model
         bname = str(self.cfg["backbone"].get("name", "xfeat_mnv2"))
         self._pseudo = None

@@ -172,8 +172,9 @@ def _table(rows_by_method: dict[str, list[dict]], bins: list[str]) -> list[str]:
             if best[b] is not None and r["under_10"] == best[b] and best[b] > 0:
                 u10 = f"**{u10}**"
             cells.append(f"{r['median_rot_deg']:.1f} / {u10} / {r['under_30']:.2f}")
-        a = by["all"]
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {a['median_pos_mm']:.1f} | {a['time_s']:.3f} |")
+        a = by.get("all")
+        tail = f" | {a['median_pos_mm']:.1f} | {a['time_s']:.3f} |" if a else " | - | - |"
+        lines.append(f"| {name} | " + " | ".join(cells) + tail)
     return lines
 
 
@@ -238,9 +239,13 @@ def main() -> None:
         rc = run_method(method, cross, rec_file, f"{label} ycbv") if cross else []
         rows = bin_summary(recs)
         results[label] = {"rows": rows, "records": recs, "ycbv_cross": rc}
-        a = rows[-1]
-        print(f"  {label}: all bins median {a['median_rot_deg']:.1f} deg, <10 deg {a['under_10']:.2f}, "
-              + ", ".join(f"{r['bin']} {r['under_10']:.2f}" for r in rows[:-1]), flush=True)  # fmt: skip
+        if recs:  # (--per-bin 0: only the cross-scene pairs)
+            a = rows[-1]
+            print(f"  {label}: all bins median {a['median_rot_deg']:.1f} deg, <10 deg {a['under_10']:.2f}, "
+                  + ", ".join(f"{r['bin']} {r['under_10']:.2f}" for r in rows[:-1]), flush=True)  # fmt: skip
+        if rc:
+            print(f"  {label}: ycbv cross-scene pairs under 15 deg: {sum(r['rot_err_deg'] < 15 for r in rc)} of "
+                  f"{len(rc)}", flush=True)
 
     cmd = "benchmarks/bench_wide.py " + " ".join(f"--{k.replace('_', '-')} {v if not isinstance(v, list) else ' '.join(v)}"
                                                  for k, v in vars(args).items() if k not in ("fresh",))  # fmt: skip

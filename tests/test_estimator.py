@@ -278,3 +278,22 @@ def test_unsupervised_checkpoint_is_shipped_label_free():
     assert meta["loss"]["gamma_match"] > 0 and meta["loss"]["conf_label"] == "gt_overlap"
     est = PoseEstimator.from_pretrained("cog_unsupervised", device="cpu")
     assert est.checkpoint.endswith("cog_unsupervised.pt") and est.n_fine == meta["n_fine"]
+
+
+def test_appearance_term_selects_backbone_parts():
+    """post.appearance names one backbone part, several joined by '+', 'all' or 'none'."""
+
+    class _Parts(torch.nn.Module):
+        dim = 10
+        parts = [("a", 4), ("b", 2), ("c", 4)]
+
+    model = COG({**TINY, "feat_dim": 10})
+
+    def cols(name):
+        est = PoseEstimator(model, backbone=_Parts(), post={"appearance": name})
+        sl = est._appearance_slice()
+        return None if sl is None else torch.arange(10)[sl].tolist()
+
+    assert cols("b") == [4, 5] and cols("all") == list(range(10)) and cols("none") is None
+    assert cols("a+c") == [0, 1, 2, 3, 6, 7, 8, 9]
+    assert cols("nope") == list(range(10))  # a backbone without that part: all of its features

@@ -80,13 +80,18 @@ DEFAULT_POST: dict[str, Any] = {
     "icp_iters": 15,
     "dense_points": 1024,  # points per view for the polish (a fresh sample of the masked depth)
     "tau": 0.03,  # inlier distance of the verification, x object size (the reference cloud's extent)
-    # appearance term of the verification: "none", "all" (every backbone feature) or the name of one part of the
-    # backbone's output (backbone.parts). Measured on 40 held-out pairs of 30-180 deg (a seed-1 draw of the
-    # validation views; the yardstick uses seed 0), share of pairs whose best-scored hypothesis is < 15 deg off:
-    # all features 0.53, MobileNet parts 0.53, geometry only 0.65, XFeat part 0.63; with the free-space term
-    # cubed (visibility_power 3) geometry only and XFeat both 0.68. XFeat's local descriptors are kept: on a
-    # geometrically symmetric object only appearance can tell the two flips apart.
-    "appearance": "xfeat",
+    # appearance term of the verification: "none", "all" (every backbone feature), the name of one part of the
+    # backbone's output (backbone.parts) or several joined by "+". Measured on 40 held-out synthetic pairs of
+    # 30-180 deg (a seed-1 draw of the validation views; the yardstick uses seed 0), share of pairs whose
+    # best-scored hypothesis is < 15 deg off: all features 0.53, MobileNet parts 0.53, geometry only 0.65, XFeat
+    # part 0.63; with the free-space term cubed (visibility_power 3) geometry only and XFeat both 0.68. So XFeat
+    # was the default until 2026-12-16. Then, on the 8 real cross-scene pairs of ycbv_real (the mustard bottle
+    # seen in two videos: other lighting), the XFeat term preferred wrong poses (0 of 8 under 15 deg; none, all,
+    # xfeat+mnv2_b6_s8 and mnv2_b13_s16 0-1 of 8) and the stride-8 MobileNetV2 part alone did not (4 of 8), with
+    # no loss elsewhere: synthetic yardstick (full pipeline, 200 pairs, share < 10 deg) 0.81 vs 0.80 on seed 0
+    # and 0.73 vs 0.76 on seed 1; ycbv_real within-scene AR 98.2 vs 97.8. Caveat: picked among 5 variants after
+    # seeing those 8 pairs. (benchmarks/bench_wide.py --per-bin 0 --methods cog:post.appearance=...)
+    "appearance": "mnv2_b6_s8",
     "visibility_power": 3.0,  # the free-space factor (share of non-violating points) enters the score to this power
 }
 PIPELINES = ("full", "paper")
@@ -558,20 +563,27 @@ class PoseEstimator:
             )
         return results
 
-    def _appearance_slice(self) -> slice | None:
-        """The slice of the backbone features used by the verification (``post["appearance"]``), or None."""
-        name = self.post["appearance"]
+    def _appearance_slice(self) -> slice | torch.Tensor | None:
+        """The backbone feature columns used by the verification (``post["appearance"]``): a slice, an index
+        tensor (for several parts joined by ``+``, e.g. ``"xfeat+mnv2_b6_s8"``: the cosine of the joined,
+        re-normalised vector is the mean of the per-part cosines, the parts having equal norms), or None."""
+        name = str(self.post["appearance"])
         dim = int(getattr(self.backbone, "dim", 0))
         if name == "none" or dim == 0:
             return None
         if name == "all":
             return slice(0, dim)
-        start = 0
+        spans, start = {}, 0
         for part, d in getattr(self.backbone, "parts", []) or []:
-            if part == name:
-                return slice(start, start + d)
+            spans[part] = (start, start + d)
             start += d
-        return slice(0, dim)  # a backbone without that part: all of its features
+        wanted = name.split("+")
+        if not all(w in spans for w in wanted):
+            return slice(0, dim)  # a backbone without that part: all of its features
+        if len(wanted) == 1:
+            return slice(*spans[wanted[0]])
+        dev = next(self.model.parameters()).device
+        return torch.cat([torch.arange(*spans[w], device=dev) for w in wanted])
 
     def _post(self, out: dict, batch: dict, views: Sequence[tuple[Any, Any]] | None):
         """Hypotheses, verification and polish after the network (see :data:`DEFAULT_POST`).

@@ -359,3 +359,15 @@ def test_trainable_prefixes_freeze_the_rest(tiny_shards, tmp_path):
     bad = tiny_config(tiny_shards, tmp_path / "run2", "train.trainable=[fine.confhead]")
     with pytest.raises(InputError, match="fine.confhead"):
         Trainer(bad, tmp_path / "run2")._setup()
+
+
+def test_stop_at_is_a_planned_resumable_stop(tiny_shards, tmp_path):
+    from cogpose.train.trainer import train
+
+    run = tmp_path / "run"
+    cfg = tiny_config(tiny_shards, run, "train.max_steps=5", "train.stop_at=2", "train.val_every=0", "data.val=[]")
+    s1 = train(cfg, run)
+    assert s1["step"] == 2 and s1["interrupted"] and (run / "checkpoints" / "last.pt").is_file()
+    assert train(cfg, run, resume=True)["step"] == 2  # resuming under the same stop does not train further
+    s2 = train(tiny_config(tiny_shards, run, "train.max_steps=5", "train.val_every=0", "data.val=[]"), run, resume=True)
+    assert s2["step"] == 5 and not s2["interrupted"]

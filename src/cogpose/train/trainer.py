@@ -120,6 +120,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         # parameter-name prefixes to train (e.g. [coarse.conf_head, fine.conf_head] to adapt only the confidence
         # heads); every other model parameter is frozen. Empty: train everything.
         "trainable": [],
+        # a planned stop: end (with a checkpoint, resumable, as a stop request would) once this step is reached,
+        # while the lr schedule still runs over max_steps (0 = off). Reproduces a run that was stopped early.
+        "stop_at": 0,
         "deterministic": False,
         "log_every": 1,
         "ckpt_every": 500,
@@ -602,7 +605,9 @@ class Trainer:
         t_run = time.time()
         interrupted = False
         try:
-            while self.step < self.max_steps:
+            stop_at = int(t.get("stop_at") or 0)
+            planned = lambda: 0 < stop_at <= self.step < self.max_steps  # noqa: E731
+            while self.step < self.max_steps and not planned():
                 t0 = time.perf_counter()
                 sums: dict[str, float] = {}
                 gt_stats = torch.zeros(3, dtype=torch.float64)
@@ -702,6 +707,12 @@ class Trainer:
                         print(f"\ncogpose train: stop requested; checkpoint written at step {self.step}; "
                               "continue with --resume")
                     break
+            if not interrupted and planned():
+                interrupted = True
+                self.save()
+                if main:
+                    print(f"cogpose train: train.stop_at: stopped at step {self.step} of {self.max_steps}; "
+                          "continue with --resume and a later (or no) train.stop_at")
             if not interrupted:
                 self.save()
                 if self.val_stream is not None:

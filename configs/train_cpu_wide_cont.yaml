@@ -1,0 +1,32 @@
+# Continuing the shipped checkpoint's training (issue: train for the whole rotation range for as long as it keeps
+# improving). The shipped run (configs/train_cpu_wide.yaml, 5060 steps) was still improving slowly at its end
+# (validation median rotation error, paper pipeline, 200 pairs: 40.8 deg at step 500, 35.7 at step 5000), but its
+# checkpoints were not kept, so this run warm-starts from the exported weights (a fresh Adam state) instead of
+# resuming:
+#   cogpose train --config configs/train_cpu_wide_cont.yaml            # add --resume after a stop
+#   (to go on from the committed state: mkdir -p runs/cpu_wide_cont/checkpoints &&
+#    cp state/cpu_wide_cont/last.pt runs/cpu_wide_cont/checkpoints/ && cogpose train --config ... --resume)
+#   OMP_NUM_THREADS=1 torchrun --standalone --nproc_per_node 2 -m cogpose train --config configs/train_cpu_wide_cont.yaml
+# Changes against train_cpu_wide.yaml: init_from the checkpoint it produced (assets/cog_wide5060.pt); no curriculum (the shipped run ended
+# at 180 deg); half the peak lr (a continuation, not a new run), cosine over max_steps.
+base: train_cpu_wide.yaml
+run:
+  dir: runs/cpu_wide_cont
+  seed: 2
+data:
+  cache:
+    curriculum: [[0, 180.0]]
+train:
+  init_from: src/cogpose/assets/cog_wide5060.pt   # the cog_default.pt shipped before this run (5060 steps of train_cpu_wide.yaml)
+  max_steps: 6000
+  lr: 1.0e-4
+  warmup_steps: 50
+  ckpt_every: 100
+  val_every: 500
+#
+# Measured (2026-12-16): stopped at step 3047 of 6000 (24.4k pairs, 59 min on one thread beside other jobs) and
+# exported as the new src/cogpose/assets/cog_default.pt; its resumable state is state/cpu_wide_cont/last.pt.
+# Validation (paper pipeline, 200 pairs) median rotation error 32.6 / 40.7 / 37.2 / 34.2 / 35.7 / 38.4 deg at steps
+# 500-3047 (noisy, no clear trend; the shipped run ended at 35.7). Yardstick (bench_wide.py, seed 0, 200 pairs):
+# network alone share < 10 deg 0.51 vs 0.47 before (better in 4 of 5 bins); default pipeline 0.78 vs 0.81
+# (90-120 deg 0.60 vs 0.65); ycbv_real cross-scene pairs under 15 deg 6 / 8 vs 4 / 8, ycbv_real AR 93.2 vs 92.4.

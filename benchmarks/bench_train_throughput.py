@@ -30,8 +30,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import torch
-
 REPO = Path(__file__).resolve().parents[1]
 RECIPE = REPO / "configs" / "train_cpu_wide.yaml"
 
@@ -73,7 +71,6 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
     ap.add_argument("--ranks", type=int, default=2, help="processes of the data-parallel cache row (0: no such row)")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
     rows = {}
     kinds = [("stream", 1), ("cache", 1)] + ([(f"cache x {args.ranks} ranks", args.ranks)] if args.ranks > 1 else [])
     for name, ranks in kinds:
@@ -90,7 +87,8 @@ def main() -> None:
     base = rows["stream"]["pairs_per_s"]
     print("\n| path | training pairs / s | s / step | of which data wait (s) | vs stream |\n|---|---|---|---|---|")
     for k, r in rows.items():
-        print(f"| {k} | {r['pairs_per_s']:.2f} | {r['step_s']:.3f} | {r['data_s']:.3f} | {r['pairs_per_s'] / base:.2f}x |")
+        print(f"| {k} | {r['pairs_per_s']:.2f} | {r['step_s']:.3f} | {r['data_s']:.3f} | "
+              f"{r['pairs_per_s'] / base:.2f}x |")
     print(f"\n({args.steps} steps each, {args.threads} torch thread(s) per process, global batch 8, 512/128 points, "
           f"recipe {RECIPE.relative_to(REPO)})")
 

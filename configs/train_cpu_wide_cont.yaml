@@ -6,9 +6,10 @@
 #   cogpose train --config configs/train_cpu_wide_cont.yaml            # add --resume after a stop
 #   (to go on from the committed state: mkdir -p runs/cpu_wide_cont/checkpoints &&
 #    cp state/cpu_wide_cont/last.pt runs/cpu_wide_cont/checkpoints/ && cogpose train --config ... --resume)
-#   OMP_NUM_THREADS=1 torchrun --standalone --nproc_per_node 2 -m cogpose train --config configs/train_cpu_wide_cont.yaml
-# Changes against train_cpu_wide.yaml: init_from the checkpoint it produced (assets/cog_wide5060.pt); no curriculum (the shipped run ended
-# at 180 deg); half the peak lr (a continuation, not a new run), cosine over max_steps.
+#   OMP_NUM_THREADS=1 torchrun --standalone --nproc_per_node 2 -m cogpose train \
+#       --config configs/train_cpu_wide_cont.yaml
+# Changes against train_cpu_wide.yaml: init_from the checkpoint it produced (assets/cog_wide5060.pt); no
+# curriculum (that run ended at 180 deg); half the peak lr (a continuation, not a new run), cosine over max_steps.
 base: train_cpu_wide.yaml
 run:
   dir: runs/cpu_wide_cont
@@ -17,7 +18,8 @@ data:
   cache:
     curriculum: [[0, 180.0]]
 train:
-  init_from: src/cogpose/assets/cog_wide5060.pt   # the cog_default.pt shipped before this run (5060 steps of train_cpu_wide.yaml)
+  # the cog_default.pt shipped before this run (5060 steps of train_cpu_wide.yaml)
+  init_from: src/cogpose/assets/cog_wide5060.pt
   max_steps: 6000
   lr: 1.0e-4
   warmup_steps: 50

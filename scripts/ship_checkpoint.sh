@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Reproduces the shipped checkpoint (src/cogpose/assets/cog_default.pt) on a CPU machine: the wide-baseline
-# recipe configs/train_cpu_wide.yaml (-> assets/cog_wide5060.pt), then its continuation configs/train_cpu_wide_cont.yaml, warm-started from the <= 45 deg checkpoint of the first recipe
-# (configs/train_cpu_ship.yaml, kept in git history and at assets/cog_ship45.pt). README.md ("The shipped
+# recipe configs/train_cpu_wide.yaml, warm-started from the <= 45 deg checkpoint of the first recipe
+# (configs/train_cpu_ship.yaml, kept in git history and at assets/cog_ship45.pt) -> assets/cog_wide5060.pt; then
+# its continuation configs/train_cpu_wide_cont.yaml -> assets/cog_default.pt. README.md ("The shipped
 # checkpoint") records the data, steps, time and the yardstick numbers.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,8 +13,8 @@ $PY -m cogpose train --config configs/train_cpu_wide.yaml $RESUME
 $PY -m cogpose train --config configs/train_cpu_wide.yaml --export src/cogpose/assets/cog_wide5060.pt
 $PY -m cogpose plot-training runs/cpu_wide
 # then the continuation (configs/train_cpu_wide_cont.yaml, warm start from cog_wide5060.pt); the shipped
-# cog_default.pt is its step 3047 (it was stopped there: STEPS=3047, train.stop_at). Its resumable state is committed
-# (state/cpu_wide_cont/last.pt): copied into the run folder when there is none, so this resumes from it.
+# cog_default.pt is its step 3047 (it was stopped there: STEPS=3047, train.stop_at). Its resumable state is
+# committed (state/cpu_wide_cont/last.pt): copied into the run folder when there is none, so this resumes from it.
 STEPS=${STEPS:-3047}
 if [ ! -d runs/cpu_wide_cont/checkpoints ] && [ -f state/cpu_wide_cont/last.pt ]; then
     mkdir -p runs/cpu_wide_cont/checkpoints && cp state/cpu_wide_cont/last.pt runs/cpu_wide_cont/checkpoints/

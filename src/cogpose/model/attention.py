@@ -3,8 +3,8 @@
 * :class:`GeometricSelfAttention` - GeoTransformer's RPE self-attention:
   ``a_ij = softmax_j((q_i . k_j + q_i . W_p r_ij) / sqrt(d_h))``, values from the features only. With the
   embedding in factored form ``r_ij = W_d s_d[i,j] + W_a s_a[i,j] + b = W s[i,j] + b`` (``W = [W_d | W_a]``,
-  ``s = [s_d | s_a]``) the position term is computed as ``((W_p W)^T q_i) . s[i,j]`` (the bias term ``q_i . W_p b`` is constant
-  over ``j`` and cancels in the softmax), so neither ``r`` nor a per-layer ``[B, H, N, N, d_h]`` tensor is
+  ``s = [s_d | s_a]``) the position term is computed as ``((W_p W)^T q_i) . s[i,j]`` (the bias term
+  ``q_i . W_p b`` is constant over ``j`` and cancels in the softmax), so neither ``r`` nor a per-layer ``[B, H, N, N, d_h]`` tensor is
   formed; the parameter-free sinusoids are shared by all layers.
 * :class:`CrossAttention` - plain multi-head attention from one cloud to the other.
 * :class:`LinearAttention` - Katharopoulos et al.'s ``elu + 1`` kernel attention, used by SAM-6D's

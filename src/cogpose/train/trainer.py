@@ -239,25 +239,20 @@ def build_model(cfg: Mapping[str, Any], device: torch.device) -> torch.nn.Module
     return COG(dict(cfg)).to(device)
 
 
-def freeze_except(model: torch.nn.Module, prefixes: list[str] | tuple[str, ...]) -> int:
+def freeze_except(model: torch.nn.Module, prefixes: list[str] | tuple[str, ...]) -> None:
     """``train.trainable``: freeze every parameter whose name starts with none of ``prefixes`` (empty: no-op).
 
-    Returns the number of trainable parameters; a prefix that matches nothing is an error (a typo would
-    otherwise freeze the whole model silently)."""
+    A prefix that matches nothing is an error (a typo would otherwise freeze the whole model silently)."""
     prefixes = [str(p) for p in prefixes]
-    named = list(model.named_parameters())
     if not prefixes:
-        return sum(p.numel() for _, p in named if p.requires_grad)
+        return
+    named = list(model.named_parameters())
     for pre in prefixes:
         if not any(n.startswith(pre) for n, _ in named):
             heads = sorted({n.split(".")[0] + "." + n.split(".")[1] for n, _ in named if n.count(".") >= 1})
             raise InputError(f"train.trainable: '{pre}' matches no model parameter (e.g. {', '.join(heads[:8])})")
-    n = 0
     for name, p in named:
-        keep = any(name.startswith(pre) for pre in prefixes)
-        p.requires_grad_(keep)
-        n += p.numel() if keep else 0
-    return n
+        p.requires_grad_(any(name.startswith(pre) for pre in prefixes))
 
 
 def make_optimizer(model: torch.nn.Module, tcfg: Mapping[str, Any]) -> torch.optim.Optimizer:

@@ -185,8 +185,8 @@ class _OracleCOG(COG):
     """A COG whose final pose is replaced by the GT query -> reference pose (the model's documented output
     convention), to check the estimator's conversion to the reference -> query result."""
 
-    def forward(self, batch, refine_iters=None, timer=None):
-        out = super().forward(batch, refine_iters=refine_iters, timer=timer)
+    def forward(self, batch, refine_iters=None, timer=None, init=None):
+        out = super().forward(batch, refine_iters=refine_iters, timer=timer, init=init)
         T = batch["T_q_r"].float()
         R_rq = T[:, :3, :3].transpose(-1, -2)
         out["R"], out["t"] = R_rq, -(R_rq @ T[:, :3, 3:]).squeeze(-1)
@@ -297,3 +297,21 @@ def test_appearance_term_selects_backbone_parts():
     assert cols("b") == [4, 5] and cols("all") == list(range(10)) and cols("none") is None
     assert cols("a+c") == [0, 1, 2, 3, 6, 7, 8, 9]
     assert cols("nope") == list(range(10))  # a backbone without that part: all of its features
+
+
+def test_geometric_hypotheses_and_refined_winner(views):
+    """post.geo_hypotheses adds that many FPFH hypotheses to the pool; post.refine_winner only ever replaces the
+    winner by a pose that scores higher (same pair, same seed)."""
+    q, r = views
+    torch.manual_seed(0)
+    model = COG({**TINY, "feat_dim": 0})
+    base = {"geo_hypotheses": 0, "refine_winner": False}
+    a = PoseEstimator(model, n_fine=256, n_coarse=64, post=base).estimate(q, r)
+    b = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "geo_hypotheses": 48}).estimate(q, r)
+    assert b.extra["n_hypotheses"] == a.extra["n_hypotheses"] + 48
+    c = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "refine_winner": True}).estimate(q, r)
+    assert c.score >= a.score - 1e-6
+    if c.score > a.score:
+        assert ">" in c.extra["hypothesis"]  # "<first winner>><refine pass winner>"
+    else:
+        assert np.allclose(c.T, a.T) and c.extra["hypothesis"] == a.extra["hypothesis"]

@@ -73,10 +73,21 @@ DEFAULT_POST: dict[str, Any] = {
     "verify": True,  # appearance- and visibility-aware verification (off: plain inlier share, as RANSAC)
     "polish": True,  # robust point-to-plane ICP on the observed clouds, from the best hypotheses
     "n_hypotheses": 256,  # from the fine plan; a quarter as many again from the coarse plan
+    # hypotheses from FPFH matches of the dense clouds (cogpose.geometry.fpfh, torch only; 0 = none): a purely
+    # geometric second source for the pairs where the learned plan has too few right matches. On the yardstick's
+    # 90-180 deg bins (seed 0) the shipped plan and Open3D's FPFH + RANSAC + ICP each solved pairs the other did
+    # not (17 of 24/25 in common at 90-120 deg); with these, 60-180 deg on a seed-1 draw: 0.67 -> 0.70 of the
+    # pairs under 10 deg (120-180: 0.55 -> 0.65). Together with refine_winner and visibility_window below, share
+    # under 10 deg over all bins 0.78 / 0.78 / 0.74 -> 0.82 / 0.80 / 0.81 on seeds 0 / 1 / 2 (README yardstick).
+    "geo_hypotheses": 256,
     "refit": False,  # re-fit each hypothesis on the matches it explains (LO-RANSAC; measured: no gain, so off)
     "refit_tol": 0.08,  # consensus distance of the re-fit, x object size
     "verify_top": 16,  # hypotheses re-scored on all fine points (after a first pass on the coarse points)
     "polish_top": 3,  # hypotheses polished; the best after polishing wins
+    # the network's fine phase run once more from the winner (as refine() does, reusing the features); its
+    # pose, polished, replaces the winner when it scores higher (on 13 failed 90-180 deg pairs it fixed 2 whose
+    # winner was 14-25 deg off; seed 1, 60-180 deg: 0.70 -> 0.71 under 10 deg)
+    "refine_winner": True,
     "icp_iters": 15,
     "dense_points": 1024,  # points per view for the polish (a fresh sample of the masked depth)
     "tau": 0.03,  # inlier distance of the verification, x object size (the reference cloud's extent)
@@ -92,9 +103,29 @@ DEFAULT_POST: dict[str, Any] = {
     # and 0.73 vs 0.76 on seed 1; ycbv_real within-scene AR 98.2 vs 97.8. Caveat: picked among 5 variants after
     # seeing those 8 pairs. (benchmarks/bench_wide.py --per-bin 0 --methods cog:post.appearance=...)
     "appearance": "mnv2_b6_s8",
+    # the free-space test compares with the nearest measured surface in a window of this many pixels (1: the
+    # pixel itself), so points on a silhouette edge that project a pixel off onto the background do not count.
+    # Why: on failed 90-180 deg pairs the GT pose itself lost 26-39 % of its score to free-space "violations".
+    # Measured (share under 10 deg, with the two options above): seed 1 (60-180 deg) 0.71 / 0.70 / 0.72 / 0.70
+    # for windows 1 / 5 / 9 / 15, seed 2 (all bins) 0.81 for 1, 5 and 9: no difference there; seed 0 (the
+    # reported draw) 0.80 vs 0.82 and ycbv_real cross-scene 6 vs 7 of 8 under 15 deg for 1 vs 5. 5 (+-2 px) was
+    # kept as the smallest window that covers a silhouette's pixel rounding; caveat: chosen after seeing seed 0.
+    "visibility_window": 5,
     "visibility_power": 3.0,  # the free-space factor (share of non-violating points) enters the score to this power
 }
 PIPELINES = ("full", "paper")
+
+
+def _nearest_surface(depth: Any, window: int, device: torch.device) -> torch.Tensor:
+    """``[H, W]`` depth (mm, 0 = none) -> the smallest valid depth in a ``window`` x ``window`` neighbourhood
+    (0 where the window holds none): the nearest measured surface around each pixel."""
+    d = torch.as_tensor(np.asarray(depth), dtype=torch.float32, device=device)
+    if window <= 1:
+        return d
+    big = torch.where(d > 0, d, torch.full_like(d, float("inf")))
+    m = -torch.nn.functional.max_pool2d(-big[None, None], window, stride=1, padding=window // 2)[0, 0]
+    m = m[: d.shape[0], : d.shape[1]]
+    return torch.where(torch.isfinite(m), m, torch.zeros_like(m))
 
 
 # ---------------------------------------------------------------------------------------------- result
@@ -441,7 +472,7 @@ class PoseEstimator:
         _check_view(reference, reference.name if getattr(reference, "name", "") else "reference")
         gen = torch.Generator().manual_seed(self.seed)
         sample = make_pair_sample(query, reference, self.n_fine, self.n_coarse, self.image_size, generator=gen)
-        if self.post["polish"]:
+        if self.post["polish"] or int(self.post["geo_hypotheses"]) > 0:
             from cogpose.geometry.pointcloud import backproject, random_subsample
 
             for s, view in (("q", query), ("r", reference)):
@@ -492,6 +523,17 @@ class PoseEstimator:
         post_info: list[dict] = [{} for _ in range(B)]
         if any(self.post[k] for k in ("hypotheses", "verify", "polish")):
             R_rq, t_rq, scores, post_info = self._post(out, batch, views)
+            if self.post["refine_winner"] and init is None:
+                with self._autocast():
+                    iters = None if self.refine_iters is None else max(1, int(self.refine_iters))
+                    out2 = self.model(batch, refine_iters=iters, init=(R_rq, t_rq))
+                out2["start"] = {"R_mm": R_rq, "t_mm": t_rq}
+                R2, t2_, s2, info2 = self._post(out2, batch, views)
+                for b in range(B):
+                    if float(s2[b]) > float(scores[b]):
+                        R_rq[b], t_rq[b], scores[b] = R2[b], t2_[b], s2[b]
+                        won = post_info[b]["hypothesis"]
+                        post_info[b] = {**info2[b], "hypothesis": f"{won}>{info2[b]['hypothesis']}"}
             _sync(dev)
         t3 = time.perf_counter()
         timings = {
@@ -585,6 +627,27 @@ class PoseEstimator:
         dev = next(self.model.parameters()).device
         return torch.cat([torch.arange(*spans[w], device=dev) for w in wanted])
 
+    @staticmethod
+    def _geo_hypotheses(batch: dict, b: int, size: torch.Tensor, n: int, gen: torch.Generator):
+        """``n`` hypotheses (query -> reference, mm) from mutual FPFH matches of pair ``b``'s dense clouds.
+
+        Scales follow Open3D's global-registration recipe (the Open3D baseline's): voxel = 5 % of the object
+        size, FPFH radius 5 voxels. Returns ``(None, None)`` when fewer than 3 mutual matches exist."""
+        from cogpose.geometry.fpfh import fpfh, mutual_matches
+        from cogpose.geometry.icp import estimate_normals
+        from cogpose.matching.hypotheses import sample_hypotheses
+
+        dp, dpv = batch["q_dense"][b][None].float(), batch["q_dense_valid"][b][None]
+        dq, dqv = batch["r_dense"][b][None].float(), batch["r_dense_valid"][b][None]
+        radius = 0.25 * size
+        fp = fpfh(dp, estimate_normals(dp, dpv), radius, dpv)
+        fq = fpfh(dq, estimate_normals(dq, dqv), radius, dqv)
+        idx, mutual = mutual_matches(fp, fq, dpv, dqv)
+        if int(mutual.sum()) < 3:
+            return None, None
+        Rh, th, _ = sample_hypotheses(dp, dq, idx, mutual.float(), n, size[None], generator=gen)
+        return Rh[0], th[0]
+
     def _post(self, out: dict, batch: dict, views: Sequence[tuple[Any, Any]] | None):
         """Hypotheses, verification and polish after the network (see :data:`DEFAULT_POST`).
 
@@ -639,6 +702,12 @@ class PoseEstimator:
                     cands_R.append(Rh)
                     cands_t.append(th)
                     source += ["ransac_fine" if st is fine else "ransac_coarse"] * nh
+            if o["hypotheses"] and int(o["geo_hypotheses"]) > 0 and coarse is not None:
+                Rg, tg = self._geo_hypotheses(batch, b, size, int(o["geo_hypotheses"]), gen)
+                if Rg is not None:
+                    cands_R.append(Rg)
+                    cands_t.append(tg)
+                    source += ["fpfh"] * len(Rg)
             Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
             tau = o["tau"] * size
             F_p = F_q = vis = None
@@ -650,9 +719,9 @@ class PoseEstimator:
                 if views is not None:
                     qv, rv = views[b]
                     vis = {
-                        "q_depth": torch.as_tensor(np.asarray(qv.depth), dtype=torch.float32, device=dev),
+                        "q_depth": _nearest_surface(qv.depth, int(o["visibility_window"]), dev),
                         "q_K": torch.as_tensor(np.asarray(qv.K), dtype=torch.float32, device=dev),
-                        "r_depth": torch.as_tensor(np.asarray(rv.depth), dtype=torch.float32, device=dev),
+                        "r_depth": _nearest_surface(rv.depth, int(o["visibility_window"]), dev),
                         "r_K": torch.as_tensor(np.asarray(rv.K), dtype=torch.float32, device=dev),
                         "margin": torch.clamp(0.05 * size, min=8.0),
                         "power": float(o["visibility_power"]),

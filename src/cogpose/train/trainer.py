@@ -106,6 +106,7 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         "precision": "auto",  # auto (bf16 on GPU if supported else fp16; fp32 on CPU) | fp32 | bf16 | fp16
         "find_unused_parameters": True,  # ablations switch parts of the model off
         "threads": 0,  # torch.set_num_threads (0 = leave)
+        "compile": False,  # torch.compile the network (forward + backward); measured in bench_train_throughput
         # estimator checkpoint (e.g. src/cogpose/assets/cog_default.pt) whose weights start a new run (warm
         # start; its model conf must match model). Ignored when resuming: the run's own checkpoint wins.
         "init_from": "",
@@ -116,7 +117,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         # pair, with no GT; pairs whose verification score is >= min_score get it as their T_q_r for the losses
         # (loss.supervised / gamma_match / conf_label: gt_overlap then read the pseudo pose), the others none.
         # The batch's own GT is removed before and only used for monitoring (pseudo_err_deg, rot_err_deg).
-        "pseudo_pose": {"enabled": False, "min_score": 0.6, "n_hypotheses": 128, "polish": True},
+        # geo_hypotheses: FPFH hypotheses of the estimator (post.geo_hypotheses) for the pseudo poses; 0 = none, as
+        # when cog_unsupervised was trained (the estimator's default became 256 later)
+        "pseudo_pose": {"enabled": False, "min_score": 0.6, "n_hypotheses": 128, "polish": True, "geo_hypotheses": 0},
         # parameter-name prefixes to train (e.g. [coarse.conf_head, fine.conf_head] to adapt only the confidence
         # heads); every other model parameter is frozen. Empty: train everything.
         "trainable": [],
@@ -339,7 +342,8 @@ class Trainer:
             # the estimator only lends its hypotheses + verification (_post) to the training model's outputs
             self._pseudo = PoseEstimator(
                 model, self.backbone, device=self.device, backbone_name=bname,
-                post={"polish": bool(pp["polish"]), "n_hypotheses": int(pp["n_hypotheses"])}, seed=seed,
+                post={"polish": bool(pp["polish"]), "n_hypotheses": int(pp["n_hypotheses"]),
+                      "geo_hypotheses": int(pp["geo_hypotheses"])}, seed=seed,
             )  # fmt: skip
             self._pseudo_min = float(pp["min_score"])
         self.optimizer = make_optimizer(model, t)
@@ -369,6 +373,8 @@ class Trainer:
             )
         else:
             self.ddp = model
+        if t.get("compile"):
+            self.ddp = torch.compile(self.ddp)
         self.logger = RunLogger(
             self.run_dir, enabled=self.dist.is_main, tensorboard=bool(t["tensorboard"]), resume_step=resume_step
         )

@@ -10,6 +10,9 @@ shards with the same number of torch threads per process, one row after the othe
   one DataLoader worker process, and the frozen backbone runs at every step in the training process;
 * ``cache``: ``data.cache``: pairs are drawn from the per-view cache (``cogpose cache-views``), no image decoding
   and no backbone pass, one process;
+* ``cache + compile`` (``--compile``): the cache path with ``train.compile=true`` (``torch.compile`` of the
+  network, forward and backward; the first steps compile for minutes and are left out with ``--warmup``, which
+  ``--compile`` raises to at least 10);
 * ``cache x N ranks`` (``--ranks N``, default 2): the cache path data-parallel over ``N`` CPU processes
   (``torchrun``, gloo, the same global batch of 8 split over the ranks: the recipe and its optimisation are
   unchanged). On a 2-core machine this is how the fast path uses both cores; the stream path already occupies
@@ -34,7 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 RECIPE = REPO / "configs" / "train_cpu_wide.yaml"
 
 
-def _overrides(kind: str, shards: str, steps: int, threads: int) -> list[str]:
+def _overrides(kind: str, shards: str, steps: int, threads: int, compile_: bool = False) -> list[str]:
     over = [f"data.train=[{shards}]", "data.val=[]", f"train.max_steps={steps}", f"train.threads={threads}",
             "train.progress=false", "train.ckpt_every=0", "train.val_every=0", "train.tensorboard=false",
             "data.reader.max_rotation_deg=null", "train.init_from=null"]  # fmt: skip
@@ -42,15 +45,17 @@ def _overrides(kind: str, shards: str, steps: int, threads: int) -> list[str]:
         over += ["data.cache.enabled=false", "data.num_workers=1"]
     else:
         over += ["data.cache.enabled=true", "data.num_workers=0"]
+    if compile_:
+        over.append("train.compile=true")
     return over
 
 
-def run(kind: str, shards: str, steps: int, threads: int, ranks: int = 1) -> dict:
+def run(kind: str, shards: str, steps: int, threads: int, ranks: int = 1, compile_: bool = False) -> dict:
     """Train ``steps`` steps of the recipe in a temporary run directory -> its metrics columns."""
     from cogpose.train.logging import read_metrics
     from cogpose.train.trainer import load_run_config, train
 
-    over = _overrides(kind, shards, steps, threads)
+    over = _overrides(kind, shards, steps, threads, compile_)
     with tempfile.TemporaryDirectory() as tmp:
         if ranks == 1:
             cfg = load_run_config(RECIPE, over + [f"run.dir={tmp}"])
@@ -70,12 +75,16 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
     ap.add_argument("--ranks", type=int, default=2, help="processes of the data-parallel cache row (0: no such row)")
+    ap.add_argument("--compile", action="store_true", help="add a 'cache + compile' row (train.compile=true)")
     args = ap.parse_args()
     rows = {}
-    kinds = [("stream", 1), ("cache", 1)] + ([(f"cache x {args.ranks} ranks", args.ranks)] if args.ranks > 1 else [])
+    kinds = [("stream", 1), ("cache", 1)] + ([("cache + compile", 1)] if args.compile else [])
+    kinds += [(f"cache x {args.ranks} ranks", args.ranks)] if args.ranks > 1 else []
     for name, ranks in kinds:
-        m = run(name.split()[0], args.shards, args.steps, args.threads, ranks)
-        sl = slice(args.warmup, None)
+        comp = "compile" in name
+        steps = args.steps + (max(args.warmup, 10) - args.warmup if comp else 0)
+        m = run(name.split()[0], args.shards, steps, args.threads, ranks, comp)
+        sl = slice(max(args.warmup, 10) if comp else args.warmup, None)
         rows[name] = {
             "pairs_per_s": statistics.median(m["pairs_per_s"][sl]),
             "step_s": statistics.median(m["time_step_s"][sl]),

@@ -371,3 +371,19 @@ def test_stop_at_is_a_planned_resumable_stop(tiny_shards, tmp_path):
     assert train(cfg, run, resume=True)["step"] == 2  # resuming under the same stop does not train further
     s2 = train(tiny_config(tiny_shards, run, "train.max_steps=5", "train.val_every=0", "data.val=[]"), run, resume=True)
     assert s2["step"] == 5 and not s2["interrupted"]
+
+
+@pytest.mark.slow
+def test_compiled_network_trains_like_the_eager_one(tiny_shards, tmp_path):
+    """train.compile=true (torch.compile of the network) gives the eager run's losses; checkpoints hold the plain
+    module's weights (they load into an uncompiled model). Slow: compiling takes minutes on a CPU."""
+    from cogpose.train.logging import read_metrics
+    from cogpose.train.trainer import train
+
+    base = ("train.max_steps=2", "train.val_every=0", "data.val=[]")
+    train(tiny_config(tiny_shards, tmp_path / "eager", *base), tmp_path / "eager")
+    train(tiny_config(tiny_shards, tmp_path / "comp", *base, "train.compile=true"), tmp_path / "comp")
+    a, b = read_metrics(tmp_path / "eager" / "metrics.csv"), read_metrics(tmp_path / "comp" / "metrics.csv")
+    assert len(b["loss"]) == 2 and abs(a["loss"][0] - b["loss"][0]) < 1e-3 * max(1.0, abs(a["loss"][0]))
+    state = torch.load(tmp_path / "comp" / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    assert not any(k.startswith("_orig_mod.") for k in state["model"])

@@ -106,7 +106,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         "precision": "auto",  # auto (bf16 on GPU if supported else fp16; fp32 on CPU) | fp32 | bf16 | fp16
         "find_unused_parameters": True,  # ablations switch parts of the model off
         "threads": 0,  # torch.set_num_threads (0 = leave)
-        "compile": False,  # torch.compile the network (forward + backward); measured in bench_train_throughput
+        # torch.compile the network (forward + backward): +6 % on this CPU after minutes of compiling (README,
+        # bench_train_throughput --compile); off in every recipe
+        "compile": False,
         # estimator checkpoint (e.g. src/cogpose/assets/cog_default.pt) whose weights start a new run (warm
         # start; its model conf must match model). Ignored when resuming: the run's own checkpoint wins.
         "init_from": "",

@@ -136,8 +136,10 @@ def test_adapt_pseudo_pose_mode(collection, tiny_ckpt, tmp_path):
     caches = prepare_sources([collection], run, lambda: build_backbone("xfeat_mnv2").eval(), "xfeat_mnv2",
                              n_store=256, image_size=112, progress=False)  # fmt: skip
     cfg = adapt_config(tiny_ckpt, caches, run, steps=1, batch_size=2, pseudo_pose=True,
-                       overrides=["train.progress=false", "train.threads=1", "train.pseudo_pose.min_score=0.0"])
+                       overrides=["train.progress=false", "train.threads=1", "train.pseudo_pose.min_score=0.0",
+                                  "train.pseudo_pose.geo_hypotheses=16"])  # FPFH hypotheses in the pseudo poses too
     assert all(cfg["loss"][k] == v for k, v in PSEUDO_POSE_LOSS.items()) and cfg["train"]["pseudo_pose"]["enabled"]
+    assert cfg["train"]["pseudo_pose"]["geo_hypotheses"] == 16
     assert adapt(cfg)["step"] == 1
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     assert float(rows[0]["pseudo_accept"]) == 1.0 and rows[0]["rot_err_deg"] in ("nan", "")

@@ -102,6 +102,11 @@ DEFAULT_POST: dict[str, Any] = {
     # no loss elsewhere: synthetic yardstick (full pipeline, 200 pairs, share < 10 deg) 0.81 vs 0.80 on seed 0
     # and 0.73 vs 0.76 on seed 1; ycbv_real within-scene AR 98.2 vs 97.8. Caveat: picked among 5 variants after
     # seeing those 8 pairs. (benchmarks/bench_wide.py --per-bin 0 --methods cog:post.appearance=...)
+    # Tried later (2026-12-16, with the FPFH hypotheses etc. below): the model's own semantic features S (the STEGO
+    # head, fine["S_p"]) as the appearance term: share under 10 deg 0.83 / 0.84 / 0.81 on seeds 0 / 1 / 2 (vs 0.82 /
+    # 0.80 / 0.81), and on seed 0 the trained model then beat its untrained copy in every bin under 120 deg; but
+    # ycbv_real cross-scene pairs 1 of 8 under 15 deg (vs 7 of 8), joined with this part also 1 of 8: the head,
+    # trained on synthetic renders only, does not carry over to real lighting. Not kept (the code was removed).
     "appearance": "mnv2_b6_s8",
     # the free-space test compares with the nearest measured surface in a window of this many pixels (1: the
     # pixel itself), so points on a silhouette edge that project a pixel off onto the background do not count.
@@ -528,12 +533,12 @@ class PoseEstimator:
                     iters = None if self.refine_iters is None else max(1, int(self.refine_iters))
                     out2 = self.model(batch, refine_iters=iters, init=(R_rq, t_rq))
                 out2["start"] = {"R_mm": R_rq, "t_mm": t_rq}
-                R2, t2_, s2, info2 = self._post(out2, batch, views)
+                R_ref, t_ref, s_ref, info_ref = self._post(out2, batch, views)
                 for b in range(B):
-                    if float(s2[b]) > float(scores[b]):
-                        R_rq[b], t_rq[b], scores[b] = R2[b], t2_[b], s2[b]
+                    if float(s_ref[b]) > float(scores[b]):
+                        R_rq[b], t_rq[b], scores[b] = R_ref[b], t_ref[b], s_ref[b]
                         won = post_info[b]["hypothesis"]
-                        post_info[b] = {**info2[b], "hypothesis": f"{won}>{info2[b]['hypothesis']}"}
+                        post_info[b] = {**info_ref[b], "hypothesis": f"{won}>{info_ref[b]['hypothesis']}"}
             _sync(dev)
         t3 = time.perf_counter()
         timings = {

@@ -79,6 +79,9 @@ DEFAULT_POST: dict[str, Any] = {
     # not (17 of 24/25 in common at 90-120 deg); with these, 60-180 deg on a seed-1 draw: 0.67 -> 0.70 of the
     # pairs under 10 deg (120-180: 0.55 -> 0.65). Together with refine_winner and visibility_window below, share
     # under 10 deg over all bins 0.78 / 0.78 / 0.74 -> 0.82 / 0.80 / 0.81 on seeds 0 / 1 / 2 (README yardstick).
+    # Tried: drawing the FPFH matches by the network's confidences (each dense point taking its nearest fine
+    # point's), to let the learned overlap filter them: on seed 1 18 of 200 pairs changed, the share under 10 deg
+    # did not (0.80, and 0.79 for the untrained copy); not kept.
     "geo_hypotheses": 256,
     "refit": False,  # re-fit each hypothesis on the matches it explains (LO-RANSAC; measured: no gain, so off)
     "refit_tol": 0.08,  # consensus distance of the re-fit, x object size

@@ -82,9 +82,9 @@ def main() -> None:
     kinds += [(f"cache x {args.ranks} ranks", args.ranks)] if args.ranks > 1 else []
     for name, ranks in kinds:
         comp = "compile" in name
-        steps = args.steps + (max(args.warmup, 10) - args.warmup if comp else 0)
-        m = run(name.split()[0], args.shards, steps, args.threads, ranks, comp)
-        sl = slice(max(args.warmup, 10) if comp else args.warmup, None)
+        warm = max(args.warmup, 10) if comp else args.warmup  # compiling takes the first steps
+        m = run(name.split()[0], args.shards, args.steps + warm - args.warmup, args.threads, ranks, comp)
+        sl = slice(warm, None)
         rows[name] = {
             "pairs_per_s": statistics.median(m["pairs_per_s"][sl]),
             "step_s": statistics.median(m["time_step_s"][sl]),

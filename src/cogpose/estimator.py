@@ -136,6 +136,17 @@ def _nearest_surface(depth: Any, window: int, device: torch.device) -> torch.Ten
     return torch.where(torch.isfinite(m), m, torch.zeros_like(m))
 
 
+def _dense_normals(batch: dict, side: str, b: int) -> torch.Tensor:
+    """Normals ``[1, M, 3]`` of pair ``b``'s dense cloud of ``side`` (``"q"`` / ``"r"``), computed once per batch and
+    kept in it: the FPFH hypotheses, the polish and the refine_winner pass's polish all use them."""
+    from cogpose.geometry.icp import estimate_normals
+
+    cache = batch.setdefault("_dense_normals", {})
+    if (side, b) not in cache:
+        cache[(side, b)] = estimate_normals(batch[f"{side}_dense"][b][None].float(), batch[f"{side}_dense_valid"][b][None])
+    return cache[(side, b)]
+
+
 # ---------------------------------------------------------------------------------------------- result
 @dataclass
 class PoseResult:
@@ -480,7 +491,7 @@ class PoseEstimator:
         _check_view(reference, reference.name if getattr(reference, "name", "") else "reference")
         gen = torch.Generator().manual_seed(self.seed)
         sample = make_pair_sample(query, reference, self.n_fine, self.n_coarse, self.image_size, generator=gen)
-        if self.post["polish"] or int(self.post["geo_hypotheses"]) > 0:
+        if self.post["polish"] or (self.post["hypotheses"] and int(self.post["geo_hypotheses"]) > 0):
             from cogpose.geometry.pointcloud import backproject, random_subsample
 
             for s, view in (("q", query), ("r", reference)):
@@ -515,12 +526,13 @@ class PoseEstimator:
                 _sync(dev)
                 marks[stage] = time.perf_counter()
 
+            # fine passes when starting from a given pose (init, refine_winner): at least one
+            iters_from_pose = None if self.refine_iters is None else max(1, int(self.refine_iters))
             if init is None:
                 out = self.model(batch, refine_iters=self.refine_iters, timer=timer)
             else:
                 init = (init[0].to(dev).double(), init[1].to(dev).double())
-                iters = None if self.refine_iters is None else max(1, int(self.refine_iters))  # >= 1 fine pass
-                out = self.model(batch, refine_iters=iters, timer=timer, init=init)
+                out = self.model(batch, refine_iters=iters_from_pose, timer=timer, init=init)
                 out["start"] = {"R_mm": init[0], "t_mm": init[1]}  # stands in for the coarse pose after the network
             scores = self.model.score(out)
         _sync(dev)
@@ -533,8 +545,7 @@ class PoseEstimator:
             R_rq, t_rq, scores, post_info = self._post(out, batch, views)
             if self.post["refine_winner"] and init is None:
                 with self._autocast():
-                    iters = None if self.refine_iters is None else max(1, int(self.refine_iters))
-                    out2 = self.model(batch, refine_iters=iters, init=(R_rq, t_rq))
+                    out2 = self.model(batch, refine_iters=iters_from_pose, init=(R_rq, t_rq))
                 out2["start"] = {"R_mm": R_rq, "t_mm": t_rq}
                 R_ref, t_ref, s_ref, info_ref = self._post(out2, batch, views)
                 for b in range(B):
@@ -642,14 +653,13 @@ class PoseEstimator:
         Scales follow Open3D's global-registration recipe (the Open3D baseline's): voxel = 5 % of the object
         size, FPFH radius 5 voxels. Returns ``(None, None)`` when fewer than 3 mutual matches exist."""
         from cogpose.geometry.fpfh import fpfh, mutual_matches
-        from cogpose.geometry.icp import estimate_normals
         from cogpose.matching.hypotheses import sample_hypotheses
 
         dp, dpv = batch["q_dense"][b][None].float(), batch["q_dense_valid"][b][None]
         dq, dqv = batch["r_dense"][b][None].float(), batch["r_dense_valid"][b][None]
         radius = 0.25 * size
-        fp = fpfh(dp, estimate_normals(dp, dpv), radius, dpv)
-        fq = fpfh(dq, estimate_normals(dq, dqv), radius, dqv)
+        fp = fpfh(dp, _dense_normals(batch, "q", b), radius, dpv)
+        fq = fpfh(dq, _dense_normals(batch, "r", b), radius, dqv)
         idx, mutual = mutual_matches(fp, fq, dpv, dqv)
         if int(mutual.sum()) < 3:
             return None, None
@@ -752,13 +762,13 @@ class PoseEstimator:
             best_R, best_t, best_s = Rc[order[0]], tc[order[0]], float(s2.max())
             won = source[int(order[0])]
             if o["polish"]:
-                from cogpose.geometry.icp import estimate_normals, icp_point_to_plane
+                from cogpose.geometry.icp import icp_point_to_plane
 
                 k = min(int(o["polish_top"]), len(order))
                 ids = order[:k]
                 dq_, dqv = batch["r_dense"][b][None].float(), batch["r_dense_valid"][b][None]
                 dp_, dpv = batch["q_dense"][b][None].float(), batch["q_dense_valid"][b][None]
-                nrm = estimate_normals(dq_, dqv)
+                nrm = _dense_normals(batch, "r", b)
                 res = icp_point_to_plane(
                     dp_.expand(k, -1, -1), dq_.expand(k, -1, -1), nrm.expand(k, -1, -1), Rc[ids], tc[ids],
                     max_dist=0.1 * size, min_dist=torch.clamp(0.01 * size, min=2.0), iters=int(o["icp_iters"]),

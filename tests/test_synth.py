@@ -241,16 +241,12 @@ def test_mesh_folder_with_textures(train_meshes: Path, tmp_path: Path):
     assert all(any(g["obj_id"] in (1, 2, 3) for g in s["gt"]) for s in samples)
 
 
-def test_views_per_scene_share_one_layout(tmp_path: Path):
-    """--views-per-scene: consecutive images show one static layout (same target pose in the world, same
-    distractors) from different cameras; an image of the layout is a pure function of (seed, image)."""
+def _target_poses(out: Path) -> tuple[list, list, list, list]:
+    """Per image of a generation: camera ``T_cam_world``, the target's ``T_world_model`` and ``T_cam_model``, its
+    obj_id."""
     from cogpose.data.shards import decode_sample, expand_shards, iter_shard_samples
 
-    out = tmp_path / "vps"
-    args = ["--num-images", "6", "--views-per-object", "6", "--views-per-scene", "3", "--images-per-shard", "6",
-            "--seed", "4", "--occluder-prob", "0"]
-    assert _synth(out, *args) == 0
-    T_world_model, cams, ids = [], [], []
+    cams, T_world_model, T_cam_model, ids = [], [], [], []
     for sample in iter_shard_samples(expand_shards(out)):
         d = decode_sample(sample)
         cam = json.loads(sample["camera.json"])
@@ -258,8 +254,21 @@ def test_views_per_scene_share_one_layout(tmp_path: Path):
         T_cw[:3, :3] = np.asarray(cam["cam_R_w2c"]).reshape(3, 3)
         T_cw[:3, 3] = cam["cam_t_w2c"]
         cams.append(T_cw)
+        T_cam_model.append(d["gt"][0]["T"])
         T_world_model.append(np.linalg.inv(T_cw) @ d["gt"][0]["T"])
         ids.append(d["gt"][0]["obj_id"])
+    return cams, T_world_model, T_cam_model, ids
+
+
+def test_views_per_scene_share_one_layout(tmp_path: Path):
+    """--views-per-scene: consecutive images show one static layout (same target pose in the world, same
+    distractors) from different cameras; an image of the layout is a pure function of (seed, image)."""
+
+    out = tmp_path / "vps"
+    args = ["--num-images", "6", "--views-per-object", "6", "--views-per-scene", "3", "--images-per-shard", "6",
+            "--seed", "4", "--occluder-prob", "0"]
+    assert _synth(out, *args) == 0
+    cams, T_world_model, _, ids = _target_poses(out)
     assert len(T_world_model) == 6
     for a, b in ((0, 1), (0, 2), (3, 4), (3, 5)):  # same layout: same target pose in the world, other camera
         assert np.allclose(T_world_model[a], T_world_model[b], atol=1e-3), (a, b)
@@ -269,3 +278,26 @@ def test_views_per_scene_share_one_layout(tmp_path: Path):
     with pytest.raises(InputError, match="views-per-scene"):
         cli_main(["synth", "--debug", "--out", str(tmp_path / "bad"), *SMALL, "--views-per-object", "4",
                   "--views-per-scene", "3"])
+
+
+def test_camera_step_films_one_layout_along_a_path(tmp_path: Path):
+    """--camera-step: the views of a layout are frames of one camera path: consecutive frames a few degrees apart
+    (the azimuth step plus a little drift and jitter), the rotation growing along the path; the layout itself
+    (the target's pose in the world) is shared as with independent cameras."""
+
+    out = tmp_path / "path"
+    assert _synth(out, "--num-images", "8", "--views-per-object", "8", "--views-per-scene", "8", "--camera-step",
+                  "6", "--images-per-shard", "8", "--seed", "2", "--occluder-prob", "0") == 0
+    _, T_world_model, T_cam_model, _ = _target_poses(out)
+    R = [T[:3, :3] for T in T_cam_model]
+
+    def angle(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.degrees(np.arccos(np.clip((np.trace(a @ b.T) - 1) / 2, -1, 1))))
+
+    assert len(R) == 8
+    steps = [angle(R[k], R[k + 1]) for k in range(7)]
+    assert max(steps) < 12.0 and min(steps) > 0.5, steps
+    assert angle(R[0], R[7]) > 25.0  # 7 steps of 6 deg of azimuth
+    assert all(np.allclose(T_world_model[0], T, atol=1e-3) for T in T_world_model[1:])
+    with pytest.raises(InputError, match="camera-step"):
+        cli_main(["synth", "--debug", "--out", str(tmp_path / "bad"), *SMALL, "--camera-step", "5"])

@@ -20,6 +20,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="consecutive images that show one static layout from independent cameras (must "
                              "divide --views-per-object; default 1 = every image a new layout). Views of one "
                              "layout give pairs at every relative rotation, independent layouts mostly > 90 deg")
+    parser.add_argument("--camera-step", type=float, default=0.0, metavar="DEG",
+                        help="> 0: the views of a layout are frames of one camera path (a hand-held capture) "
+                             "whose azimuth advances DEG per frame, instead of independent cameras (needs "
+                             "--views-per-scene > 1; default 0)")
     parser.add_argument("--seed", type=int, default=0, help="generation seed; images are a pure function of it")
     parser.add_argument("--images-per-shard", type=int, default=100, help="images per shard tar (default 100)")
     parser.add_argument("--width", type=int, default=640)
@@ -51,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
 
     conf = SynthConfig(
         out=args.out, meshes=args.meshes, num_images=args.num_images, views_per_object=args.views_per_object,
-        views_per_scene=args.views_per_scene,
+        views_per_scene=args.views_per_scene, camera_step_deg=args.camera_step,
         seed=args.seed, images_per_shard=args.images_per_shard, width=args.width, height=args.height,
         split=args.split, val_percent=args.val_percent, exclude_list=args.exclude_list,
         mesh_units=args.mesh_units, mesh_scale=args.mesh_scale, max_distractors=args.max_distractors,

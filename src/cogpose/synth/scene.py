@@ -64,6 +64,9 @@ class SceneConfig:
     depth_noise: float = 1.0
     mask_noise: float = 0.5
     colour_jitter: float = 1.0
+    #: > 0: the views of one layout follow a camera path (a hand-held capture): the azimuth advances by this
+    #: many degrees per view, elevation, distance and roll drift slowly (see :func:`sample_scene`)
+    camera_step_deg: float = 0.0
 
 
 @dataclass
@@ -151,6 +154,7 @@ def sample_scene(
     pick_other: Callable[[np.random.Generator], SynthObject | None],
     conf: SceneConfig,
     layout_rng: np.random.Generator | None = None,
+    view_index: int = 0,
 ) -> Scene:
     """Sample a scene around ``target``; ``pick_other(rng)`` returns a distractor / occluder object (or None).
 
@@ -185,13 +189,30 @@ def sample_scene(
     # camera
     v_t = target.vertices.astype(np.float64) @ placed[0][1][:3, :3].T + placed[0][1][:3, 3]
     c_t = 0.5 * (v_t.max(0) + v_t.min(0))
-    frac = rng.uniform(*conf.target_frac)
-    dist = K[0, 0] * d_t / (frac * min(W, H))
-    elev = np.deg2rad(rng.uniform(*conf.elevation_deg))
-    azim = rng.uniform(0, 2 * np.pi)
+    if conf.camera_step_deg > 0 and layout_rng is not None:
+        # a camera path: the start is part of the layout (drawn after everything else of it, so layouts of
+        # generations without a path are unchanged); views differ by their index along the path
+        frac0 = lr.uniform(*conf.target_frac)
+        lo, hi = conf.elevation_deg
+        elev0 = lr.uniform(lo + 8.0, hi - 8.0) if hi - lo > 16.0 else 0.5 * (lo + hi)
+        azim0, roll0, phase = lr.uniform(0, 360.0), lr.uniform(-0.5, 0.5) * conf.roll_deg, lr.uniform(0, 2 * np.pi)
+        k = float(view_index)
+        frac = frac0 * (1.0 + 0.1 * np.sin(0.3 * k + phase))
+        elev = np.deg2rad(elev0 + 8.0 * np.sin(0.2 * k + phase) + rng.uniform(-1.0, 1.0))
+        azim = np.deg2rad(azim0 + conf.camera_step_deg * k + rng.uniform(-1.0, 1.0))
+        roll = np.deg2rad(roll0 + rng.uniform(-2.0, 2.0))
+        dist = K[0, 0] * d_t / (frac * min(W, H))
+    else:
+        frac = rng.uniform(*conf.target_frac)
+        dist = K[0, 0] * d_t / (frac * min(W, H))
+        elev = np.deg2rad(rng.uniform(*conf.elevation_deg))
+        azim = rng.uniform(0, 2 * np.pi)
+        roll = None
     pos = c_t + dist * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
     look = c_t + rng.uniform(-0.2, 0.2, 3) * d_t
-    T_cam_world = _look_at(pos, look, np.deg2rad(rng.uniform(-conf.roll_deg, conf.roll_deg)))
+    if roll is None:
+        roll = np.deg2rad(rng.uniform(-conf.roll_deg, conf.roll_deg))
+    T_cam_world = _look_at(pos, look, roll)
     # occluders between camera and target
     if rng.random() < conf.occluder_prob:
         cam_right = T_cam_world[0, :3]

@@ -28,7 +28,9 @@ distractors; ``"all"`` uses every object. Image ``i``'s target is pool object ``
 consecutive images (same shard), which is what the pair reader needs. With ``views_per_scene`` ``S`` > 1,
 each run of ``S`` consecutive images shows one static layout (target resting pose, distractors, table) from
 ``S`` independent cameras (:func:`cogpose.synth.scene.sample_scene`'s ``layout_rng``, seeded by ``i // S``):
-their relative rotations cover 0-180 deg, while independently posed views are nearly all far apart.
+their relative rotations cover 0-180 deg, while independently posed views are nearly all far apart. With
+``camera_step_deg`` > 0 those ``S`` cameras are instead the frames of one camera path (``camera_step_deg`` of
+azimuth per frame: a hand-held capture, e.g. the unlabeled videos of ``cogpose adapt``).
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ class SynthConfig:
     num_images: int = 200
     views_per_object: int = 4
     views_per_scene: int = 1
+    camera_step_deg: float = 0.0
     seed: int = 0
     images_per_shard: int = 100
     width: int = 640
@@ -87,6 +90,9 @@ class SynthConfig:
             (self.views_per_scene >= 1 and self.views_per_object % self.views_per_scene == 0,
              f"--views-per-scene: must be >= 1 and divide --views-per-object ({self.views_per_object}), "
              f"got {self.views_per_scene}"),
+            (self.camera_step_deg >= 0, f"--camera-step: must be >= 0 deg, got {self.camera_step_deg}"),
+            (self.camera_step_deg == 0 or self.views_per_scene > 1,
+             "--camera-step: needs --views-per-scene > 1 (the views of a layout are the frames of the path)"),
             (self.images_per_shard >= 1, "--images-per-shard: must be >= 1"),
             (self.width >= 16 and self.height >= 16, "--width/--height: must be >= 16 pixels"),
             (self.split in ("train", "val", "all"), f"--split: expected train, val or all, got {self.split!r}"),
@@ -110,6 +116,8 @@ class SynthConfig:
         d["format_version"] = FORMAT_VERSION
         if d["views_per_scene"] == 1:  # generations written before the option existed stay resumable
             d.pop("views_per_scene")
+        if d["camera_step_deg"] == 0:  # likewise
+            d.pop("camera_step_deg")
         return d
 
 
@@ -212,11 +220,11 @@ def render_image(lib: ObjectLibrary, image: int) -> dict:
     sc = SceneConfig(
         width=conf.width, height=conf.height, max_distractors=conf.max_distractors,
         occluder_prob=conf.occluder_prob, depth_noise=conf.depth_noise, mask_noise=conf.mask_noise,
-        colour_jitter=conf.colour_jitter,
+        colour_jitter=conf.colour_jitter, camera_step_deg=conf.camera_step_deg,
     )
     vps = int(conf.views_per_scene)
     layout = np.random.default_rng([conf.seed, 3, int(image) // vps]) if vps > 1 else None
-    scene = sample_scene(rng, lib.get(tgt), pick_other, sc, layout_rng=layout)
+    scene = sample_scene(rng, lib.get(tgt), pick_other, sc, layout_rng=layout, view_index=int(image) % vps)
     out = render_scene(scene.objects, scene.K, scene.width, scene.height, scene.light, scene.plane, scene.background)
     depth = apply_depth_noise(out.depth, out.normals, scene.K, rng, conf.depth_noise)
     rgb = colour_jitter(out.rgb, rng, conf.colour_jitter)

@@ -63,6 +63,18 @@ def test_folder_cache_has_no_poses_and_pairs_carry_none(collection, tmp_path):
         assert s["q_points"].shape == (64, 3) and s["q_feats"].shape[0] == 64
     # pairs are views of one object (the two views of a pair come from the same object folder)
     assert sum(ds.pair_counts()) == 2 * (4 * 3 // 2)
+    # max_index_gap: only views at most K apart in the capture order (sorted folder names) are paired
+    near = CachedPairDataset(data, n_fine=64, n_coarse=16, pairs_per_epoch=12, ignore_poses=True, max_index_gap=1)
+    assert sum(near.pair_counts()) == 2 * 3
+    names = list(data["name"])
+    for pairs in near.by_obj_bin.values():
+        for a, b in pairs[0]:
+            na, nb = names[a].split("/"), names[b].split("/")
+            assert na[0] == nb[0]
+            order = sorted(n.split("/")[1] for n in names if n.startswith(na[0] + "/"))
+            assert abs(order.index(na[1]) - order.index(nb[1])) == 1
+    with pytest.raises(InputError, match="max_index_gap"):
+        CachedPairDataset(data, n_fine=64, n_coarse=16, ignore_poses=True, max_index_gap=-1)
 
 
 def test_view_folders_errors(tmp_path):

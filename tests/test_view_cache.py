@@ -135,10 +135,10 @@ def test_training_from_the_cache_runs_and_logs_the_inlier_ratio(shards, cache, t
         train(cfg, tmp_path / "run2")
 
 
-def test_pseudo_pose_self_training_reads_no_gt(shards, cache, tmp_path, monkeypatch):
-    """train.pseudo_pose: the losses see the estimator's pose, never the batch's GT (GT only in monitoring)."""
+def _pseudo_pose_run(shards: Path, tmp_path: Path, monkeypatch, pseudo: str, pairs: int, batch: int) -> tuple[Path, list]:
+    """A 2-step pseudo-pose run of a tiny network (``train.pseudo_pose={...pseudo}``) -> (run folder, the
+    ``(T_q_r, has_gt)`` of every batch the losses saw)."""
     import cogpose.losses as L
-    from cogpose.train.logging import read_metrics
     from cogpose.train.trainer import load_run_config, train
 
     seen = []
@@ -153,13 +153,21 @@ def test_pseudo_pose_self_training_reads_no_gt(shards, cache, tmp_path, monkeypa
     run = tmp_path / "run"
     cfg = load_run_config(repo / "configs" / "train_cpu_small.yaml", [
         f"data.train=[{shards}]", "data.num_workers=0", "data.val=[]",
-        "data.cache={enabled: true, pairs_per_epoch: 6}", "data.reader={n_fine: 128, n_coarse: 32}",
+        f"data.cache={{enabled: true, pairs_per_epoch: {pairs}}}", "data.reader={n_fine: 128, n_coarse: 32}",
         "model.hidden_dim=16", "model.embedding.dim=16", "model.local_k=8", "model.coarse.num_blocks=1",
         "model.fine.num_blocks=1", "model.semantic.dim=8", "loss.supervised=true", "loss.gamma_match=1.0",
-        "loss.conf_label=gt_overlap", "train.pseudo_pose={enabled: true, min_score: 0.0, n_hypotheses: 16}",
-        "train.threads=1", "train.batch_size=2", "train.progress=false", "train.max_steps=2", f"run.dir={run}",
+        "loss.conf_label=gt_overlap", f"train.pseudo_pose={{enabled: true, n_hypotheses: 16, {pseudo}}}",
+        "train.threads=1", f"train.batch_size={batch}", "train.progress=false", "train.max_steps=2", f"run.dir={run}",
     ])  # fmt: skip
     assert train(cfg, run)["step"] == 2
+    return run, seen
+
+
+def test_pseudo_pose_self_training_reads_no_gt(shards, cache, tmp_path, monkeypatch):
+    """train.pseudo_pose: the losses see the estimator's pose, never the batch's GT (GT only in monitoring)."""
+    from cogpose.train.logging import read_metrics
+
+    run, seen = _pseudo_pose_run(shards, tmp_path, monkeypatch, "min_score: 0.0", pairs=6, batch=2)
     m = read_metrics(run / "metrics.csv")
     assert all(0.0 <= v <= 1.0 for v in m["pseudo_accept"]) and all(math.isfinite(v) for v in m["pseudo_err_deg"])
     assert len(seen) == 2
@@ -171,3 +179,18 @@ def test_pseudo_pose_self_training_reads_no_gt(shards, cache, tmp_path, monkeypa
         # the pose the losses saw is the estimator's, not any GT of the data
         assert all(not torch.allclose(T[i], g, atol=1e-3) for i in range(len(T)) for g in gts)
 
+
+def test_pseudo_pose_max_angle_accepts_only_near_estimates(shards, cache, tmp_path, monkeypatch):
+    """train.pseudo_pose.max_angle_deg: a pseudo pose is used iff its own rotation angle is at most the bound (a
+    label-free filter: the estimate, not any GT, decides)."""
+    _, seen = _pseudo_pose_run(shards, tmp_path, monkeypatch, "min_score: 0.0, max_angle_deg: 60.0", pairs=8, batch=4)
+    angles, used = [], []
+    for T, has in seen:
+        cos = ((T[:, :3, :3].diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+        angles += torch.rad2deg(torch.arccos(cos)).tolist()
+        used += has.tolist()
+    assert len(angles) == 8
+    assert any(used) and not all(used), angles  # the bound splits this draw (seeded)
+    for a, u in zip(angles, used):
+        if abs(a - 60.0) > 0.1:  # float32 round-off at the bound
+            assert u == (a <= 60.0), (a, u)

@@ -24,6 +24,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pseudo-pose", action="store_true",
                         help="pseudo-pose self-training: the estimator's own verified poses feed the pose, match and "
                              "overlap terms (no GT either way; see cogpose.train.adapt)")
+    parser.add_argument("--max-gap", type=int, default=0, metavar="K",
+                        help="pair only views at most K places apart in capture order (sorted view folder names, "
+                             "or the image order of shards): the frames of a video, so the pairs are near each "
+                             "other without any pose known (data.cache.max_index_gap; default 0 = any two views)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
@@ -49,7 +53,12 @@ def run(args: argparse.Namespace) -> int:
 
     caches = prepare_sources(args.data, args.run_dir, backbone, ckpt["backbone"],
                              image_size=int(meta.get("image_size", 224)), progress=not args.no_progress)
-    overrides = list(args.overrides)
+    if args.max_gap < 0:
+        from cogpose.errors import InputError
+
+        raise InputError(f"--max-gap: must be >= 0 (0 = any two views), got {args.max_gap}")
+    overrides = [f"data.cache.max_index_gap={args.max_gap}"] if args.max_gap else []
+    overrides += list(args.overrides)
     if args.threads:
         overrides.append(f"train.threads={args.threads}")
     if args.no_progress:

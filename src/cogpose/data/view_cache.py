@@ -297,6 +297,9 @@ class CachedPairDataset(IterableDataset):
         ignore_poses: label-free pairs (``cogpose adapt``): any two views of an object, drawn uniformly, and the
             samples carry no ``T_q_r`` (``has_gt`` False), so no loss can read a pose. Views with unknown (NaN)
             poses, as :func:`build_folder_view_cache` writes them, need it.
+        max_index_gap: with ``ignore_poses``, > 0 pairs only views at most this many places apart in the
+            object's view order (the capture order: sorted view folder names, or the image order of shards),
+            the label-free prior of a video: nearby frames see the object from nearby viewpoints. 0: any two.
     """
 
     def __init__(
@@ -315,6 +318,7 @@ class CachedPairDataset(IterableDataset):
         shuffle: bool = True,
         min_valid: int = 32,
         ignore_poses: bool = False,
+        max_index_gap: int = 0,
     ):
         super().__init__()
         self.data = cache if isinstance(cache, dict) else load_view_cache(cache)
@@ -332,6 +336,12 @@ class CachedPairDataset(IterableDataset):
         self.curriculum = sorted((int(a), float(b)) for a, b in (curriculum or []))
         self.shuffle = bool(shuffle)
         self.ignore_poses = bool(ignore_poses)
+        self.max_index_gap = int(max_index_gap)
+        if self.max_index_gap < 0:
+            raise InputError(f"max_index_gap: must be >= 0 (0 = any two views), got {max_index_gap}")
+        if self.max_index_gap and not self.ignore_poses:
+            raise InputError("max_index_gap: only for label-free pairs (ignore_poses=True); with poses the "
+                             "sampler draws pairs by GT-rotation bin")
         if not self.ignore_poses and not bool(torch.isfinite(self.data["pose"]).all()):
             raise InputError("view cache: some views have no pose (an unlabeled collection); use ignore_poses=True "
                              "(data.cache.ignore_poses, as `cogpose adapt` does)")
@@ -347,6 +357,10 @@ class CachedPairDataset(IterableDataset):
                 continue
             a, b = np.triu_indices(len(idx), 1)
             if self.ignore_poses:  # one list of all pairs, in the first bin (always allowed by _draw)
+                if self.max_index_gap:  # positions among all the object's views (dropped views keep theirs)
+                    pos = np.nonzero(obj == o)[0].searchsorted(idx)
+                    keep = pos[b] - pos[a] <= self.max_index_gap
+                    a, b = a[keep], b[keep]
                 pairs = np.stack([idx[a], idx[b]], 1)
                 self.by_obj_bin[int(o)] = [pairs] + [pairs[:0]] * (len(ROTATION_BINS) - 1)
                 continue

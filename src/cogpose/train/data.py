@@ -252,6 +252,7 @@ class PairStream:
             curriculum=c.get("curriculum") if train else None,
             shuffle=train,
             ignore_poses=bool(c.get("ignore_poses", False)) and train,
+            max_index_gap=int(c.get("max_index_gap", 0) or 0) if train and c.get("ignore_poses") else 0,
         )
         return ds
 

@@ -80,6 +80,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
             # label-free training pairs (cogpose adapt): any two views of an object, no T_q_r in the batch, so no
             # loss term can see a pose; validation pairs keep their GT (monitoring only)
             "ignore_poses": False,
+            # with ignore_poses: > 0 pairs only views at most this many places apart in capture order (a video's
+            # nearby frames; CachedPairDataset.max_index_gap); 0 = any two views of the object
+            "max_index_gap": 0,
         },
     },
     "backbone": {"name": "xfeat_mnv2"},  # cogpose.features.build_backbone(name, **rest)
@@ -121,7 +124,10 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         # The batch's own GT is removed before and only used for monitoring (pseudo_err_deg, rot_err_deg).
         # geo_hypotheses: FPFH hypotheses of the estimator (post.geo_hypotheses) for the pseudo poses; 0 = none, as
         # when cog_unsupervised was trained (the estimator's default became 256 later)
-        "pseudo_pose": {"enabled": False, "min_score": 0.6, "n_hypotheses": 128, "polish": True, "geo_hypotheses": 0},
+        # max_angle_deg: accept only poses whose own rotation is at most this (label-free: the estimate says the
+        # views are near; benchmarks/diag_pseudo_pose.py measures what a filter keeps); 180 = no such filter
+        "pseudo_pose": {"enabled": False, "min_score": 0.6, "n_hypotheses": 128, "polish": True, "geo_hypotheses": 0,
+                        "max_angle_deg": 180.0},
         # parameter-name prefixes to train (e.g. [coarse.conf_head, fine.conf_head] to adapt only the confidence
         # heads); every other model parameter is frozen. Empty: train everything.
         "trainable": [],
@@ -348,6 +354,7 @@ class Trainer:
                       "geo_hypotheses": int(pp["geo_hypotheses"])}, seed=seed,
             )  # fmt: skip
             self._pseudo_min = float(pp["min_score"])
+            self._pseudo_max_angle = float(pp["max_angle_deg"])
         self.optimizer = make_optimizer(model, t)
         self.stream = PairStream(
             self.cfg["data"], "train", self.micro_bs, self.dist.rank, world, seed,
@@ -561,6 +568,9 @@ class Trainer:
             R_rq, t_rq, score, _ = self._pseudo._post(out, post_batch, None)
             R_qr, t_qr = rq_to_qr(R_rq, t_rq)
         accept = score >= self._pseudo_min
+        if self._pseudo_max_angle < 180.0:
+            cos = ((R_qr.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+            accept = accept & (torch.rad2deg(torch.arccos(cos)) <= self._pseudo_max_angle)
         loss_batch = {k: v for k, v in batch.items() if k not in ("T_q_r", "has_gt")}
         loss_batch["T_q_r"] = make_transform(R_qr, t_qr).float()
         loss_batch["has_gt"] = accept

@@ -13,6 +13,9 @@ shards with the same number of torch threads per process, one row after the othe
 * ``cache + compile`` (``--compile``): the cache path with ``train.compile=true`` (``torch.compile`` of the
   network, forward and backward; the first steps compile for minutes and are left out with ``--warmup``, which
   ``--compile`` raises to at least 10);
+* ``cache + bf16`` (``--bf16``): the cache path with ``train.precision=bf16`` (autocast: the network's linear
+  layers and attention in bfloat16, which this CPU's AMX units multiply natively; the OT solve, the SVD and the
+  geometry stay in float32, see ``cogpose.model.cog``), and the same for the ``N``-rank row;
 * ``cache x N ranks`` (``--ranks N``, default 2): the cache path data-parallel over ``N`` CPU processes
   (``torchrun``, gloo, the same global batch of 8 split over the ranks: the recipe and its optimisation are
   unchanged). On a 2-core machine this is how the fast path uses both cores; the stream path already occupies
@@ -37,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 RECIPE = REPO / "configs" / "train_cpu_wide.yaml"
 
 
-def _overrides(kind: str, shards: str, steps: int, threads: int, compile_: bool = False) -> list[str]:
+def _overrides(kind: str, shards: str, steps: int, threads: int, compile_: bool = False, bf16: bool = False) -> list[str]:
     over = [f"data.train=[{shards}]", "data.val=[]", f"train.max_steps={steps}", f"train.threads={threads}",
             "train.progress=false", "train.ckpt_every=0", "train.val_every=0", "train.tensorboard=false",
             "data.reader.max_rotation_deg=null", "train.init_from=null"]  # fmt: skip
@@ -47,15 +50,18 @@ def _overrides(kind: str, shards: str, steps: int, threads: int, compile_: bool 
         over += ["data.cache.enabled=true", "data.num_workers=0"]
     if compile_:
         over.append("train.compile=true")
+    if bf16:
+        over.append("train.precision=bf16")
     return over
 
 
-def run(kind: str, shards: str, steps: int, threads: int, ranks: int = 1, compile_: bool = False) -> dict:
+def run(kind: str, shards: str, steps: int, threads: int, ranks: int = 1, compile_: bool = False,
+        bf16: bool = False) -> dict:
     """Train ``steps`` steps of the recipe in a temporary run directory -> its metrics columns."""
     from cogpose.train.logging import read_metrics
     from cogpose.train.trainer import load_run_config, train
 
-    over = _overrides(kind, shards, steps, threads, compile_)
+    over = _overrides(kind, shards, steps, threads, compile_, bf16)
     with tempfile.TemporaryDirectory() as tmp:
         if ranks == 1:
             cfg = load_run_config(RECIPE, over + [f"run.dir={tmp}"])
@@ -76,14 +82,18 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads per process")
     ap.add_argument("--ranks", type=int, default=2, help="processes of the data-parallel cache row (0: no such row)")
     ap.add_argument("--compile", action="store_true", help="add a 'cache + compile' row (train.compile=true)")
+    ap.add_argument("--bf16", action="store_true", help="add 'cache + bf16' rows (train.precision=bf16)")
     args = ap.parse_args()
     rows = {}
     kinds = [("stream", 1), ("cache", 1)] + ([("cache + compile", 1)] if args.compile else [])
+    kinds += [("cache + bf16", 1)] if args.bf16 else []
     kinds += [(f"cache x {args.ranks} ranks", args.ranks)] if args.ranks > 1 else []
+    kinds += [(f"cache x {args.ranks} ranks + bf16", args.ranks)] if args.ranks > 1 and args.bf16 else []
     for name, ranks in kinds:
         comp = "compile" in name
         warm = max(args.warmup, 10) if comp else args.warmup  # compiling takes the first steps
-        m = run(name.split()[0], args.shards, args.steps + warm - args.warmup, args.threads, ranks, comp)
+        m = run(name.split()[0], args.shards, args.steps + warm - args.warmup, args.threads, ranks, comp,
+                "bf16" in name)
         sl = slice(warm, None)
         rows[name] = {
             "pairs_per_s": statistics.median(m["pairs_per_s"][sl]),

@@ -315,3 +315,55 @@ def test_geometric_hypotheses_and_refined_winner(views):
         assert ">" in c.extra["hypothesis"]  # "<first winner>><refine pass winner>"
     else:
         assert np.allclose(c.T, a.T) and c.extra["hypothesis"] == a.extra["hypothesis"]
+
+
+class _OffOracleCOG(COG):
+    """A COG whose final pose is the GT query -> reference pose turned by 10 deg about the x axis through the
+    query cloud's centroid."""
+
+    def forward(self, batch, refine_iters=None, timer=None, init=None):
+        out = super().forward(batch, refine_iters=refine_iters, timer=timer, init=init)
+        T = batch["T_q_r"].float()
+        R_rq = T[:, :3, :3].transpose(-1, -2)
+        t_rq = -(R_rq @ T[:, :3, 3:]).squeeze(-1)
+        v = batch["q_valid"].float()[..., None]
+        c = (batch["q_points"].float() * v).sum(1) / v.sum(1)  # [B, 3]
+        dR = torch.as_tensor(rot("x", 10.0), dtype=torch.float32)
+        # x_r = R_rq (dR (x_q - c) + c) + t_rq
+        out["R"] = R_rq @ dR
+        out["t"] = t_rq + (R_rq @ (c - c @ dR.T)[..., None]).squeeze(-1)
+        return out
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+@pytest.mark.parametrize("check", [False, True])
+def test_polish_taken_when_the_dense_clouds_prefer_it(views, monkeypatch, check):
+    """post.polish_dense_check: when the score on the fine points prefers the unpolished winner (here made so by
+    halving the score of near-GT poses on the fine points, as the winner's selection bias does), the ICP polish
+    is still taken if it fits the dense clouds better; without the check the 10 deg-off winner stays."""
+    import cogpose.matching.hypotheses as H
+
+    q, r = views
+    R_gt_rq = (q.pose @ np.linalg.inv(r.pose))[:3, :3].T
+    real = H.score_hypotheses
+
+    def biased(R, t, P, Q, *args, **kwargs):
+        s = real(R, t, P, Q, *args, **kwargs)
+        if P.shape[0] > 256:  # the dense clouds (1024 points): unbiased
+            return s
+        near = torch.tensor([_angle_deg(R_gt_rq.T @ Ri.double().cpu().numpy()) < 3.0 for Ri in R])
+        return torch.where(near.to(s.device), 0.5 * s, s)
+
+    monkeypatch.setattr(H, "score_hypotheses", biased)
+    torch.manual_seed(0)
+    post = {"hypotheses": False, "geo_hypotheses": 0, "refine_winner": False, "polish_dense_check": check}
+    est = PoseEstimator(_OffOracleCOG({**TINY, "feat_dim": 0}), n_fine=256, n_coarse=64, post=post)
+    res = est.estimate(q, r)
+    err = _angle_deg(res.R.T @ (q.pose @ np.linalg.inv(r.pose))[:3, :3])
+    if check:
+        assert err < 2.0 and res.extra["hypothesis"].endswith("+icp"), (err, res.extra)
+    else:
+        assert abs(err - 10.0) < 1.0 and "+icp" not in res.extra["hypothesis"], (err, res.extra)

@@ -87,6 +87,12 @@ DEFAULT_POST: dict[str, Any] = {
     "refit_tol": 0.08,  # consensus distance of the re-fit, x object size
     "verify_top": 16,  # hypotheses re-scored on all fine points (after a first pass on the coarse points)
     "polish_top": 3,  # hypotheses polished; the best after polishing wins
+    # also take a polish whose score on the fine points dropped by more than 20 % when it fits the dense clouds
+    # better (geometry and free space; see _post); False: the score rule alone. Found on the near misses of the
+    # yardstick (final poses 10-15 deg off while ICP had reached ~2 deg). Measured (share under 10 deg over all
+    # bins, seeds 0 / 1 / 2): 0.82 / 0.80 / 0.81 -> 0.83 / 0.80 / 0.81 (0-30 deg on seed 0: 0.97 -> 1.00);
+    # ycbv_real AR and its cross-scene pairs unchanged (92.2, 7 of 8 under 15 deg), demo unchanged
+    "polish_dense_check": True,
     # the network's fine phase run once more from the winner (as refine() does, reusing the features); its
     # pose, polished, replaces the winner when it scores higher (on 13 failed 90-180 deg pairs it fixed 2 whose
     # winner was 14-25 deg off; seed 1, 60-180 deg: 0.70 -> 0.71 under 10 deg)
@@ -778,7 +784,19 @@ class PoseEstimator:
                 j = int(s3.argmax())
                 # a polish that clearly lowers the score is not taken (ICP slides away at small overlaps); one that
                 # keeps it about level is (it is the more precise pose)
-                if float(s3[j]) >= 0.8 * best_s:
+                take = float(s3[j]) >= 0.8 * best_s
+                if not take and o["polish_dense_check"]:
+                    # The winner's score on the fine points is biased upwards: it is the best of hundreds of
+                    # hypotheses on those very points (measured: a winner 15 deg off scored 0.920 by geometry alone,
+                    # its own 2 deg polish 0.887). So the polish is also taken when it fits the dense clouds better
+                    # - an independent sample, by geometry and free space only (what ICP optimises; a polish that
+                    # slid away loses there: 0.31 vs 0.91 on a 40 deg slide).
+                    dp0, dq0 = dp_[0][dpv[0]], dq_[0][dqv[0]]
+                    one_p, one_q = dp0.new_ones(len(dp0)), dq0.new_ones(len(dq0))
+                    g = score_hypotheses(torch.stack([best_R, res.R[j]]), torch.stack([best_t, res.t[j]]), dp0, dq0,
+                                         one_p, one_q, None, None, tau, vis)  # fmt: skip
+                    take = bool(g[1] > g[0])
+                if take:
                     best_R, best_t, best_s = res.R[j], res.t[j], float(s3[j])
                     won = source[int(ids[j])] + "+icp"
             R_out[b], t_out[b], s_out[b] = best_R.double(), best_t.double(), best_s

@@ -790,7 +790,9 @@ class PoseEstimator:
                     # hypotheses on those very points (measured: a winner 15 deg off scored 0.920 by geometry alone,
                     # its own 2 deg polish 0.887). So the polish is also taken when it fits the dense clouds better
                     # - an independent sample, by geometry and free space only (what ICP optimises; a polish that
-                    # slid away loses there: 0.31 vs 0.91 on a 40 deg slide).
+                    # slid away loses there: 0.31 vs 0.91 on a 40 deg slide). In pseudo-pose training the "dense"
+                    # clouds are the fine points themselves (no denser sample is cached): the check then compares
+                    # the two poses on them without confidences or appearance.
                     dp0, dq0 = dp_[0][dpv[0]], dq_[0][dqv[0]]
                     one_p, one_q = dp0.new_ones(len(dp0)), dq0.new_ones(len(dq0))
                     g = score_hypotheses(torch.stack([best_R, res.R[j]]), torch.stack([best_t, res.t[j]]), dp0, dq0,

@@ -71,6 +71,9 @@ _ESTIMATOR_KEYS = ("n_fine", "n_coarse", "image_size", "seed", "refine_iters", "
 DEFAULT_POST: dict[str, Any] = {
     "hypotheses": True,  # RANSAC-style hypotheses from the fine and coarse plans (+ the network's own poses)
     "verify": True,  # appearance- and visibility-aware verification (off: plain inlier share, as RANSAC)
+    # (its points are weighted by the network's confidences. Tried 2026-12-16: uniform weights instead; seed 0,
+    # 90-120 / 120-180 deg, share under 10 deg: trained 0.65 / 0.65 and untrained 0.72 / 0.65 either way, so the
+    # learned confidences neither help nor hurt the verification there; not kept)
     "polish": True,  # robust point-to-plane ICP on the observed clouds, from the best hypotheses
     "n_hypotheses": 256,  # from the fine plan; a quarter as many again from the coarse plan
     # hypotheses from FPFH matches of the dense clouds (cogpose.geometry.fpfh, torch only; 0 = none): a purely

@@ -15,6 +15,16 @@
 #   <= 90, then everything) that keeps the easy bins in the mix (bin_weights);
 # * same network (small_conf, 0.44 M parameters), losses (supervised variant + GT correspondence loss) and
 #   512 / 128 points as the shipped recipe, so inference speed is unchanged.
+#   Model size tried (2026-12-16): a wider network (model.hidden_dim=128, model.embedding.dim=64: 1.62 M
+#   parameters, 1.73 s per step vs 1.18) against this one, both from random weights with this recipe, side by side
+#   on one core each for 35 minutes (runs/size_wide, runs/size_small: `cogpose train --config
+#   configs/train_cpu_wide.yaml --run-dir runs/size_wide train.init_from=null train.val_pairs=100
+#   data.cache.val_pairs=100 train.val_every=300 model.hidden_dim=128 model.embedding.dim=64`). Validation (100
+#   pairs of every bin, the network alone), median rotation error / share under 10 deg: wide 58.2 / 0.18, 54.0 /
+#   0.19, 51.4 / 0.19, 50.5 / 0.22 at steps 300-1200; small 59.3 / 0.20, 59.1 / 0.20, 44.0 / 0.20, 43.3 / 0.21,
+#   44.1 / 0.24, 53.1 / 0.22 at steps 300-1800. At equal CPU time (wide 1200 vs small 1800 steps) level, at
+#   equal steps the small one ahead, all within the 100-pair spread (the small run's median moved 43-53 deg
+#   between validations): no sign that width pays at this budget, so the shipped size stays.
 base: train_cpu_ship.yaml
 run:
   dir: runs/cpu_wide

@@ -85,15 +85,16 @@ def main() -> None:
     ap.add_argument("--bf16", action="store_true", help="add 'cache + bf16' rows (train.precision=bf16)")
     args = ap.parse_args()
     rows = {}
-    kinds = [("stream", 1), ("cache", 1)] + ([("cache + compile", 1)] if args.compile else [])
-    kinds += [("cache + bf16", 1)] if args.bf16 else []
-    kinds += [(f"cache x {args.ranks} ranks", args.ranks)] if args.ranks > 1 else []
-    kinds += [(f"cache x {args.ranks} ranks + bf16", args.ranks)] if args.ranks > 1 and args.bf16 else []
-    for name, ranks in kinds:
-        comp = "compile" in name
+    # (row name, data path, ranks, compile, bf16)
+    kinds = [("stream", "stream", 1, False, False), ("cache", "cache", 1, False, False)]
+    kinds += [("cache + compile", "cache", 1, True, False)] if args.compile else []
+    kinds += [("cache + bf16", "cache", 1, False, True)] if args.bf16 else []
+    if args.ranks > 1:
+        kinds += [(f"cache x {args.ranks} ranks", "cache", args.ranks, False, False)]
+        kinds += [(f"cache x {args.ranks} ranks + bf16", "cache", args.ranks, False, True)] if args.bf16 else []
+    for name, kind, ranks, comp, bf16 in kinds:
         warm = max(args.warmup, 10) if comp else args.warmup  # compiling takes the first steps
-        m = run(name.split()[0], args.shards, args.steps + warm - args.warmup, args.threads, ranks, comp,
-                "bf16" in name)
+        m = run(kind, args.shards, args.steps + warm - args.warmup, args.threads, ranks, comp, bf16)
         sl = slice(warm, None)
         rows[name] = {
             "pairs_per_s": statistics.median(m["pairs_per_s"][sl]),

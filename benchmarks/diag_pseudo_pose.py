@@ -41,7 +41,8 @@ def main() -> None:
 
     from cogpose.data.view_cache import CachedPairDataset, load_view_cache
     from cogpose.estimator import PoseEstimator
-    from cogpose.train.trainer import TRAIN_DEFAULTS
+    from cogpose.geometry.transforms import rotation_error_deg
+    from cogpose.train.trainer import TRAIN_DEFAULTS, cached_post_batch
     from cogpose.train.validate import pose_errors, rq_to_qr
 
     pp = TRAIN_DEFAULTS["train"]["pseudo_pose"]
@@ -60,21 +61,14 @@ def main() -> None:
     rows = []
     for b0 in tqdm(range(0, len(pairs), 8), desc="pseudo poses", unit="batch"):
         batch = default_collate(with_gt.samples(pairs[b0: b0 + 8], gen))
-        post_batch = dict(batch)
-        for side in ("q", "r"):
-            post_batch[f"{side}_dense"] = batch[f"{side}_points"]
-            post_batch[f"{side}_dense_valid"] = batch[f"{side}_valid"]
         with torch.no_grad():
             out = est.model(batch)
-            R_rq, t_rq, score, _ = est._post(out, post_batch, None)
+            R_rq, t_rq, score, _ = est._post(out, cached_post_batch(batch), None)
         R_qr, t_qr = rq_to_qr(R_rq, t_rq)
         err, _ = pose_errors(R_qr.float(), t_qr.float(), batch["T_q_r"])
         eye = torch.eye(3, dtype=torch.float64).expand_as(R_qr)
-        est_ang, _ = pose_errors(R_qr.double(), t_qr.double(), torch.cat(
-            [torch.cat([eye, torch.zeros(len(eye), 3, 1, dtype=torch.float64)], 2),
-             torch.tensor([[[0, 0, 0, 1.0]]], dtype=torch.float64).expand(len(eye), 1, 4)], 1))
-        T = batch["T_q_r"].double()
-        gt_ang = torch.rad2deg(torch.arccos(((T[:, :3, :3].diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+        est_ang = rotation_error_deg(eye, R_qr.double())
+        gt_ang = rotation_error_deg(eye, batch["T_q_r"][:, :3, :3].double())
         for i in range(len(err)):
             rows.append({"gt_deg": float(gt_ang[i]), "est_deg": float(est_ang[i]), "score": float(score[i]),
                          "err_deg": float(err[i])})

@@ -16,6 +16,7 @@ from cogpose.estimator import (
     read_checkpoint_info,
     save_checkpoint,
 )
+from cogpose.geometry.transforms import rotation_error_deg
 from cogpose.model import COG
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -335,10 +336,6 @@ class _OffOracleCOG(COG):
         return out
 
 
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
 @pytest.mark.parametrize("check", [False, True])
 def test_polish_taken_when_the_dense_clouds_prefer_it(views, monkeypatch, check):
     """post.polish_dense_check: when the score on the fine points prefers the unpolished winner (here made so by
@@ -354,7 +351,7 @@ def test_polish_taken_when_the_dense_clouds_prefer_it(views, monkeypatch, check)
         s = real(R, t, P, Q, *args, **kwargs)
         if P.shape[0] > 256:  # the dense clouds (1024 points): unbiased
             return s
-        near = torch.tensor([_angle_deg(R_gt_rq.T @ Ri.double().cpu().numpy()) < 3.0 for Ri in R])
+        near = rotation_error_deg(torch.as_tensor(R_gt_rq).expand(len(R), 3, 3), R.double().cpu()) < 3.0
         return torch.where(near.to(s.device), 0.5 * s, s)
 
     monkeypatch.setattr(H, "score_hypotheses", biased)
@@ -362,7 +359,7 @@ def test_polish_taken_when_the_dense_clouds_prefer_it(views, monkeypatch, check)
     post = {"hypotheses": False, "geo_hypotheses": 0, "refine_winner": False, "polish_dense_check": check}
     est = PoseEstimator(_OffOracleCOG({**TINY, "feat_dim": 0}), n_fine=256, n_coarse=64, post=post)
     res = est.estimate(q, r)
-    err = _angle_deg(res.R.T @ (q.pose @ np.linalg.inv(r.pose))[:3, :3])
+    err = float(rotation_error_deg(res.R, (q.pose @ np.linalg.inv(r.pose))[:3, :3]))
     if check:
         assert err < 2.0 and res.extra["hypothesis"].endswith("+icp"), (err, res.extra)
     else:

@@ -291,13 +291,12 @@ def test_camera_step_films_one_layout_along_a_path(tmp_path: Path):
     _, T_world_model, T_cam_model, _ = _target_poses(out)
     R = [T[:3, :3] for T in T_cam_model]
 
-    def angle(a: np.ndarray, b: np.ndarray) -> float:
-        return float(np.degrees(np.arccos(np.clip((np.trace(a @ b.T) - 1) / 2, -1, 1))))
+    from cogpose.geometry.transforms import rotation_error_deg
 
     assert len(R) == 8
-    steps = [angle(R[k], R[k + 1]) for k in range(7)]
+    steps = [float(rotation_error_deg(R[k], R[k + 1])) for k in range(7)]
     assert max(steps) < 12.0 and min(steps) > 0.5, steps
-    assert angle(R[0], R[7]) > 25.0  # 7 steps of 6 deg of azimuth
+    assert rotation_error_deg(R[0], R[7]) > 25.0  # 7 steps of 6 deg of azimuth
     assert all(np.allclose(T_world_model[0], T, atol=1e-3) for T in T_world_model[1:])
     with pytest.raises(InputError, match="camera-step"):
         cli_main(["synth", "--debug", "--out", str(tmp_path / "bad"), *SMALL, "--camera-step", "5"])

@@ -185,9 +185,10 @@ def test_pseudo_pose_max_angle_accepts_only_near_estimates(shards, cache, tmp_pa
     label-free filter: the estimate, not any GT, decides)."""
     _, seen = _pseudo_pose_run(shards, tmp_path, monkeypatch, "min_score: 0.0, max_angle_deg: 60.0", pairs=8, batch=4)
     angles, used = [], []
+    from cogpose.geometry.transforms import rotation_error_deg
+
     for T, has in seen:
-        cos = ((T[:, :3, :3].diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-        angles += torch.rad2deg(torch.arccos(cos)).tolist()
+        angles += rotation_error_deg(torch.eye(3).expand(len(T), 3, 3), T[:, :3, :3]).tolist()
         used += has.tolist()
     assert len(angles) == 8
     assert any(used) and not all(used), angles  # the bound splits this draw (seeded)

@@ -145,6 +145,17 @@ def _nearest_surface(depth: Any, window: int, device: torch.device) -> torch.Ten
     return torch.where(torch.isfinite(m), m, torch.zeros_like(m))
 
 
+def _cached_nearest_surface(
+    batch: dict, side: str, b: int, depth: Any, window: int, device: torch.device
+) -> torch.Tensor:
+    """:func:`_nearest_surface` of pair ``b``'s ``side`` view, computed once per batch and kept in it (the
+    refine_winner pass's verification uses the same maps as the first pass)."""
+    cache = batch.setdefault("_nearest_surface", {})
+    if (side, b, window) not in cache:
+        cache[(side, b, window)] = _nearest_surface(depth, window, device)
+    return cache[(side, b, window)]
+
+
 def _dense_normals(batch: dict, side: str, b: int) -> torch.Tensor:
     """Normals ``[1, M, 3]`` of pair ``b``'s dense cloud of ``side`` (``"q"`` / ``"r"``), computed once per batch and
     kept in it: the FPFH hypotheses, the polish and the refine_winner pass's polish all use them."""
@@ -745,10 +756,11 @@ class PoseEstimator:
                     F_q = torch.nn.functional.normalize(batch["r_feats"][b].float()[:, sl], dim=-1)
                 if views is not None:
                     qv, rv = views[b]
+                    win = int(o["visibility_window"])
                     vis = {
-                        "q_depth": _nearest_surface(qv.depth, int(o["visibility_window"]), dev),
+                        "q_depth": _cached_nearest_surface(batch, "q", b, qv.depth, win, dev),
                         "q_K": torch.as_tensor(np.asarray(qv.K), dtype=torch.float32, device=dev),
-                        "r_depth": _nearest_surface(rv.depth, int(o["visibility_window"]), dev),
+                        "r_depth": _cached_nearest_surface(batch, "r", b, rv.depth, win, dev),
                         "r_K": torch.as_tensor(np.asarray(rv.K), dtype=torch.float32, device=dev),
                         "margin": torch.clamp(0.05 * size, min=8.0),
                         "power": float(o["visibility_power"]),

@@ -250,6 +250,16 @@ def build_model(cfg: Mapping[str, Any], device: torch.device) -> torch.nn.Module
     return COG(dict(cfg)).to(device)
 
 
+def cached_post_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
+    """A training batch (no images, no denser clouds) made ready for :meth:`PoseEstimator._post`: the ICP polish
+    and the FPFH hypotheses run on the pair's own points when there are no denser ones."""
+    post_batch = dict(batch)
+    for side in ("q", "r"):
+        post_batch.setdefault(f"{side}_dense", batch[f"{side}_points"])
+        post_batch.setdefault(f"{side}_dense_valid", batch[f"{side}_valid"])
+    return post_batch
+
+
 def freeze_except(model: torch.nn.Module, prefixes: list[str] | tuple[str, ...]) -> None:
     """``train.trainable``: freeze every parameter whose name starts with none of ``prefixes`` (empty: no-op).
 
@@ -558,19 +568,16 @@ class Trainer:
     def _pseudo_batch(self, out: Mapping[str, Any], batch: dict[str, Any]) -> tuple[dict[str, Any], dict[str, float]]:
         """``train.pseudo_pose``: the batch for the losses, with the estimator's pose (no GT) as ``T_q_r`` on the
         pairs it verifies with a score >= ``min_score``; monitoring terms (GT used only there)."""
-        post_batch = dict(batch)
-        for side in ("q", "r"):  # the ICP polish runs on the pair's own points when there are no denser ones
-            post_batch.setdefault(f"{side}_dense", batch[f"{side}_points"])
-            post_batch.setdefault(f"{side}_dense_valid", batch[f"{side}_valid"])
-        from cogpose.geometry.transforms import make_transform
+        post_batch = cached_post_batch(batch)
+        from cogpose.geometry.transforms import make_transform, rotation_error_deg
 
         with torch.no_grad():
             R_rq, t_rq, score, _ = self._pseudo._post(out, post_batch, None)
             R_qr, t_qr = rq_to_qr(R_rq, t_rq)
         accept = score >= self._pseudo_min
         if self._pseudo_max_angle < 180.0:
-            cos = ((R_qr.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
-            accept = accept & (torch.rad2deg(torch.arccos(cos)) <= self._pseudo_max_angle)
+            eye = torch.eye(3, dtype=R_qr.dtype, device=R_qr.device).expand_as(R_qr)
+            accept = accept & (rotation_error_deg(eye, R_qr) <= self._pseudo_max_angle)
         loss_batch = {k: v for k, v in batch.items() if k not in ("T_q_r", "has_gt")}
         loss_batch["T_q_r"] = make_transform(R_qr, t_qr).float()
         loss_batch["has_gt"] = accept

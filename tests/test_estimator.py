@@ -301,8 +301,8 @@ def test_appearance_term_selects_backbone_parts():
 
 
 def test_geometric_hypotheses_and_refined_winner(views):
-    """post.geo_hypotheses adds that many FPFH hypotheses to the pool; post.refine_winner only ever replaces the
-    winner by a pose that scores higher (same pair, same seed)."""
+    """post.geo_hypotheses / post.grid_hypotheses add that many hypotheses to the pool; post.refine_winner only
+    ever replaces the winner by a pose that scores higher (same pair, same seed)."""
     q, r = views
     torch.manual_seed(0)
     model = COG({**TINY, "feat_dim": 0})
@@ -310,6 +310,8 @@ def test_geometric_hypotheses_and_refined_winner(views):
     a = PoseEstimator(model, n_fine=256, n_coarse=64, post=base).estimate(q, r)
     b = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "geo_hypotheses": 48}).estimate(q, r)
     assert b.extra["n_hypotheses"] == a.extra["n_hypotheses"] + 48
+    g = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "grid_hypotheses": 16}).estimate(q, r)
+    assert g.extra["n_hypotheses"] == a.extra["n_hypotheses"] + 16
     c = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "refine_winner": True}).estimate(q, r)
     assert c.score >= a.score - 1e-6
     if c.score > a.score:
@@ -364,3 +366,30 @@ def test_polish_taken_when_the_dense_clouds_prefer_it(views, monkeypatch, check)
         assert err < 2.0 and res.extra["hypothesis"].endswith("+icp"), (err, res.extra)
     else:
         assert abs(err - 10.0) < 1.0 and "+icp" not in res.extra["hypothesis"], (err, res.extra)
+
+
+def _bumpy_surface(n: int, seed: int) -> torch.Tensor:
+    """``[n, 3]`` points (mm) on a closed star-shaped surface with no symmetry, 500 mm in front of the camera."""
+    g = torch.Generator().manual_seed(seed)
+    d = torch.nn.functional.normalize(torch.randn(n, 3, generator=g, dtype=torch.float64), dim=-1)
+    x, y, z = d.unbind(-1)
+    r = 60 * (1 + 0.35 * x * y + 0.25 * torch.relu(z) ** 2 + 0.2 * x + 0.15 * y * z * z)
+    return d * r[:, None] + torch.tensor([0.0, 0.0, 500.0], dtype=torch.float64)
+
+
+def test_grid_hypotheses_reach_a_far_rotation():
+    """post.grid_hypotheses: rotations spread over SO(3), each ICP-aligned from the centroids, so one of them lands
+    on a pose 150 deg from the identity that no local method reaches from there."""
+    P = _bumpy_surface(1024, 0)
+    R_gt = torch.as_tensor(rot("x", 150.0) @ rot("z", 40.0))
+    c = P.mean(0)
+    Q = (_bumpy_surface(1024, 1) - c) @ R_gt.T + c + torch.tensor([20.0, -10.0, 30.0], dtype=torch.float64)
+    batch = {"q_dense": P[None].float(), "q_dense_valid": torch.ones(1, 1024, dtype=torch.bool),
+             "r_dense": Q[None].float(), "r_dense_valid": torch.ones(1, 1024, dtype=torch.bool)}  # fmt: skip
+    size = torch.tensor(240.0)
+    Rh, th = PoseEstimator._grid_hypotheses(batch, 0, size, 128)
+    assert Rh.shape == (128, 3, 3) and th.shape == (128, 3)
+    err = rotation_error_deg(R_gt.expand(128, 3, 3), Rh.double())
+    assert float(err.min()) < 3.0, float(err.min())
+    one, _ = PoseEstimator._grid_hypotheses(batch, 0, size, 1)  # a single start: a local method
+    assert float(rotation_error_deg(R_gt, one[0].double())) > 30.0

@@ -13,6 +13,7 @@ from cogpose.geometry.transforms import (
     paper_to_column,
     random_rotation,
     rotation_error_deg,
+    rotation_grid,
     split_transform,
     transform_points,
     translation_error,
@@ -44,6 +45,31 @@ def test_random_rotations_are_rotations_and_uniform():
     assert abs(ang.mean().item() - (np.pi / 2 + 2 / np.pi)) < 0.05
     # the rotated x axis is isotropic
     assert R[:, :, 0].mean(0).abs().max() < 0.05
+
+
+def _nearest_angle(R: torch.Tensor, G: torch.Tensor) -> torch.Tensor:
+    """Angle (deg) from each of ``R [n, 3, 3]`` to its nearest rotation of ``G [m, 3, 3]``."""
+    n, m = len(R), len(G)
+    e = rotation_error_deg(R[:, None].expand(n, m, 3, 3).reshape(-1, 3, 3),
+                           G[None].expand(n, m, 3, 3).reshape(-1, 3, 3))
+    return e.view(n, m).min(1).values
+
+
+def test_rotation_grid_covers_so3_better_than_random_draws():
+    G = rotation_grid(128, dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64)
+    assert torch.allclose(G @ G.transpose(-1, -2), eye.expand_as(G), atol=1e-12)
+    assert torch.allclose(torch.det(G), torch.ones(128, dtype=torch.float64), atol=1e-12)
+    assert torch.equal(G, rotation_grid(128, dtype=torch.float64))  # deterministic
+    probes = random_rotation(1000, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    worst_grid = _nearest_angle(probes, G).max()
+    rand = random_rotation(128, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    worst_rand = _nearest_angle(probes, rand).max()
+    # a low-discrepancy cover: its largest gap is well below that of as many random rotations
+    assert worst_grid < 0.85 * worst_rand
+    assert worst_grid < 60.0
+    with pytest.raises(ValueError, match="n: expected"):
+        rotation_grid(0)
 
 
 def test_compose_invert_apply_batched():

@@ -86,6 +86,16 @@ DEFAULT_POST: dict[str, Any] = {
     # point's), to let the learned overlap filter them: on seed 1 18 of 200 pairs changed, the share under 10 deg
     # did not (0.80, and 0.79 for the untrained copy); not kept.
     "geo_hypotheses": 256,
+    # hypotheses from a global search: this many rotations spread over SO(3) (geometry.rotation_grid), each
+    # placed on the clouds' centroids and aligned by 8 point-to-plane ICP steps of 256 dense query points (0 =
+    # none). Why: on a third of the failed 60-180 deg pairs of a seed-1 draw (12 of 36) the GT pose itself scores
+    # above every hypothesis of the pool (no plan or FPFH triple near it; e.g. the chain). Measured with 128
+    # (bench_wide.py --bins 60-90,90-120,120-180 --methods cog:post.grid_hypotheses=128), share under 10 deg at
+    # 60-180 deg on seeds 0 / 1 / 2: 0.733 / 0.700 / 0.700 -> 0.750 / 0.725 / 0.725 (+8 of 360 pairs; 384 rotations
+    # no better than 128), at twice the time per pair (0.56 -> 1.16 s on seed 1); seed 0 under 60 deg and the
+    # ycbv_real cross-scene pairs unchanged (80 of 80 / 7 of 8). A small, consistent gain at twice the cost: off
+    # by default (the yardstick tables stay those of the default), on for accuracy over speed.
+    "grid_hypotheses": 0,
     "refit": False,  # re-fit each hypothesis on the matches it explains (LO-RANSAC; measured: no gain, so off)
     "refit_tol": 0.08,  # consensus distance of the re-fit, x object size
     "verify_top": 16,  # hypotheses re-scored on all fine points (after a first pass on the coarse points)
@@ -129,6 +139,15 @@ DEFAULT_POST: dict[str, Any] = {
     # kept as the smallest window that covers a silhouette's pixel rounding; caveat: chosen after seeing seed 0.
     "visibility_window": 5,
     "visibility_power": 3.0,  # the free-space factor (share of non-violating points) enters the score to this power
+    # Tried 2026-12-16 for the verification, not kept (seed 1, 60-180 deg, share under 10 deg, default 0.700):
+    # (a) the network's own plan as a factor, the confidence-weighted share of M_pq's mass that a pose explains, to
+    # the power 0.5 / 1: 0.642 / 0.633 (the trained plan at these angles does not prefer the right pose);
+    # (b) not counting points that a pose hides behind the other view's surface as misses (at wide baselines most
+    # of each view is hidden from the other camera under the true pose): 0.717 / 0.683 with half / full discount,
+    # 0.700 / 0.658 with the inlier distance as the hiding margin: within one draw's noise either way; (c) the
+    # confidences as an overlap test, minus beta x the share of low-confidence points (weights 1 - c) a pose
+    # explains: 0.675 / 0.617 for beta 0.5 / 1 (at these angles the confidences do not mark the overlap well
+    # enough). So at 60-180 deg neither the plan nor the confidences of the shipped network can arbitrate.
 }
 PIPELINES = ("full", "paper")
 
@@ -686,6 +705,28 @@ class PoseEstimator:
         Rh, th, _ = sample_hypotheses(dp, dq, idx, mutual.float(), n, size[None], generator=gen)
         return Rh[0], th[0]
 
+    @staticmethod
+    def _grid_hypotheses(batch: dict, b: int, size: torch.Tensor, n: int, n_src: int = 256, iters: int = 8):
+        """``n`` hypotheses (query -> reference, mm) of pair ``b`` from a global search: the rotations of
+        :func:`~cogpose.geometry.transforms.rotation_grid`, each with the translation that maps the query's dense
+        centroid onto the reference's, aligned by ``iters`` point-to-plane ICP steps of ``n_src`` query points onto
+        the reference's dense cloud (wide gate: 30 % of the object size down to 3 %)."""
+        from cogpose.geometry.icp import icp_point_to_plane
+        from cogpose.geometry.transforms import rotation_grid
+
+        dp, dpv = batch["q_dense"][b].float(), batch["q_dense_valid"][b]
+        dq, dqv = batch["r_dense"][b][None].float(), batch["r_dense_valid"][b][None]
+        src = dp[dpv][:n_src]  # the dense sample is in random order
+        cp = src.mean(0)
+        cq = dq[0][dqv[0]].mean(0)
+        R0 = rotation_grid(n, device=src.device)
+        t0 = cq[None] - (R0 @ cp[:, None])[..., 0]
+        res = icp_point_to_plane(
+            src[None].expand(n, -1, -1), dq.expand(n, -1, -1), _dense_normals(batch, "r", b).expand(n, -1, -1),
+            R0, t0, max_dist=0.3 * size, min_dist=0.03 * size, iters=iters, dst_valid=dqv.expand(n, -1),
+        )  # fmt: skip
+        return res.R.float(), res.t.float()
+
     def _post(self, out: dict, batch: dict, views: Sequence[tuple[Any, Any]] | None):
         """Hypotheses, verification and polish after the network (see :data:`DEFAULT_POST`).
 
@@ -746,6 +787,11 @@ class PoseEstimator:
                     cands_R.append(Rg)
                     cands_t.append(tg)
                     source += ["fpfh"] * len(Rg)
+            if o["hypotheses"] and int(o["grid_hypotheses"]) > 0 and coarse is not None:
+                Rg, tg = self._grid_hypotheses(batch, b, size, int(o["grid_hypotheses"]))
+                cands_R.append(Rg)
+                cands_t.append(tg)
+                source += ["grid"] * len(Rg)
             Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
             tau = o["tau"] * size
             F_p = F_q = vis = None

@@ -36,6 +36,7 @@ __all__ = [
     "apply_transform",
     "transform_points",
     "random_rotation",
+    "rotation_grid",
     "rotation_error_deg",
     "translation_error",
     "orthonormalize",
@@ -107,15 +108,9 @@ def apply_transform(T: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return transform_points(T[..., :3, :3], T[..., :3, 3], x)
 
 
-def random_rotation(
-    n: int = 1,
-    generator: torch.Generator | None = None,
-    dtype: torch.dtype = torch.float32,
-    device: torch.device | str | None = None,
-) -> torch.Tensor:
-    """``n`` rotations uniformly distributed on SO(3) (normalised Gaussian quaternions) -> ``[n, 3, 3]``."""
-    q = torch.randn(n, 4, generator=generator, dtype=torch.float64)
-    q = q / q.norm(dim=-1, keepdim=True)
+def _quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions ``[n, 4]`` (w, x, y, z) -> rotation matrices ``[n, 3, 3]`` (same dtype)."""
+    n = q.shape[0]
     w, x, y, z = q.unbind(-1)
     R = torch.stack(
         [
@@ -125,7 +120,40 @@ def random_rotation(
         ],
         dim=-1,
     ).reshape(n, 3, 3)
-    return R.to(dtype=dtype, device=device)
+    return R
+
+
+def random_rotation(
+    n: int = 1,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """``n`` rotations uniformly distributed on SO(3) (normalised Gaussian quaternions) -> ``[n, 3, 3]``."""
+    q = torch.randn(n, 4, generator=generator, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True)
+    return _quaternion_to_matrix(q).to(dtype=dtype, device=device)
+
+
+def rotation_grid(
+    n: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
+) -> torch.Tensor:
+    """``n`` rotations spread evenly over SO(3), deterministic -> ``[n, 3, 3]`` (the first is not the identity).
+
+    Super-Fibonacci spirals (Alexa, CVPR 2022): for :math:`s = i + 1/2`, :math:`r = \\sqrt{s/n}`,
+    :math:`r' = \\sqrt{1 - s/n}`, angles :math:`\\alpha = 2\\pi s/\\phi`, :math:`\\beta = 2\\pi s/\\psi` with
+    :math:`\\phi = \\sqrt 2` and :math:`\\psi` the real root of :math:`\\psi^4 = \\psi + 4`, the quaternion is
+    :math:`(r \\sin\\alpha, r \\cos\\alpha, r' \\sin\\beta, r' \\cos\\beta)`: a low-discrepancy cover of the unit
+    quaternions (largest gap to the nearest grid rotation ~ 2.4 n^(-1/3) rad).
+    """
+    if n < 1:
+        raise ValueError(f"n: expected >= 1 rotations, got {n}")
+    s = torch.arange(n, dtype=torch.float64) + 0.5
+    r, r2 = (s / n).sqrt(), (1 - s / n).sqrt()
+    a = 2 * math.pi * s / math.sqrt(2.0)
+    b = 2 * math.pi * s / 1.533751168755204288118041
+    q = torch.stack([r * a.sin(), r * a.cos(), r2 * b.sin(), r2 * b.cos()], -1)
+    return _quaternion_to_matrix(q).to(dtype=dtype, device=device)
 
 
 @numpy_compatible

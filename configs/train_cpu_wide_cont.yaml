@@ -32,3 +32,8 @@ train:
 # 500-3047 (noisy, no clear trend; the shipped run ended at 35.7). Yardstick (bench_wide.py, seed 0, 200 pairs):
 # network alone share < 10 deg 0.51 vs 0.47 before (better in 4 of 5 bins); default pipeline 0.78 vs 0.81
 # (90-120 deg 0.60 vs 0.65); ycbv_real cross-scene pairs under 15 deg 6 / 8 vs 4 / 8, ycbv_real AR 93.2 vs 92.4.
+# Resumed to the end (2026-12-16, session 7; from state/cpu_wide_cont/last.pt, 53 min on one thread): validation
+# 36.2 / 38.1 / 36.5 / 35.3 / 36.8 / 36.8 deg at steps 3500-6000, flat. Yardstick (default pipeline, share < 10 deg,
+# seeds 0 / 1 / 2): 0.83 / 0.795 / 0.805 vs 0.83 / 0.80 / 0.81 for step 3047; network alone 0.485 vs 0.505 (seed 0);
+# ycbv_real cross-scene 7 / 8 under 15 deg as before. Level: step 3047 stays the shipped checkpoint; the run is
+# finished (the curve has flattened). docs/TRAINING.md has the confidence-overlap diagnosis that says why.

@@ -22,7 +22,7 @@ from cogpose import methods
 from cogpose.cli import main as cli_main
 from cogpose.data.pairs import OVERLAP_FACTOR, OVERLAP_MIN_MM, overlap_ratio, read_pairs
 from cogpose.eval import runner
-from cogpose.eval.overlap import gt_overlap_masks, overlap_iou, overlap_threshold_mm
+from cogpose.eval.overlap import gt_overlap_masks, overlap_iou, overlap_threshold_mm, roc_auc
 from cogpose.eval.results_io import read_results
 
 HERE = Path(__file__).resolve().parent
@@ -348,3 +348,18 @@ def test_eval_with_untrained_cog_estimator(ycbv_root, ycbv_pairs, tmp_path):
     assert len(pts) == s["n_pairs"] and pts[0]["conf_query"].shape == (256,)
     stats = analysis.confidence_statistics(pts)
     assert sum(stats["count"]) == sum(len(p["conf_query"]) + len(p["conf_reference"]) for p in pts)
+
+
+def test_roc_auc_matches_pair_counting():
+    from cogpose.errors import InputError
+
+    rng = np.random.default_rng(0)
+    y = rng.random(60) < 0.4
+    s = np.round(rng.random(60) + 0.5 * y, 1)  # informative, with ties
+    pos, neg = s[y], s[~y]
+    brute = ((pos[:, None] > neg[None]).sum() + 0.5 * (pos[:, None] == neg[None]).sum()) / (len(pos) * len(neg))
+    assert abs(roc_auc(s, y) - brute) < 1e-12
+    assert roc_auc(-s, y) == pytest.approx(1 - brute)
+    assert roc_auc(s, np.ones(60, bool)) is None
+    with pytest.raises(InputError, match="scores / labels"):
+        roc_auc(s, y[:10])

@@ -19,7 +19,7 @@ import numpy as np
 from cogpose.data.pairs import OVERLAP_FACTOR, OVERLAP_MIN_MM
 from cogpose.errors import InputError
 
-__all__ = ["overlap_threshold_mm", "gt_overlap_masks", "overlap_iou", "OverlapIoU", "nn_distances", "CONF_THRESHOLD"]
+__all__ = ["overlap_threshold_mm", "gt_overlap_masks", "roc_auc", "overlap_iou", "OverlapIoU", "nn_distances", "CONF_THRESHOLD"]
 
 #: confidences above this value are predicted as overlapping (paper: 0.5).
 CONF_THRESHOLD = 0.5
@@ -67,6 +67,24 @@ def gt_overlap_masks(
     dq, _ = nn_distances(pq, pr_in_q)
     dr, _ = nn_distances(pr_in_q, pq)  # distances are frame-independent: measure both in the query frame
     return dq <= threshold_mm, dr <= threshold_mm
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float | None:
+    """ROC AUC of ``scores [N]`` for boolean ``labels [N]``: the probability that a random positive scores above a
+    random negative (ties count one half; Mann-Whitney U over average ranks). None when a class is empty.
+
+    Used to ask whether the confidences mark the GT overlap (``benchmarks/diag_confidence_overlap.py``).
+    """
+    from scipy.stats import rankdata
+
+    s, y = np.asarray(scores, dtype=np.float64).ravel(), np.asarray(labels, dtype=bool).ravel()
+    if s.shape != y.shape:
+        raise InputError(f"scores / labels: expected the same length, got {s.shape[0]} and {y.shape[0]}")
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return None
+    ranks = rankdata(s)
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 @dataclass

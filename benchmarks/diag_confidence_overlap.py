@@ -1,0 +1,76 @@
+"""Do the network's confidences mark the overlap at every rotation? Their ROC AUC against the GT overlap, per bin.
+
+COG's confidences are the marginals of the optimal transport: a point with a partner in the other view should get
+a high confidence, a point without one a low confidence. For held-out yardstick pairs (the validation views of
+``bench_wide.py``, drawn per GT-rotation bin) this runs the network alone (paper pipeline) and scores, per pair and
+view, how well the confidences rank the points that have a GT partner (within 5 % of the object size,
+:func:`cogpose.eval.overlap.gt_overlap_masks`) above those that have none: the ROC AUC (0.5 = no better than
+chance, 1 = perfect). Printed per bin, with the share of points that have a partner, for each checkpoint given.
+
+    .venv/bin/python benchmarks/diag_confidence_overlap.py --checkpoints cog_default,untrained --per-bin 16
+
+Measured (2026-12-16, ``--per-bin 16 --seed 5``): the shipped model 0.94 / 0.92 / 0.84 / 0.72 / 0.59 over the
+bins 0-30 / 30-60 / 60-90 / 90-120 / 120-180 deg (overlap share 0.91 / 0.90 / 0.78 / 0.72 / 0.43), the untrained
+copy 0.48-0.56 everywhere: the learned overlap fades with the rotation and is near chance above 120 deg.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoints", default="cog_default,untrained",
+                    help="comma-separated shipped names or paths; 'untrained' = random weights")
+    ap.add_argument("--shards", nargs="+", default=["data/wide/val"])
+    ap.add_argument("--per-bin", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="out/diag_confidence_overlap.json")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    from tqdm import tqdm
+
+    from cogpose.estimator import PoseEstimator
+    from cogpose.eval.overlap import gt_overlap_masks, roc_auc
+    from cogpose.eval.wide import load_shard_views, select_binned_pairs
+
+    spec = importlib.util.spec_from_file_location("bench_wide", Path(__file__).with_name("bench_wide.py"))
+    bw = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bw)
+    views = load_shard_views(args.shards)
+    _, _, degenerate = bw.synth_symmetries(args.shards)
+    sel = select_binned_pairs(views, per_bin=args.per_bin, seed=args.seed, exclude_objects=degenerate)
+    result = {}
+    for name in [c.strip() for c in args.checkpoints.split(",") if c.strip()]:
+        if name == "untrained":
+            est = PoseEstimator.untrained(device="cpu", pipeline="paper")
+        else:
+            est = PoseEstimator.from_pretrained(name, device="cpu", pipeline="paper")
+        per_bin: dict[str, list[tuple[float, float]]] = {}
+        for s in tqdm(sel, desc=name, unit="pair", leave=False, disable=None):
+            q, r = views[s["query"]], views[s["reference"]]
+            res = est.estimate(q, r)
+            pr = res.points_reference
+            size = 2 * float(np.linalg.norm(pr - pr.mean(0), axis=1).max())
+            gq, gr = gt_overlap_masks(res.points_query, pr, q.pose @ np.linalg.inv(r.pose), 0.05 * size)
+            aucs = [a for a in (roc_auc(res.conf_query, gq), roc_auc(res.conf_reference, gr)) if a is not None]
+            if aucs:
+                per_bin.setdefault(s["bin"], []).append((float(np.mean(aucs)), float(gq.mean())))
+        result[name] = {b: {"auc": float(np.mean([v[0] for v in vals])), "overlap": float(np.mean([v[1] for v in vals])),
+                            "pairs": len(vals)} for b, vals in per_bin.items()}  # fmt: skip
+        print(f"{name}: " + ", ".join(f"{b} deg AUC {v['auc']:.2f} (overlap {v['overlap']:.2f}, {v['pairs']} pairs)"
+                                      for b, v in result[name].items()), flush=True)  # fmt: skip
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

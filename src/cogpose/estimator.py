@@ -93,8 +93,9 @@ DEFAULT_POST: dict[str, Any] = {
     # (bench_wide.py --bins 60-90,90-120,120-180 --methods cog:post.grid_hypotheses=128), share under 10 deg at
     # 60-180 deg on seeds 0 / 1 / 2: 0.733 / 0.700 / 0.700 -> 0.750 / 0.725 / 0.725 (+8 of 360 pairs; 384 rotations
     # no better than 128), at twice the time per pair (0.56 -> 1.16 s on seed 1); seed 0 under 60 deg and the
-    # ycbv_real cross-scene pairs unchanged (80 of 80 / 7 of 8). A small, consistent gain at twice the cost: off
-    # by default (the yardstick tables stay those of the default), on for accuracy over speed.
+    # ycbv_real cross-scene pairs unchanged (80 of 80 / 7 of 8; ycbv_real AR 92.2 as without). A small,
+    # consistent gain at twice the cost: off by default (the yardstick tables stay those of the default), on for
+    # accuracy over speed.
     "grid_hypotheses": 0,
     "refit": False,  # re-fit each hypothesis on the matches it explains (LO-RANSAC; measured: no gain, so off)
     "refit_tol": 0.08,  # consensus distance of the re-fit, x object size

@@ -37,3 +37,9 @@ train:
 # seeds 0 / 1 / 2): 0.83 / 0.795 / 0.805 vs 0.83 / 0.80 / 0.81 for step 3047; network alone 0.485 vs 0.505 (seed 0);
 # ycbv_real cross-scene 7 / 8 under 15 deg as before. Level: step 3047 stays the shipped checkpoint; the run is
 # finished (the curve has flattened). docs/TRAINING.md has the confidence-overlap diagnosis that says why.
+# Tried (session 7), not kept: the wide pairs emphasised, to teach the confidences the overlap above 90 deg
+# (warm start from the shipped step 3047, data.cache.bin_weights=[0.25,0.25,0.5,1.5,2.5], lr 1e-4, run dir
+# runs/wide_focus): over 1000 steps the training inlier ratio stayed at 0.39-0.42 and the training rotation error at
+# 78-83 deg (no learning on those pairs), the confidence-overlap AUC (benchmarks/diag_confidence_overlap.py) moved
+# within noise (120-180 deg 0.59 -> 0.61, 60-90 deg 0.84 -> 0.80), and validation over all bins collapsed (median
+# 36.8 -> 97.3 deg, share under 10 deg 0.23 -> 0.10): stopped at step ~1050.

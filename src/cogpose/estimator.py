@@ -148,7 +148,8 @@ DEFAULT_POST: dict[str, Any] = {
     # 0.700 / 0.658 with the inlier distance as the hiding margin: within one draw's noise either way; (c) the
     # confidences as an overlap test, minus beta x the share of low-confidence points (weights 1 - c) a pose
     # explains: 0.675 / 0.617 for beta 0.5 / 1 (at these angles the confidences do not mark the overlap well
-    # enough). So at 60-180 deg neither the plan nor the confidences of the shipped network can arbitrate.
+    # enough). So at 60-180 deg neither the plan nor the confidences of the shipped network can arbitrate. (d) The
+    # points' RGB colours, centred per view, joined to the appearance features (weight 0.5 / 1): 0.717 / 0.692.
 }
 PIPELINES = ("full", "paper")
 

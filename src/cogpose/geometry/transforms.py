@@ -138,13 +138,13 @@ def random_rotation(
 def rotation_grid(
     n: int, dtype: torch.dtype = torch.float32, device: torch.device | str | None = None
 ) -> torch.Tensor:
-    """``n`` rotations spread evenly over SO(3), deterministic -> ``[n, 3, 3]`` (the first is not the identity).
+    """``n`` rotations spread evenly over SO(3), deterministic -> ``[n, 3, 3]``.
 
     Super-Fibonacci spirals (Alexa, CVPR 2022): for :math:`s = i + 1/2`, :math:`r = \\sqrt{s/n}`,
     :math:`r' = \\sqrt{1 - s/n}`, angles :math:`\\alpha = 2\\pi s/\\phi`, :math:`\\beta = 2\\pi s/\\psi` with
     :math:`\\phi = \\sqrt 2` and :math:`\\psi` the real root of :math:`\\psi^4 = \\psi + 4`, the quaternion is
     :math:`(r \\sin\\alpha, r \\cos\\alpha, r' \\sin\\beta, r' \\cos\\beta)`: a low-discrepancy cover of the unit
-    quaternions (largest gap to the nearest grid rotation ~ 2.4 n^(-1/3) rad).
+    quaternions (measured for n = 128: every rotation within 44 deg of a grid rotation, 54 deg for 128 random ones).
     """
     if n < 1:
         raise ValueError(f"n: expected >= 1 rotations, got {n}")

@@ -11,7 +11,8 @@ chance, 1 = perfect). Printed per bin, with the share of points that have a part
 
 Measured (2026-12-16, ``--per-bin 16 --seed 5``): the shipped model 0.94 / 0.92 / 0.84 / 0.72 / 0.59 over the
 bins 0-30 / 30-60 / 60-90 / 90-120 / 120-180 deg (overlap share 0.91 / 0.90 / 0.78 / 0.72 / 0.43), the untrained
-copy 0.48-0.56 everywhere: the learned overlap fades with the rotation and is near chance above 120 deg.
+copy 0.48-0.56 everywhere: the learned overlap fades with the rotation and is near chance above 120 deg. On the 8
+real cross-scene pairs of ``ycbv_real`` (48 deg apart) 0.91 (untrained 0.69).
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ def main() -> None:
     ap.add_argument("--shards", nargs="+", default=["data/wide/val"])
     ap.add_argument("--per-bin", type=int, default=16)
     ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
+                    help="BOP folder whose cross-scene pairs are scored too, as bin 'ycbv' ('' = skip)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="out/diag_confidence_overlap.json")
     args = ap.parse_args()
@@ -48,6 +51,9 @@ def main() -> None:
     views = load_shard_views(args.shards)
     _, _, degenerate = bw.synth_symmetries(args.shards)
     sel = select_binned_pairs(views, per_bin=args.per_bin, seed=args.seed, exclude_objects=degenerate)
+    pairs = [{"query": views[s["query"]], "reference": views[s["reference"]], "bin": s["bin"]} for s in sel]
+    if args.ycbv and Path(args.ycbv).is_dir():  # real pairs: the mustard bottle in two videos, ~48 deg apart
+        pairs += [{"query": p["query"], "reference": p["reference"], "bin": "ycbv"} for p in bw.ycbv_cross_pairs(args.ycbv)]
     result = {}
     for name in [c.strip() for c in args.checkpoints.split(",") if c.strip()]:
         if name == "untrained":
@@ -55,8 +61,8 @@ def main() -> None:
         else:
             est = PoseEstimator.from_pretrained(name, device="cpu", pipeline="paper")
         per_bin: dict[str, list[tuple[float, float]]] = {}
-        for s in tqdm(sel, desc=name, unit="pair", leave=False, disable=None):
-            q, r = views[s["query"]], views[s["reference"]]
+        for s in tqdm(pairs, desc=name, unit="pair", leave=False, disable=None):
+            q, r = s["query"], s["reference"]
             res = est.estimate(q, r)
             pr = res.points_reference
             size = 2 * float(np.linalg.norm(pr - pr.mean(0), axis=1).max())
@@ -66,8 +72,9 @@ def main() -> None:
                 per_bin.setdefault(s["bin"], []).append((float(np.mean(aucs)), float(gq.mean())))
         result[name] = {b: {"auc": float(np.mean([v[0] for v in vals])), "overlap": float(np.mean([v[1] for v in vals])),
                             "pairs": len(vals)} for b, vals in per_bin.items()}  # fmt: skip
-        print(f"{name}: " + ", ".join(f"{b} deg AUC {v['auc']:.2f} (overlap {v['overlap']:.2f}, {v['pairs']} pairs)"
-                                      for b, v in result[name].items()), flush=True)  # fmt: skip
+        cells = [f"{b}{'' if b == 'ycbv' else ' deg'} AUC {v['auc']:.2f} (overlap {v['overlap']:.2f}, {v['pairs']} pairs)"
+                 for b, v in result[name].items()]  # fmt: skip
+        print(f"{name}: " + ", ".join(cells), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
 

@@ -42,12 +42,12 @@ from cogpose.eval.wide import (
     WIDE_BINS,
     bin_label,
     bin_summary,
-    detect_symmetries,
-    is_degenerate,
+    cross_scene_pairs,
     load_shard_views,
     plot_error_vs_rotation,
     select_binned_pairs,
     symmetric_rotation_error,
+    synth_symmetries,
 )
 from cogpose.methods import get_method
 
@@ -75,45 +75,6 @@ def build(spec: str):
         kwargs["path"] = ckpt
     method = get_method(name, **kwargs)
     return spec, method
-
-
-def synth_symmetries(shards: list[str]) -> tuple[dict[int, np.ndarray], dict[int, str], list[int]]:
-    """Symmetry rotations ``[S, 3, 3]`` per obj_id of a ``cogpose synth`` folder, names, degenerate ids."""
-    from cogpose.data.bop_io import symmetry_arrays
-    from cogpose.synth.writer import ObjectLibrary, SynthConfig
-
-    params = json.loads((Path(shards[0]) / "synth_config.json").read_text())
-    params.pop("format_version", None)
-    lib = ObjectLibrary(SynthConfig(**params))
-    syms, names, degenerate = {}, {}, []
-    for i in range(len(lib)):
-        obj = lib.get(i)
-        info = detect_symmetries(obj.vertices, obj.faces)
-        names[int(obj.obj_id)] = obj.name
-        if is_degenerate(info):
-            degenerate.append(int(obj.obj_id))
-        syms[int(obj.obj_id)] = symmetry_arrays(info, max_sym_disc_step=0.01)[0]
-    return syms, names, degenerate
-
-
-def ycbv_cross_pairs(root: str) -> list[dict]:
-    from cogpose.data.bop import BopDataset
-    from cogpose.data.pairs import make_pairs
-
-    ds = BopDataset(root)
-    out = []
-    for p in make_pairs(ds, compute_overlap=True):
-        if p.same_scene:
-            continue
-        q, r = p.query, p.reference
-        out.append({
-            "query": ds.view(q.scene_id, q.im_id, q.gt_id), "reference": ds.view(r.scene_id, r.im_id, r.gt_id),
-            "rotation_deg": float(p.rotation_deg), "overlap": p.overlap, "obj_id": int(q.obj_id),
-            "sym_R": np.stack([s["R"] for s in ds.symmetries(int(q.obj_id))]),
-            "label": f"{q.scene_id}/{q.im_id}/{q.gt_id} <- {r.scene_id}/{r.im_id}/{r.gt_id}",
-            "bin": bin_label(next(b for b in WIDE_BINS if b[0] <= p.rotation_deg < b[1])),
-        })  # fmt: skip
-    return out
 
 
 def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> list[dict]:
@@ -219,7 +180,7 @@ def main() -> None:
     print(head, flush=True)
     cross = []
     if args.ycbv and Path(args.ycbv).is_dir():
-        cross = ycbv_cross_pairs(args.ycbv)
+        cross = cross_scene_pairs(args.ycbv)
         for p in cross:
             p["id"] = "ycbv:" + p["label"]
         print(f"{len(cross)} cross-scene pairs of {args.ycbv}", flush=True)

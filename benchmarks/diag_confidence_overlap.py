@@ -18,7 +18,6 @@ real cross-scene pairs of ``ycbv_real`` (48 deg apart) 0.91 (untrained 0.69).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 
@@ -43,17 +42,15 @@ def main() -> None:
 
     from cogpose.estimator import PoseEstimator
     from cogpose.eval.overlap import gt_overlap_masks, roc_auc
-    from cogpose.eval.wide import load_shard_views, select_binned_pairs
+    from cogpose.eval.wide import cross_scene_pairs, load_shard_views, select_binned_pairs, synth_symmetries
 
-    spec = importlib.util.spec_from_file_location("bench_wide", Path(__file__).with_name("bench_wide.py"))
-    bw = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bw)
     views = load_shard_views(args.shards)
-    _, _, degenerate = bw.synth_symmetries(args.shards)
+    _, _, degenerate = synth_symmetries(args.shards)
     sel = select_binned_pairs(views, per_bin=args.per_bin, seed=args.seed, exclude_objects=degenerate)
     pairs = [{"query": views[s["query"]], "reference": views[s["reference"]], "bin": s["bin"]} for s in sel]
     if args.ycbv and Path(args.ycbv).is_dir():  # real pairs: the mustard bottle in two videos, ~48 deg apart
-        pairs += [{"query": p["query"], "reference": p["reference"], "bin": "ycbv"} for p in bw.ycbv_cross_pairs(args.ycbv)]
+        pairs += [{"query": p["query"], "reference": p["reference"], "bin": "ycbv"}
+                  for p in cross_scene_pairs(args.ycbv)]  # fmt: skip
     result = {}
     for name in [c.strip() for c in args.checkpoints.split(",") if c.strip()]:
         if name == "untrained":

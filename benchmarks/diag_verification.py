@@ -14,7 +14,6 @@ hypotheses can fix the pair: the score function itself prefers the wrong pose.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 
@@ -33,11 +32,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     import cogpose.matching.hypotheses as H
     from cogpose.estimator import PoseEstimator
-    from cogpose.eval.wide import symmetric_rotation_error
+    from cogpose.eval.wide import cross_scene_pairs, symmetric_rotation_error
 
-    spec = importlib.util.spec_from_file_location("bench_wide", Path(__file__).with_name("bench_wide.py"))
-    bw = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bw)
     score = H.score_hypotheses
     calls: list[dict] = []
 
@@ -49,7 +45,7 @@ def main() -> None:
     H.score_hypotheses = recording  # the estimator imports it at call time
     est = PoseEstimator.from_pretrained(args.checkpoint, device="cpu")
     rows = []
-    for p in bw.ycbv_cross_pairs(args.ycbv):
+    for p in cross_scene_pairs(args.ycbv):
         calls.clear()
         res = est.estimate(p["query"], p["reference"])
         Tq, Tr = p["query"].pose, p["reference"].pose

@@ -11,10 +11,12 @@ import pytest
 from cogpose.eval.wide import (
     WIDE_BINS,
     bin_summary,
+    cross_scene_pairs,
     detect_symmetries,
     is_degenerate,
     select_binned_pairs,
     symmetric_rotation_error,
+    synth_symmetries,
 )
 from cogpose.geometry.transforms import rotation_error_deg
 
@@ -136,3 +138,29 @@ def test_score_calibration_and_cli(tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 5000 and (tmp_path / "c.json").is_file()
     with pytest.raises(Exception, match="scores"):
         score_calibration([{"score": None, "rot_err_deg": 1.0}])
+
+
+def test_synth_symmetries_of_a_generated_folder(tmp_path):
+    """Every object of a ``cogpose synth`` folder gets its symmetry rotations (identity first), a name, and the
+    ball-like ones are listed as degenerate; the library is rebuilt from synth_config.json alone."""
+    from cogpose.cli import main as cli_main
+
+    out = tmp_path / "syn"
+    assert cli_main(["synth", "--out", str(out), "--width", "160", "--height", "120", "--no-progress",
+                     "--num-images", "2", "--views-per-object", "1", "--seed", "3"]) == 0  # fmt: skip
+    syms, names, degenerate = synth_symmetries([out])
+    assert syms and set(syms) == set(names) and set(degenerate) <= set(syms)
+    for R in syms.values():
+        assert R.ndim == 3 and R.shape[1:] == (3, 3) and np.allclose(R[0], np.eye(3))
+        assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-6)
+
+
+def test_cross_scene_pairs_of_ycbv_real(ycbv_root):
+    pairs = cross_scene_pairs(ycbv_root)
+    assert len(pairs) == 8  # the yardstick's 8 real pairs (the mustard bottle seen in two videos)
+    for p in pairs:
+        assert p["query"].scene_id != p["reference"].scene_id
+        lo, hi = next(b for b in WIDE_BINS if f"{int(b[0])}-{int(round(b[1]))}" == p["bin"])
+        assert lo <= p["rotation_deg"] < hi and 0.0 <= p["overlap"] <= 1.0
+        assert p["sym_R"].shape[1:] == (3, 3) and p["label"].count("<-") == 1
+

@@ -10,6 +10,8 @@ from another video brings (typically 60-180 deg). This module holds the pieces o
 * :func:`detect_symmetries` finds the geometric symmetries of a mesh (BOP ``models_info`` style), so that
   :func:`symmetric_rotation_error` can score symmetric objects the way BOP does; objects symmetric about more than
   one axis (balls) have no defined rotation and are left out (:func:`is_degenerate`);
+* :func:`synth_symmetries` gives those symmetries for every object of a ``cogpose synth`` folder, and
+  :func:`cross_scene_pairs` the real pairs of a BOP dataset whose reference is in another scene;
 * :func:`bin_summary` and :func:`plot_error_vs_rotation` give the per-bin table and the picture.
 
 Rotation error of a relative pose ``T_q_r``: the query's object pose is ``T_q_r @ T_r_model``; its error against
@@ -20,6 +22,7 @@ asymmetric object).
 from __future__ import annotations
 
 import collections
+import json
 import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -37,6 +40,8 @@ __all__ = [
     "detect_symmetries",
     "is_degenerate",
     "symmetric_rotation_error",
+    "synth_symmetries",
+    "cross_scene_pairs",
     "bin_summary",
     "plot_error_vs_rotation",
     "score_calibration",
@@ -245,6 +250,51 @@ def symmetric_rotation_error(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndar
 
 
 # --------------------------------------------------------------------------------------------- tables
+def synth_symmetries(shards: Sequence[str | Path]) -> tuple[dict[int, np.ndarray], dict[int, str], list[int]]:
+    """The objects of a ``cogpose synth`` folder (``shards[0]``, rebuilt from its ``synth_config.json``) ->
+    symmetry rotations ``[S, 3, 3]`` per obj_id (:func:`detect_symmetries`, BOP-discretised), names per obj_id,
+    and the obj_ids whose rotation is undefined (:func:`is_degenerate`)."""
+    from cogpose.data.bop_io import symmetry_arrays
+    from cogpose.synth.writer import ObjectLibrary, SynthConfig
+
+    params = json.loads((Path(shards[0]) / "synth_config.json").read_text())
+    params.pop("format_version", None)
+    lib = ObjectLibrary(SynthConfig(**params))
+    syms, names, degenerate = {}, {}, []
+    for i in range(len(lib)):
+        obj = lib.get(i)
+        info = detect_symmetries(obj.vertices, obj.faces)
+        names[int(obj.obj_id)] = obj.name
+        if is_degenerate(info):
+            degenerate.append(int(obj.obj_id))
+        syms[int(obj.obj_id)] = symmetry_arrays(info, max_sym_disc_step=0.01)[0]
+    return syms, names, degenerate
+
+
+def cross_scene_pairs(root: str | Path) -> list[dict]:
+    """The default single-reference protocol's pairs of the BOP dataset at ``root``
+    (:func:`cogpose.data.pairs.make_pairs`) whose reference lies in another scene: per pair the ``query`` /
+    ``reference`` views, GT ``rotation_deg``, ``overlap``, ``obj_id``, BOP symmetries ``sym_R [S, 3, 3]``, a
+    ``label`` and the yardstick ``bin``."""
+    from cogpose.data.bop import BopDataset
+    from cogpose.data.pairs import make_pairs
+
+    ds = BopDataset(root)
+    out = []
+    for p in make_pairs(ds, compute_overlap=True):
+        if p.same_scene:
+            continue
+        q, r = p.query, p.reference
+        out.append({
+            "query": ds.view(q.scene_id, q.im_id, q.gt_id), "reference": ds.view(r.scene_id, r.im_id, r.gt_id),
+            "rotation_deg": float(p.rotation_deg), "overlap": p.overlap, "obj_id": int(q.obj_id),
+            "sym_R": np.stack([s["R"] for s in ds.symmetries(int(q.obj_id))]),
+            "label": f"{q.scene_id}/{q.im_id}/{q.gt_id} <- {r.scene_id}/{r.im_id}/{r.gt_id}",
+            "bin": bin_label(next(b for b in WIDE_BINS if b[0] <= p.rotation_deg < b[1])),
+        })  # fmt: skip
+    return out
+
+
 def bin_summary(records: Sequence[Mapping[str, Any]], bins: Sequence[tuple[float, float]] = WIDE_BINS) -> list[dict]:
     """Per-bin rows from per-pair records ``{"bin", "rot_err_deg", "pos_err_mm", "time_s"}`` (+ an ``all`` row).
 

@@ -150,6 +150,12 @@ DEFAULT_POST: dict[str, Any] = {
     # explains: 0.675 / 0.617 for beta 0.5 / 1 (at these angles the confidences do not mark the overlap well
     # enough). So at 60-180 deg neither the plan nor the confidences of the shipped network can arbitrate. (d) The
     # points' RGB colours, centred per view, joined to the appearance features (weight 0.5 / 1): 0.717 / 0.692.
+    # (e) A learned score instead of this one (logistic regression / MLP on 20-26 cues per pose, trained on the
+    # pipeline's candidates for 958 training pairs; branch exp/learned-scorer): better on held-out training
+    # objects (0.72-0.73 vs 0.69 right picks), level or behind on the yardstick (seed 1 all bins 163 vs 160 of
+    # 200, seed 0 161 vs 166). Also tried then (seed 1, 60-180 deg, of 120; default 84, untrained 83): hypotheses
+    # from mutual nearest neighbours of the backbone features 85 (untrained 83), n_hypotheses 1024 86 (84) at 2.3x
+    # the time, the fine phase from the 4 best distinct candidates 82 (81). docs/EVALUATION.md, session 8.
 }
 PIPELINES = ("full", "paper")
 

@@ -155,7 +155,9 @@ DEFAULT_POST: dict[str, Any] = {
     # objects (0.72-0.73 vs 0.69 right picks), level or behind on the yardstick (seed 1 all bins 163 vs 160 of
     # 200, seed 0 161 vs 166). Also tried then (seed 1, 60-180 deg, of 120; default 84, untrained 83): hypotheses
     # from mutual nearest neighbours of the backbone features 85 (untrained 83), n_hypotheses 1024 86 (84) at 2.3x
-    # the time, the fine phase from the 4 best distinct candidates 82 (81). docs/EVALUATION.md, session 8.
+    # the time, the fine phase from the 4 best distinct candidates 82 (81). (f) The surface normals' agreement on
+    # the dense inliers as a factor (power 2, chosen on training pairs): seed 0 165 vs 166 of 200, and ycbv_real
+    # cross-scene 3 of 8 instead of 7 (noisy real normals). docs/EVALUATION.md, session 8.
 }
 PIPELINES = ("full", "paper")
 

@@ -10,6 +10,7 @@ import pytest
 
 from cogpose.eval.wide import (
     WIDE_BINS,
+    bin_label,
     bin_summary,
     cross_scene_pairs,
     detect_symmetries,
@@ -160,7 +161,7 @@ def test_cross_scene_pairs_of_ycbv_real(ycbv_root):
     assert len(pairs) == 8  # the yardstick's 8 real pairs (the mustard bottle seen in two videos)
     for p in pairs:
         assert p["query"].scene_id != p["reference"].scene_id
-        lo, hi = next(b for b in WIDE_BINS if f"{int(b[0])}-{int(round(b[1]))}" == p["bin"])
+        lo, hi = next(b for b in WIDE_BINS if bin_label(b) == p["bin"])
         assert lo <= p["rotation_deg"] < hi and 0.0 <= p["overlap"] <= 1.0
         assert p["sym_R"].shape[1:] == (3, 3) and p["label"].count("<-") == 1
 

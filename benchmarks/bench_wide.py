@@ -43,6 +43,7 @@ from cogpose.eval.wide import (
     bin_label,
     bin_summary,
     cross_scene_pairs,
+    paired_comparison,
     load_shard_views,
     plot_error_vs_rotation,
     select_binned_pairs,
@@ -139,6 +140,19 @@ def _table(rows_by_method: dict[str, list[dict]], bins: list[str]) -> list[str]:
     return lines
 
 
+def paired_table(first: str, first_recs: list[dict], others: dict[str, list[dict]], bins: list[str]) -> list[str]:
+    """Markdown rows: each other method against ``first`` pair by pair (:func:`cogpose.eval.wide.paired_comparison`),
+    per bin "pairs under 10 deg only with the first / only with the other (two-sided sign test p)"."""
+    wide_bins = [b for b in WIDE_BINS if bin_label(b) in bins]
+    lines = [f"| {first} vs | " + " | ".join(f"{b} deg" for b in bins) + " | all |", "|---|" + "---|" * (len(bins) + 1)]
+    for name, recs in others.items():
+        rows = {r["bin"]: r for r in paired_comparison(first_recs, recs, wide_bins)}
+        cells = [f"{rows[b]['only_a']} / {rows[b]['only_b']} (p {rows[b]['p']:.2f})" if b in rows else "-"
+                 for b in bins + ["all"]]  # fmt: skip
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shards", nargs="+", default=["data/wide/val"])
@@ -214,6 +228,13 @@ def main() -> None:
              "Per GT-rotation bin: median symmetry-aware rotation error (deg) / share of pairs under 10 deg / under 30 deg "
              "(best share under 10 deg in bold).", ""]  # fmt: skip
     lines += _table({k: v["rows"] for k, v in results.items()}, bins)
+    if len(results) > 1 and next(iter(results.values()))["records"]:
+        first = next(iter(results))
+        lines += ["", f"Pair by pair against {first}: pairs under 10 deg only with {first} / only with the other "
+                  "method, and the two-sided sign test's p on them (small: more than the luck of the draw; "
+                  "`benchmarks/compare_wide.py` pools several draws).", ""]  # fmt: skip
+        lines += paired_table(first, results[first]["records"],
+                              {k: v["records"] for k, v in results.items() if k != first}, bins)  # fmt: skip
     if cross:
         lines += ["", f"Cross-scene pairs of `{args.ycbv}` (rotation error in deg, symmetry-aware; BOP symmetries):", ""]
         lines += ["| pair (scene/image/gt query <- reference) | object | GT rotation | overlap | "

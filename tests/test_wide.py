@@ -165,3 +165,77 @@ def test_cross_scene_pairs_of_ycbv_real(ycbv_root):
         assert lo <= p["rotation_deg"] < hi and 0.0 <= p["overlap"] <= 1.0
         assert p["sym_R"].shape[1:] == (3, 3) and p["label"].count("<-") == 1
 
+
+
+def test_sign_test_p_matches_the_binomial_test():
+    from cogpose.errors import InputError
+    from cogpose.eval.wide import sign_test_p
+
+    scipy_stats = pytest.importorskip("scipy.stats")
+    for k, n in [(0, 5), (1, 5), (5, 5), (6, 23), (17, 23), (12, 24), (3, 7), (0, 1)]:
+        assert sign_test_p(k, n) == pytest.approx(scipy_stats.binomtest(k, n, 0.5).pvalue, rel=1e-9)
+    assert sign_test_p(0, 0) == 1.0
+    assert sign_test_p(12, 24) == 1.0  # an even split is no evidence either way
+    with pytest.raises(InputError, match="k <= n"):
+        sign_test_p(4, 3)
+
+
+def test_paired_comparison_counts_pairs_solved_by_one_method_only():
+    from cogpose.eval.wide import paired_comparison, pool_records
+
+    # A solves pairs 0-6 of bin 0-30, B pairs 2-9; pair 9 lacks a record of A (not common); pair 8 of A has no error
+    a = [{"id": f"p{i}", "bin": "0-30", "rot_err_deg": 1.0 if i < 7 else 50.0} for i in range(9)]
+    a[8]["rot_err_deg"] = None
+    b = [{"id": f"p{i}", "bin": "0-30", "rot_err_deg": 2.0 if 2 <= i else 90.0} for i in range(10)]
+    b += [{"id": "q0", "bin": "90-120", "rot_err_deg": 3.0}]
+    a += [{"id": "q0", "bin": "90-120", "rot_err_deg": float("nan")}]
+    rows = {r["bin"]: r for r in paired_comparison(a, b)}
+    assert set(rows) == {"0-30", "90-120", "all"}
+    r = rows["0-30"]
+    assert (r["pairs"], r["a"], r["b"], r["only_a"], r["only_b"]) == (9, 7, 7, 2, 2)
+    assert r["p"] == 1.0
+    assert (rows["90-120"]["only_a"], rows["90-120"]["only_b"]) == (0, 1)
+    assert rows["all"]["pairs"] == 10 and rows["all"]["only_b"] == 3
+    # a stricter threshold turns B's 2-deg pairs into failures
+    strict = {r["bin"]: r for r in paired_comparison(a, b, threshold_deg=1.5)}
+    assert (strict["0-30"]["a"], strict["0-30"]["b"], strict["0-30"]["only_a"]) == (7, 0, 7)
+    assert strict["0-30"]["p"] == pytest.approx(2 / 2**7)
+    # pooling draws counts a shared pair once, keeping its first record
+    pooled = pool_records(a[:5], a[3:], [{"id": "p0", "bin": "0-30", "rot_err_deg": 99.0}])
+    assert len(pooled) == len(a) and pooled[0]["rot_err_deg"] == 1.0
+
+
+def test_pool_records_needs_ids():
+    from cogpose.errors import InputError
+    from cogpose.eval.wide import pool_records
+
+    with pytest.raises(InputError, match="without an 'id'"):
+        pool_records([{"bin": "0-30", "rot_err_deg": 1.0}])
+
+
+def test_compare_wide_pools_draws_and_names_a_missing_file(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "compare_wide.py"
+
+    def write(name, recs):
+        p = tmp_path / name
+        p.write_text("".join(json.dumps(r) + "\n" for r in recs))
+        return str(p)
+
+    # two draws sharing pair s1; A solves s0-s2, B only s2; one ycbv record, left out by default
+    a = [write("a0.jsonl", [{"id": f"s{i}", "bin": "90-120", "rot_err_deg": 1.0} for i in (0, 1)]),
+         write("a1.jsonl", [{"id": f"s{i}", "bin": "90-120", "rot_err_deg": 1.0} for i in (1, 2)]
+               + [{"id": "ycbv:x", "bin": "30-60", "rot_err_deg": 1.0}])]  # fmt: skip
+    b = [write("b0.jsonl", [{"id": f"s{i}", "bin": "90-120", "rot_err_deg": 1.0 if i == 2 else 40.0} for i in range(3)])]
+    res = subprocess.run([sys.executable, str(script), "--a", *a, "--b", *b, "--names", "cog", "untrained"],
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    assert "cog: 2 file(s), 3 distinct pairs" in res.stdout
+    assert "| 90-120 | 3 | 3 | 1 | 2 | 0 | 0.500 |" in res.stdout
+    assert "30-60" not in res.stdout
+    bad = subprocess.run([sys.executable, str(script), "--a", str(tmp_path / "nope.jsonl"), "--b", *b],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode != 0 and "nope.jsonl: no such records file" in bad.stderr

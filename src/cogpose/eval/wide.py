@@ -12,7 +12,10 @@ from another video brings (typically 60-180 deg). This module holds the pieces o
   one axis (balls) have no defined rotation and are left out (:func:`is_degenerate`);
 * :func:`synth_symmetries` gives those symmetries for every object of a ``cogpose synth`` folder, and
   :func:`cross_scene_pairs` the real pairs of a BOP dataset whose reference is in another scene;
-* :func:`bin_summary` and :func:`plot_error_vs_rotation` give the per-bin table and the picture.
+* :func:`bin_summary` and :func:`plot_error_vs_rotation` give the per-bin table and the picture;
+* :func:`pool_records` and :func:`paired_comparison` compare two methods pair by pair (over one draw or several
+  pooled), with an exact sign test on the pairs only one of them solves: whether "A beats B in a bin" is more
+  than the luck of 40 pairs.
 
 Rotation error of a relative pose ``T_q_r``: the query's object pose is ``T_q_r @ T_r_model``; its error against
 ``T_q_model`` is ``min_S angle(R_est, R_gt R_S)`` over the object's symmetry rotations ``S`` (identity only for an
@@ -43,6 +46,9 @@ __all__ = [
     "synth_symmetries",
     "cross_scene_pairs",
     "bin_summary",
+    "pool_records",
+    "sign_test_p",
+    "paired_comparison",
     "plot_error_vs_rotation",
     "score_calibration",
     "plot_score_calibration",
@@ -313,6 +319,68 @@ def bin_summary(records: Sequence[Mapping[str, Any]], bins: Sequence[tuple[float
             "under_10": float((e < 10).mean()), "under_30": float((e < 30).mean()),
             "median_pos_mm": float(np.median(p)), "time_s": float(np.mean([r["time_s"] for r in rs])),
         })  # fmt: skip
+    return rows
+
+
+def pool_records(*record_lists: Iterable[Mapping[str, Any]]) -> list[dict]:
+    """Records of one method over several draws, each pair once (by ``"id"``; the first record of an id is kept).
+
+    Draws of the yardstick share pairs (five draws of 40 pairs per bin hold ~176 distinct pairs at 90-120 deg),
+    and a method's record of a pair does not depend on the draw (its seed is fixed), so pooling counts each pair
+    once instead of weighting the shared ones more."""
+    seen: dict[str, dict] = {}
+    for recs in record_lists:
+        for r in recs:
+            if "id" not in r:
+                raise InputError(f"records: a record without an 'id' (keys {sorted(r)})")
+            seen.setdefault(str(r["id"]), dict(r))
+    return list(seen.values())
+
+
+def sign_test_p(k: int, n: int) -> float:
+    r"""Two-sided exact sign test: the probability, if each of ``n`` discordant pairs were a fair coin, of a split
+    at least as uneven as ``k`` vs ``n - k``: :math:`\min(1, 2 \sum_{i \le \min(k, n-k)} \binom{n}{i} 2^{-n})`
+    (1.0 for ``n = 0``)."""
+    if n < 0 or not 0 <= k <= n:
+        raise InputError(f"sign_test_p: need 0 <= k <= n, got k={k}, n={n}")
+    if n == 0:
+        return 1.0
+    m = min(k, n - k)
+    tail = sum(math.comb(n, i) for i in range(m + 1)) / 2.0**n
+    return float(min(1.0, 2.0 * tail))
+
+
+def paired_comparison(
+    records_a: Sequence[Mapping[str, Any]],
+    records_b: Sequence[Mapping[str, Any]],
+    bins: Sequence[tuple[float, float]] = WIDE_BINS,
+    threshold_deg: float = 10.0,
+) -> list[dict]:
+    """Methods A and B pair by pair on the pairs both have records of (matched by ``"id"``), per bin + ``all``.
+
+    A pair counts as solved when its ``rot_err_deg`` is under ``threshold_deg`` (a missing or non-finite error is
+    a failure). Row: ``bin, pairs, a, b`` (pairs solved by each), ``only_a, only_b`` (solved by one of them only)
+    and ``p``, the two-sided :func:`sign_test_p` of ``only_a`` vs ``only_b``: small when the split of the pairs
+    that only one method solves is unlikely under "equally good". Bins without common pairs are left out.
+    """
+    def solved(r: Mapping[str, Any]) -> bool:
+        e = r.get("rot_err_deg")
+        return e is not None and math.isfinite(float(e)) and float(e) < threshold_deg
+
+    a_by = {str(r["id"]): r for r in records_a}
+    b_by = {str(r["id"]): r for r in records_b}
+    common = [i for i in a_by if i in b_by]
+    rows = []
+    for lab in [bin_label(b) for b in bins] + ["all"]:
+        ids = [i for i in common if lab == "all" or a_by[i].get("bin") == lab]
+        if not ids:
+            continue
+        sa = [solved(a_by[i]) for i in ids]
+        sb = [solved(b_by[i]) for i in ids]
+        only_a = sum(x and not y for x, y in zip(sa, sb))
+        only_b = sum(y and not x for x, y in zip(sa, sb))
+        rows.append({"bin": lab, "pairs": len(ids), "a": int(sum(sa)), "b": int(sum(sb)), "only_a": only_a,
+                     "only_b": only_b, "p": sign_test_p(only_a, only_a + only_b)})  # fmt: skip
     return rows
 
 

@@ -7,12 +7,22 @@ view, how well the confidences rank the points that have a GT partner (within 5 
 :func:`cogpose.eval.overlap.gt_overlap_masks`) above those that have none: the ROC AUC (0.5 = no better than
 chance, 1 = perfect). Printed per bin, with the share of points that have a partner, for each checkpoint given.
 
+With them, the number the whole-range issue says training must raise: the **match inlier ratio**, the share of
+the query points with a GT partner whose plan match (argmax of the last plan) is right, both within 0.1 x the
+reference cloud's extent (the trainer's ``inlier_ratio``; :func:`cogpose.eval.overlap.match_inlier_share`),
+and the same for the nearest neighbours of the raw backbone features (cosine) on the same points: what the
+trained layers add over the features they start from.
+
     .venv/bin/python benchmarks/diag_confidence_overlap.py --checkpoints cog_default,untrained --per-bin 16
 
 Measured (2026-12-16, ``--per-bin 16 --seed 5``): the shipped model 0.94 / 0.92 / 0.84 / 0.72 / 0.59 over the
 bins 0-30 / 30-60 / 60-90 / 90-120 / 120-180 deg (overlap share 0.91 / 0.90 / 0.78 / 0.72 / 0.43), the untrained
 copy 0.48-0.56 everywhere: the learned overlap fades with the rotation and is near chance above 120 deg. On the 8
 real cross-scene pairs of ``ycbv_real`` (48 deg apart) 0.91 (untrained 0.69).
+Match inlier ratio (2026-12-16, session 9, same pairs, ``--out out/diag_confidence_overlap_inliers.json``), plan /
+raw features: shipped 0.93 / 0.83, 0.87 / 0.69, 0.69 / 0.46, 0.40 / 0.35, 0.32 / 0.25 over the five bins, ycbv 0.92 /
+0.86; untrained plan 0.75, 0.58, 0.40, 0.31, 0.18, ycbv 0.82. The trained layers add 0.10-0.23 over the features
+up to 90 deg and only 0.05-0.07 above, where fewer than half of the matches are right.
 """
 
 from __future__ import annotations
@@ -41,7 +51,7 @@ def main() -> None:
     from tqdm import tqdm
 
     from cogpose.estimator import PoseEstimator
-    from cogpose.eval.overlap import gt_overlap_masks, roc_auc
+    from cogpose.eval.overlap import gt_overlap_masks, match_inlier_share, roc_auc
     from cogpose.eval.wide import cross_scene_pairs, load_shard_views, select_binned_pairs, synth_symmetries
 
     views = load_shard_views(args.shards)
@@ -58,20 +68,41 @@ def main() -> None:
         else:
             est = PoseEstimator.from_pretrained(name, device="cpu", pipeline="paper")
         per_bin: dict[str, list[tuple[float, float]]] = {}
+        inl: dict[str, list[tuple[float, float]]] = {}
         for s in tqdm(pairs, desc=name, unit="pair", leave=False, disable=None):
             q, r = s["query"], s["reference"]
             res = est.estimate(q, r)
-            pr = res.points_reference
+            pq_, pr = res.points_query, res.points_reference
+            T_q_r = q.pose @ np.linalg.inv(r.pose)
             size = 2 * float(np.linalg.norm(pr - pr.mean(0), axis=1).max())
-            gq, gr = gt_overlap_masks(res.points_query, pr, q.pose @ np.linalg.inv(r.pose), 0.05 * size)
+            gq, gr = gt_overlap_masks(pq_, pr, T_q_r, 0.05 * size)
             aucs = [a for a in (roc_auc(res.conf_query, gq), roc_auc(res.conf_reference, gr)) if a is not None]
             if aucs:
                 per_bin.setdefault(s["bin"], []).append((float(np.mean(aucs)), float(gq.mean())))
+            # the plan's argmax matches vs the raw backbone features' nearest neighbours, on the same sampled points
+            plan, n_partner = match_inlier_share(pq_, pr, res.extra["matches"], T_q_r, 0.1 * size)
+            sample = est._prepare(q, r)  # the points the network saw (same seed)
+            with torch.inference_mode():
+                f = est.backbone(torch.stack([sample["q_image"], sample["r_image"]]),
+                                 torch.stack([sample["q_uv"], sample["r_uv"]]))  # fmt: skip
+            vq, vr = sample["q_valid"].numpy().astype(bool), sample["r_valid"].numpy().astype(bool)
+            fq = torch.nn.functional.normalize(f[0].float(), dim=-1)[torch.from_numpy(vq)]
+            fr = torch.nn.functional.normalize(f[1].float(), dim=-1)[torch.from_numpy(vr)]
+            if not (np.allclose(sample["q_points"].numpy()[vq], pq_) and np.allclose(sample["r_points"].numpy()[vr], pr)):
+                raise SystemExit("the re-prepared sample differs from the estimator's points (seeded sampling changed?)")
+            nn = (fq @ fr.T).argmax(-1).numpy()
+            feat, _ = match_inlier_share(pq_, pr, np.stack([np.arange(len(nn)), nn], 1), T_q_r, 0.1 * size)
+            if n_partner:
+                inl.setdefault(s["bin"], []).append((plan, feat))
         result[name] = {b: {"auc": float(np.mean([v[0] for v in vals])), "overlap": float(np.mean([v[1] for v in vals])),
-                            "pairs": len(vals)} for b, vals in per_bin.items()}  # fmt: skip
-        cells = [f"{b}{'' if b == 'ycbv' else ' deg'} AUC {v['auc']:.2f} (overlap {v['overlap']:.2f}, {v['pairs']} pairs)"
+                            "pairs": len(vals),
+                            "inlier_plan": float(np.mean([v[0] for v in inl.get(b, [(np.nan, np.nan)])])),
+                            "inlier_features": float(np.mean([v[1] for v in inl.get(b, [(np.nan, np.nan)])]))}
+                        for b, vals in per_bin.items()}  # fmt: skip
+        cells = [f"{b}{'' if b == 'ycbv' else ' deg'} AUC {v['auc']:.2f} (overlap {v['overlap']:.2f}, {v['pairs']} pairs), "
+                 f"inliers plan {v['inlier_plan']:.2f} / features {v['inlier_features']:.2f}"
                  for b, v in result[name].items()]  # fmt: skip
-        print(f"{name}: " + ", ".join(cells), flush=True)
+        print(f"{name}: " + "; ".join(cells), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1))
 

@@ -363,3 +363,29 @@ def test_roc_auc_matches_pair_counting():
     assert roc_auc(s, np.ones(60, bool)) is None
     with pytest.raises(InputError, match="scores / labels"):
         roc_auc(s, y[:10])
+
+
+def test_match_inlier_share_counts_right_matches_among_points_with_a_partner():
+    from cogpose.errors import InputError
+    from cogpose.eval.overlap import match_inlier_share
+
+    rng = np.random.default_rng(1)
+    pq = rng.uniform(0, 100, size=(200, 3))
+    R, t = _rot([0, 1, 1], 120.0), np.array([5.0, 0.0, 400.0])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    # the reference camera sees the first 120 query points (x_r = R^T (x_q - t)); the rest have no partner
+    pr = (pq[:120] - t) @ R
+    right = np.stack([np.arange(120), np.arange(120)], 1)
+    assert match_inlier_share(pq, pr, right, T, 1.0) == (1.0, 120)
+    # 30 of them matched to a far point, 50 without a partner matched anywhere, 10 unmatched: 80 of 120 right
+    wrong = right.copy()
+    wrong[:30, 1] = (wrong[:30, 1] + 60) % 120
+    m = np.concatenate([wrong[:110], np.stack([np.arange(120, 170), np.zeros(50, int)], 1)])
+    share, n = match_inlier_share(pq, pr, m, T, 1.0)
+    assert n == 120 and share == pytest.approx(80 / 120)
+    # the identity instead of the GT: no query point finds its partner
+    assert match_inlier_share(pq, pr, right, np.eye(4), 1.0)[1] < 120
+    assert match_inlier_share(pq, pr[:0], np.zeros((0, 2), int), T, 1.0) == (0.0, 0)
+    with pytest.raises(InputError, match="out of range"):
+        match_inlier_share(pq, pr, np.array([[0, 500]]), T, 1.0)

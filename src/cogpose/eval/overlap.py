@@ -19,7 +19,7 @@ import numpy as np
 from cogpose.data.pairs import OVERLAP_FACTOR, OVERLAP_MIN_MM
 from cogpose.errors import InputError
 
-__all__ = ["overlap_threshold_mm", "gt_overlap_masks", "roc_auc", "overlap_iou", "OverlapIoU", "nn_distances", "CONF_THRESHOLD"]
+__all__ = ["overlap_threshold_mm", "gt_overlap_masks", "match_inlier_share", "roc_auc", "overlap_iou", "OverlapIoU", "nn_distances", "CONF_THRESHOLD"]
 
 #: confidences above this value are predicted as overlapping (paper: 0.5).
 CONF_THRESHOLD = 0.5
@@ -67,6 +67,47 @@ def gt_overlap_masks(
     dq, _ = nn_distances(pq, pr_in_q)
     dr, _ = nn_distances(pr_in_q, pq)  # distances are frame-independent: measure both in the query frame
     return dq <= threshold_mm, dr <= threshold_mm
+
+
+def match_inlier_share(
+    points_q: np.ndarray, points_r: np.ndarray, matches: np.ndarray, T_q_r: np.ndarray, threshold_mm: float
+) -> tuple[float, int]:
+    """How many of a matcher's matches are right, among the query points that have a partner.
+
+    The yardstick counterpart of the trainer's ``inlier_ratio`` (:func:`cogpose.train.validate.match_inlier_ratio`):
+    a query point has a partner when, moved by the GT into the reference camera, it lies within ``threshold_mm``
+    of some reference point; its match is right when the matched reference point lies within ``threshold_mm``
+    of it too.
+
+    Args:
+        points_q: ``[N, 3]`` query points (query camera, mm). points_r: ``[M, 3]`` reference points (mm).
+        matches: int ``[K, 2]`` (query index, reference index); at most one match per query point is expected
+            (an argmax of a plan or a feature nearest neighbour); query points without a match count as wrong.
+        T_q_r: float ``[4, 4]`` GT reference camera -> query camera. threshold_mm: partner distance.
+
+    Returns:
+        ``(share, n_partner)``: the share of the query points with a partner whose match is right (0.0 when no
+        point has a partner) and the number of query points with a partner.
+    """
+    pq, pr = _cloud(points_q, "points_query"), _cloud(points_r, "points_reference")
+    m = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
+    if len(m) and (m[:, 0].min() < 0 or m[:, 0].max() >= len(pq) or m[:, 1].min() < 0 or m[:, 1].max() >= len(pr)):
+        raise InputError(f"matches: indices out of range for {len(pq)} query / {len(pr)} reference points")
+    T = np.asarray(T_q_r, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError("T_q_r: expected a finite 4x4 matrix")
+    Ti = np.linalg.inv(T)
+    pq_in_r = pq @ Ti[:3, :3].T + Ti[:3, 3]
+    d, _ = nn_distances(pq_in_r, pr)
+    has = d <= threshold_mm
+    n = int(has.sum())
+    if n == 0:
+        return 0.0, 0
+    right = np.zeros(len(pq), dtype=bool)
+    if len(m):
+        ok = np.linalg.norm(pr[m[:, 1]] - pq_in_r[m[:, 0]], axis=1) <= threshold_mm
+        right[m[ok, 0]] = True
+    return float((right & has).sum() / n), n
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float | None:

@@ -452,6 +452,16 @@ def test_estimate_prints_json_without_out_and_reports_gt(capsys, tmp_path, tiny_
     assert gt["rotation_error_deg"] >= 0 and gt["translation_error_mm"] >= 0
 
 
+def test_estimate_points_option_sets_the_sampling(capsys, pair, tiny_checkpoint):
+    q, r = pair
+    assert main(_est(q, r, "--checkpoint", str(tiny_checkpoint), "--points", "64,16")) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["sampling"] == {"n_fine": 64, "n_coarse": 16}
+    assert 0 < doc["num_points"]["query"] <= 64 and 0 < doc["num_points"]["reference"] <= 64
+    _err(capsys, _est(q, r, "--checkpoint", str(tiny_checkpoint), "--points", "64"), "--points", "N_FINE,N_COARSE")
+    _err(capsys, _est(q, r, "--checkpoint", str(tiny_checkpoint), "--points", "16,64"), "--points", "N_COARSE <= N_FINE")
+
+
 def test_truncated_checkpoint(capsys, pair, tmp_path, tiny_checkpoint):
     q, r = pair
     bad = tmp_path / "trunc.pt"

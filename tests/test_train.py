@@ -339,7 +339,35 @@ def test_export_for_inference_loads_in_the_estimator(tiny_shards, tmp_path):
     for k, v in est.model.state_dict().items():
         assert torch.equal(v.cpu(), ck["model"][k]), k
     again = export_for_inference(run, tmp_path / "again.pt")  # from a run folder
-    assert torch.load(again, weights_only=False)["meta"]["train_step"] == 2
+    meta = torch.load(again, weights_only=False)["meta"]
+    assert meta["train_step"] == 2 and "inference" not in meta
+    # no inference sampling named: the estimator samples as in training (data.reader)
+    assert (est.n_fine, est.n_coarse) == (meta["n_fine"], meta["n_coarse"])
+
+
+def test_export_inference_sampling_is_the_estimators_default(tiny_shards, tmp_path):
+    from cogpose.errors import InputError
+    from cogpose.estimator import PoseEstimator
+    from cogpose.train.checkpoint import check_inference, export_for_inference
+    from cogpose.train.trainer import train
+
+    run = tmp_path / "exp"
+    out = tmp_path / "cog.pt"
+    cfg = tiny_config(tiny_shards, run, "train.max_steps=1", "data.val=[]", f"export.path={out}",
+                      'export.inference={"n_fine": 96, "n_coarse": 24}')  # fmt: skip
+    train(cfg, run)
+    meta = torch.load(out, weights_only=False)["meta"]
+    assert meta["inference"] == {"n_fine": 96, "n_coarse": 24}
+    assert (meta["n_fine"], meta["n_coarse"]) != (96, 24)  # the training sampling stays recorded beside it
+    est = PoseEstimator.from_pretrained(out)
+    assert (est.n_fine, est.n_coarse, est.image_size) == (96, 24, meta["image_size"])
+    assert PoseEstimator.from_pretrained(out, n_fine=64, n_coarse=16).n_fine == 64  # explicit options win
+    for bad, msg in [({"n_points": 5}, "unknown key 'n_points'"), ({"n_fine": 0}, "n_fine: expected a positive"),
+                     ({"n_fine": 8, "n_coarse": 16}, "exceeds n_fine"), ({"n_fine": "512"}, "positive integer")]:
+        with pytest.raises(InputError, match=msg):
+            check_inference(bad)
+    with pytest.raises(InputError, match="unknown key"):
+        export_for_inference(run, tmp_path / "bad.pt", inference={"n_points": 5})
 
 
 def test_trainable_prefixes_freeze_the_rest(tiny_shards, tmp_path):

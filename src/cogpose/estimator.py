@@ -157,7 +157,12 @@ DEFAULT_POST: dict[str, Any] = {
     # from mutual nearest neighbours of the backbone features 85 (untrained 83), n_hypotheses 1024 86 (84) at 2.3x
     # the time, the fine phase from the 4 best distinct candidates 82 (81). (f) The surface normals' agreement on
     # the dense inliers as a factor (power 2, chosen on training pairs): seed 0 165 vs 166 of 200, and ycbv_real
-    # cross-scene 3 of 8 instead of 7 (noisy real normals). docs/EVALUATION.md, session 8.
+    # cross-scene 3 of 8 instead of 7 (noisy real normals). docs/EVALUATION.md, session 8. (g) Session 9 (at 512 /
+    # 128 points; branch exp/reverse): hypotheses also from the plans read the other way (each reference point's
+    # most likely query point): dev draw 90 vs 84 of 120 (untrained 84 vs 83), but seed 0 175 vs 173 of 208
+    # (untrained 171 vs 168) and seed 2 159 vs 162 of 200 (untrained 157 vs 156): +5 for either copy over three
+    # draws, at 1.25x the time; (h) the network run a second time with the roles swapped, its plans' hypotheses
+    # inverted: dev draw 86 (untrained 83).
 }
 PIPELINES = ("full", "paper")
 
@@ -500,10 +505,17 @@ class PoseEstimator:
             model.load_state_dict(ckpt["model"])
         except RuntimeError as exc:
             raise CheckpointError(f"checkpoint '{path}': weights do not fit the model configuration ({exc})") from exc
-        # the sampling the checkpoint was trained with is the default at inference (explicit options win)
+        # the default sampling: the checkpoint's own inference sampling (meta["inference"], written from the
+        # training config's export.inference) where it names one, else the sampling it was trained with;
+        # explicit options win
         meta = ckpt.get("meta") or {}
+        inference = meta.get("inference") if isinstance(meta.get("inference"), Mapping) else {}
         for key in ("n_fine", "n_coarse", "image_size"):
-            if key not in est_opts and isinstance(meta.get(key), int):
+            if key in est_opts:
+                continue
+            if isinstance(inference.get(key), int):
+                est_opts[key] = int(inference[key])
+            elif isinstance(meta.get(key), int):
                 est_opts[key] = int(meta[key])
         bopts = dict(ckpt.get("backbone_opts") or {})
         bopts.update(est_opts.pop("backbone_opts", None) or {})

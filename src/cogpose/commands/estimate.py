@@ -68,9 +68,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--allow-scale-mismatch", action="store_true",
                         help="only warn when the two clouds differ in size by more than 3x")
     parser.add_argument("--seed", type=int, default=0, help="seed of the point sampling (default 0)")
+    parser.add_argument("--points", metavar="N_FINE,N_COARSE", default=None,
+                        help="points per view for the fine / coarse phase (default: the checkpoint's, 1024,256 for "
+                             "the shipped one; 512,128 is ~2.3x faster and a little less accurate above 90 deg)")
 
 
 # ------------------------------------------------------------------------------------------------ inputs
+def parse_points(text: str | None) -> dict[str, int]:
+    """``"1024,256"`` -> ``{"n_fine": 1024, "n_coarse": 256}`` (``{}`` for None); InputError naming ``--points``."""
+    if text is None:
+        return {}
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        n_fine, n_coarse = (int(p) for p in parts)
+    except ValueError:
+        raise InputError(f"--points: expected N_FINE,N_COARSE (two integers, e.g. 512,128), got {text!r}") from None
+    if n_fine < 3 or n_coarse < 3 or n_coarse > n_fine:
+        raise InputError(f"--points: need 3 <= N_COARSE <= N_FINE, got {n_fine},{n_coarse}")
+    return {"n_fine": n_fine, "n_coarse": n_coarse}
+
+
 def _image_size(path: Path) -> tuple[int, int]:
     """``(H, W)`` of an image file from its header."""
     from PIL import Image
@@ -251,6 +268,7 @@ def build_result_json(query: Any, reference: Any, result: Any, estimator: Any, d
         "score": float(result.score),
         "overlap": overlap_fraction(result.conf_query),
         "num_points": {"query": int(len(result.points_query)), "reference": int(len(result.points_reference))},
+        "sampling": {"n_fine": getattr(estimator, "n_fine", None), "n_coarse": getattr(estimator, "n_coarse", None)},
         "timings": {str(k): float(v) for k, v in (getattr(result, "timings", None) or {}).items()},
         "backbone": backbone,
         "checkpoint": checkpoint,
@@ -323,7 +341,8 @@ def run(args: argparse.Namespace) -> int:
     from cogpose.estimator import PoseEstimator
 
     t0 = time.perf_counter()
-    estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed, pipeline=args.pipeline)
+    estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed, pipeline=args.pipeline,
+                                              **parse_points(args.points))  # fmt: skip
     t_load = time.perf_counter() - t0
     result = estimator.estimate(query, reference)
     sources = {"query": str(args.query), "reference": str(args.reference),

@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     if args.export:
         from cogpose.train.checkpoint import export_for_inference
 
-        out = export_for_inference(Path(cfg["run"]["dir"]), args.export)
+        out = export_for_inference(Path(cfg["run"]["dir"]), args.export, inference=cfg["export"].get("inference"))
         print(f"exported {out}")
         return 0
     summary = train(cfg, cfg["run"]["dir"], resume=args.resume)

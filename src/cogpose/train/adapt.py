@@ -141,6 +141,8 @@ def adapt_config(
             "ckpt_every": 50, "keep_last": 2, "val_every": max(int(steps) // 2, 1), "val_pairs": 64, "precision": "fp32",
             "pseudo_pose": {"enabled": bool(pseudo_pose)},
         },
+        # the adapted checkpoint keeps the inference sampling its source names (meta["inference"])
+        "export": {"inference": dict(meta.get("inference") or {})},
     })  # fmt: skip
     cfg = apply_overrides(cfg, list(overrides))
     check_keys(cfg, default_config())
@@ -168,5 +170,6 @@ def adapt(cfg: dict[str, Any], resume: bool = False) -> dict[str, Any]:
     _check_label_free(cfg)
     summary = train(cfg, cfg["run"]["dir"], resume=resume)
     if not summary.get("interrupted"):
-        summary["exported"] = str(export_for_inference(Path(cfg["run"]["dir"]), Path(cfg["run"]["dir"]) / "adapted.pt"))
+        summary["exported"] = str(export_for_inference(Path(cfg["run"]["dir"]), Path(cfg["run"]["dir"]) / "adapted.pt",
+                                                       inference=(cfg.get("export") or {}).get("inference")))  # fmt: skip
     return summary

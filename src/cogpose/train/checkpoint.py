@@ -21,13 +21,13 @@ import random
 import re
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 import torch
 
 from cogpose import __version__
-from cogpose.errors import CheckpointError
+from cogpose.errors import CheckpointError, InputError
 from cogpose.io import atomic_write_bytes as _atomic_write_bytes
 
 FORMAT = "cogpose-train-ckpt-v1"
@@ -157,12 +157,35 @@ def find_resume_checkpoint(ckpt_dir: str | Path) -> Path | None:
     return None
 
 
-def export_for_inference(train_ckpt: str | Path, out_path: str | Path) -> Path:
+#: estimator sampling options a checkpoint may name for inference (``meta["inference"]``)
+INFERENCE_KEYS = ("n_fine", "n_coarse", "image_size")
+
+
+def check_inference(inference: Mapping[str, Any] | None) -> dict[str, int]:
+    """``{n_fine, n_coarse, image_size}`` (any subset) as positive ints; InputError naming a bad entry."""
+    out: dict[str, int] = {}
+    for k, v in dict(inference or {}).items():
+        if k not in INFERENCE_KEYS:
+            raise InputError(f"export.inference: unknown key '{k}' (known: {', '.join(INFERENCE_KEYS)})")
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise InputError(f"export.inference.{k}: expected a positive integer, got {v!r}")
+        out[k] = int(v)
+    if out.get("n_coarse", 0) > out.get("n_fine", 1 << 30):
+        raise InputError(f"export.inference: n_coarse {out['n_coarse']} exceeds n_fine {out['n_fine']}")
+    return out
+
+
+def export_for_inference(
+    train_ckpt: str | Path, out_path: str | Path, inference: Mapping[str, Any] | None = None
+) -> Path:
     """Turn a training checkpoint (or a run folder) into the estimator's checkpoint file.
 
     Uses :func:`cogpose.estimator.save_checkpoint` (model weights + the model and backbone configuration only;
-    no optimiser state), so :meth:`cogpose.estimator.PoseEstimator.from_pretrained` can load it.
+    no optimiser state), so :meth:`cogpose.estimator.PoseEstimator.from_pretrained` can load it. ``inference``
+    (``{n_fine, n_coarse, image_size}``, config ``export.inference``) is stored as ``meta["inference"]``: the
+    sampling the estimator then uses by default instead of the training sampling (``meta["n_fine"]`` ...).
     """
+    inference = check_inference(inference)
     from cogpose.estimator import save_checkpoint
     from cogpose.model import COG
 
@@ -191,4 +214,6 @@ def export_for_inference(train_ckpt: str | Path, out_path: str | Path) -> Path:
         "train": cfg.get("train"),
         "data": {k: v for k, v in (cfg.get("data") or {}).items() if k in ("train", "val", "fraction")},
     }
+    if inference:
+        meta["inference"] = inference
     return Path(save_checkpoint(Path(out_path), model, backbone=cfg.get("backbone"), meta=meta))

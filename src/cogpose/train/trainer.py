@@ -147,7 +147,10 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         "max_nonfinite": 100,  # abort after this many consecutive skipped steps
         "ddp_timeout_s": 1800,
     },
-    "export": {"path": ""},  # write the estimator checkpoint here at the end
+    # path: write the estimator checkpoint here at the end. inference: the sampling its estimator uses by default
+    # ({n_fine, n_coarse, image_size}; empty: the training sampling, data.reader), e.g. the paper's 1024 / 256
+    # points for a network trained on 512 / 128 (configs/train_cpu_wide_cont.yaml says why)
+    "export": {"path": "", "inference": {}},
 }
 
 
@@ -163,7 +166,7 @@ def default_config() -> dict[str, Any]:
 
 
 #: sections whose keys are free-form (passed through to another component)
-_FREE_SECTIONS = ("backbone", "data.reader")
+_FREE_SECTIONS = ("backbone", "data.reader", "export.inference")
 
 
 def check_keys(cfg: Mapping[str, Any], ref: Mapping[str, Any], prefix: str = "") -> None:
@@ -789,7 +792,7 @@ class Trainer:
             return
         from cogpose.train.checkpoint import export_for_inference
 
-        out = export_for_inference(self.run_dir / "checkpoints", path)
+        out = export_for_inference(self.run_dir / "checkpoints", path, inference=self.cfg["export"].get("inference"))
         print(f"cogpose train: exported the estimator checkpoint to {out}")
 
 

@@ -162,7 +162,9 @@ DEFAULT_POST: dict[str, Any] = {
     # most likely query point): dev draw 90 vs 84 of 120 (untrained 84 vs 83), but seed 0 175 vs 173 of 208
     # (untrained 171 vs 168) and seed 2 159 vs 162 of 200 (untrained 157 vs 156): +5 for either copy over three
     # draws, at 1.25x the time; (h) the network run a second time with the roles swapped, its plans' hypotheses
-    # inverted: dev draw 86 (untrained 83).
+    # inverted: dev draw 86 (untrained 83). (i) At 1024 / 256 points (branch exp/network-select): the network's own
+    # pose score after a fine pass from each distinct top candidate picking the answer: dev draw 78 vs 87 (untrained
+    # 55 vs 80). docs/EVALUATION.md, session 9.
 }
 PIPELINES = ("full", "paper")
 

@@ -543,6 +543,17 @@ def test_info_reports_checkpoint(capsys, monkeypatch, tmp_path, tiny_checkpoint)
     out = capsys.readouterr().out
     line = next(l for l in out.splitlines() if l.startswith("checkpoint:"))
     assert str(tiny_checkpoint) in line and "MB" in line and cogpose.__version__ in line
+    # the points per view it samples: its training sampling, or the inference sampling it names
+    import torch
+
+    meta = torch.load(tiny_checkpoint, weights_only=False)["meta"]
+    if isinstance(meta.get("n_fine"), int):
+        assert f"points {meta['n_fine']} / {meta['n_coarse']}" in line
+    from cogpose.commands.info import _sampling_text
+
+    assert _sampling_text({"n_fine": 512, "n_coarse": 128, "inference": {"n_fine": 1024, "n_coarse": 256}}) == (
+        "1024 / 256 (trained on 512 / 128)")
+    assert _sampling_text({"n_fine": 512, "n_coarse": 128}) == "512 / 128" and _sampling_text({}) is None
     bad = tmp_path / "cog_default.pt"
     bad.write_bytes(Path(tiny_checkpoint).read_bytes()[:1000])
     monkeypatch.setattr(estimator, "DEFAULT_CHECKPOINT", bad)

@@ -86,6 +86,18 @@ def default_checkpoint_path() -> Path:
     return Path(cogpose.__file__).resolve().parent / "assets" / "cog_default.pt"
 
 
+def _sampling_text(meta: Any) -> str | None:
+    """``"1024 / 256 (trained on 512 / 128)"``: the points per view the estimator samples by default for a checkpoint
+    (its ``meta["inference"]``, else its training sampling) and, when they differ, the training sampling."""
+    if not isinstance(meta, dict) or not isinstance(meta.get("n_fine"), int):
+        return None
+    train = (meta["n_fine"], meta.get("n_coarse"))
+    inf = meta.get("inference") if isinstance(meta.get("inference"), dict) else {}
+    used = (inf.get("n_fine", train[0]), inf.get("n_coarse", train[1]))
+    text = f"{used[0]} / {used[1]}"
+    return text if used == train else f"{text} (trained on {train[0]} / {train[1]})"
+
+
 def checkpoint_info(path: Path | None = None) -> dict[str, Any]:
     """Path, size and the version fields of a checkpoint (default: the shipped one)."""
     from cogpose.errors import CogposeError
@@ -111,6 +123,9 @@ def checkpoint_info(path: Path | None = None) -> dict[str, Any]:
             meta = {k: obj.get(k) for k in ("format", "version", "cogpose_version", "step") if isinstance(obj, dict)}
         if isinstance(meta, dict):
             out.update({str(k): v for k, v in meta.items() if isinstance(v, (str, int, float, bool)) or v is None})
+            points = _sampling_text(meta.get("meta"))
+            if points:
+                out["points"] = points
     except (CogposeError, OSError, RuntimeError, EOFError, ValueError) as exc:
         out["error"] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
     return out
@@ -170,7 +185,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"  {name:<12} {'available' if st['available'] else 'not available'}: {st['message']}")
     c = info["checkpoint"]
     if c["found"]:
-        extra = ", ".join(f"{k} {c[k]}" for k in ("cogpose_version", "format", "version", "step") if c.get(k) is not None)
+        extra = ", ".join(f"{k} {c[k]}" for k in ("cogpose_version", "format", "version", "step", "points")
+                          if c.get(k) is not None)  # fmt: skip
         print(f"checkpoint: {c['path']} ({c['size_bytes'] / 1e6:.1f} MB{', ' + extra if extra else ''})")
         if "error" in c:
             print(f"  unreadable: {c['error']}")

@@ -19,10 +19,12 @@ Measured (2026-12-16, ``--per-bin 16 --seed 5``): the shipped model 0.94 / 0.92 
 bins 0-30 / 30-60 / 60-90 / 90-120 / 120-180 deg (overlap share 0.91 / 0.90 / 0.78 / 0.72 / 0.43), the untrained
 copy 0.48-0.56 everywhere: the learned overlap fades with the rotation and is near chance above 120 deg. On the 8
 real cross-scene pairs of ``ycbv_real`` (48 deg apart) 0.91 (untrained 0.69).
-Match inlier ratio (2026-12-16, session 9, same pairs, ``--out out/diag_confidence_overlap_inliers.json``), plan /
-raw features: shipped 0.93 / 0.83, 0.87 / 0.69, 0.69 / 0.46, 0.40 / 0.35, 0.32 / 0.25 over the five bins, ycbv 0.92 /
-0.86; untrained plan 0.75, 0.58, 0.40, 0.31, 0.18, ycbv 0.82. The trained layers add 0.10-0.23 over the features
-up to 90 deg and only 0.05-0.07 above, where fewer than half of the matches are right.
+Match inlier ratio (2026-12-16, session 9, same pairs, ``--out out/diag_confidence_overlap_inliers.json``; 512 / 128
+points), plan / raw features: shipped 0.93 / 0.83, 0.87 / 0.69, 0.69 / 0.46, 0.40 / 0.35, 0.32 / 0.25 over the five
+bins, ycbv 0.92 / 0.86; untrained plan 0.75, 0.58, 0.40, 0.31, 0.18, ycbv 0.82. At the default 1024 / 256 points
+(``out/diag_confidence_overlap_inliers_1024.json``): shipped 0.95 / 0.85, 0.87 / 0.69, 0.70 / 0.47, 0.40 / 0.35,
+0.30 / 0.26, ycbv 0.93 / 0.87; AUC 0.93 / 0.91 / 0.86 / 0.71 / 0.62. The trained layers add 0.10-0.23 over the
+features up to 90 deg and only 0.04-0.07 above, where fewer than half of the matches are right.
 """
 
 from __future__ import annotations

@@ -164,6 +164,9 @@ def main() -> None:
     ap.add_argument("--out", default="out/wide")
     ap.add_argument("--bins", default="", help="only these bins, e.g. 0-30,30-60 (the same pairs as in the full run)")
     ap.add_argument("--fresh", action="store_true", help="discard the per-pair records of an earlier run")
+    ap.add_argument("--ycbv-seeds", type=int, default=1,
+                    help="run the cross-scene pairs with sampling seeds 0..N-1 (method option seed=s) and report the "
+                         "count over all of them too: on 8 pairs one seed's count moves by 1-2 pairs")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -212,15 +215,21 @@ def main() -> None:
             rec_file.unlink()
         recs = run_method(method, pairs, rec_file, f"{label} synthetic")
         rc = run_method(method, cross, rec_file, f"{label} ycbv") if cross else []
+        rc_seeds = list(rc)
+        for seed in range(1, max(int(args.ycbv_seeds), 1)) if cross else []:
+            _, m_s = build(spec + ("+" if ":" in spec else ":") + f"seed={seed}")
+            tagged = [{**p, "id": f"{p['id']}#seed{seed}"} for p in cross]
+            rc_seeds += run_method(m_s, tagged, rec_file, f"{label} ycbv seed {seed}")
         rows = bin_summary(recs)
-        results[label] = {"rows": rows, "records": recs, "ycbv_cross": rc}
+        results[label] = {"rows": rows, "records": recs, "ycbv_cross": rc, "ycbv_seeds": rc_seeds}
         if recs:  # (--per-bin 0: only the cross-scene pairs)
             a = rows[-1]
             print(f"  {label}: all bins median {a['median_rot_deg']:.1f} deg, <10 deg {a['under_10']:.2f}, "
                   + ", ".join(f"{r['bin']} {r['under_10']:.2f}" for r in rows[:-1]), flush=True)  # fmt: skip
         if rc:
             print(f"  {label}: ycbv cross-scene pairs under 15 deg: {sum(r['rot_err_deg'] < 15 for r in rc)} of "
-                  f"{len(rc)}", flush=True)
+                  f"{len(rc)}" + (f"; over {args.ycbv_seeds} sampling seeds {sum(r['rot_err_deg'] < 15 for r in rc_seeds)} "
+                                  f"of {len(rc_seeds)}" if len(rc_seeds) > len(rc) else ""), flush=True)  # fmt: skip
 
     cmd = "benchmarks/bench_wide.py " + " ".join(f"--{k.replace('_', '-')} {v if not isinstance(v, list) else ' '.join(v)}"
                                                  for k, v in vars(args).items() if k not in ("fresh",))  # fmt: skip
@@ -245,9 +254,14 @@ def main() -> None:
             lines.append(f"| {p['label']} | {p['obj_id']} | {p['rotation_deg']:.1f} | {ov} | " + " | ".join(cells) + " |")
         lines.append("| **pairs under 15 deg** | | | | " + " | ".join(
             str(sum(r["rot_err_deg"] < 15 for r in results[m]["ycbv_cross"])) for m in results) + " |")
+        if int(args.ycbv_seeds) > 1:
+            lines.append(f"| **over sampling seeds 0-{int(args.ycbv_seeds) - 1}** | | | | " + " | ".join(
+                f"{sum(r['rot_err_deg'] < 15 for r in results[m]['ycbv_seeds'])} of {len(results[m]['ycbv_seeds'])}"
+                for m in results) + " |")  # fmt: skip
     lines += ["", f"Command: `{cmd}`", ""]
     (out / "wide.md").write_text("\n".join(lines))
-    (out / "wide.json").write_text(json.dumps({"header": head, "methods": {k: {"rows": v["rows"], "ycbv_cross": v["ycbv_cross"]}
+    (out / "wide.json").write_text(json.dumps({"header": head, "methods": {k: {"rows": v["rows"], "ycbv_cross": v["ycbv_cross"],
+                                                                             "ycbv_seeds": v["ycbv_seeds"]}
                                                                          for k, v in results.items()}}, indent=1))  # fmt: skip
     if results:
         plot_error_vs_rotation({k: v["records"] for k, v in results.items()}, out / "error_vs_rotation.png")

@@ -18,7 +18,7 @@ data:
   cache:
     curriculum: [[0, 180.0]]
 # The exported checkpoint runs at the paper's 1024 fine / 256 coarse points by default, though trained on 512 / 128
-# (the CPU budget: a step at 1024 / 256 takes ~10 s instead of ~1.2 s). Measured 2026-12-16 (session 9; yardstick,
+# (the CPU budget: a step at 1024 / 256 takes ~5x as long, 2.3-2.9 s vs ~0.5 s on both cores). Measured 2026-12-16 (session 9; yardstick,
 # default pipeline, 5 draws = 836 distinct pairs, share under 10 deg): 666 vs 655 pairs for 1024 / 256 vs 512 / 128
 # (90-120 deg 127 vs 119 of 176), the untrained copy 651 vs 649 (more points help only the trained network, so the
 # trained model is ahead of its untrained copy in every bin with 1024 / 256 and behind at 120-180 with 512 / 128);

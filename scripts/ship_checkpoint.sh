@@ -2,7 +2,8 @@
 # Reproduces the shipped checkpoint (src/cogpose/assets/cog_default.pt) on a CPU machine: the wide-baseline
 # recipe configs/train_cpu_wide.yaml, warm-started from the <= 45 deg checkpoint of the first recipe
 # (configs/train_cpu_ship.yaml, kept in git history and at assets/cog_ship45.pt) -> assets/cog_wide5060.pt; then
-# its continuation configs/train_cpu_wide_cont.yaml -> assets/cog_default.pt. README.md ("The shipped
+# its continuation configs/train_cpu_wide_cont.yaml -> assets/cog_cont3047.pt, then its fine-tune at 1024 / 256
+# points configs/train_cpu_wide_1024.yaml -> assets/cog_default.pt. README.md ("The shipped
 # checkpoint") records the data, steps, time and the yardstick numbers.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,8 +13,8 @@ if [ -d runs/cpu_wide/checkpoints ]; then RESUME=--resume; else RESUME=; fi
 $PY -m cogpose train --config configs/train_cpu_wide.yaml $RESUME
 $PY -m cogpose train --config configs/train_cpu_wide.yaml --export src/cogpose/assets/cog_wide5060.pt
 $PY -m cogpose plot-training runs/cpu_wide
-# then the continuation (configs/train_cpu_wide_cont.yaml, warm start from cog_wide5060.pt); the shipped
-# cog_default.pt is its step 3047 (it was stopped there: STEPS=3047, train.stop_at). Its resumable state is
+# then the continuation (configs/train_cpu_wide_cont.yaml, warm start from cog_wide5060.pt); cog_cont3047.pt (the
+# shipped checkpoint until session 9) is its step 3047 (it was stopped there: STEPS=3047, train.stop_at). Its resumable state is
 # committed (state/cpu_wide_cont/last.pt): copied into the run folder when there is none, so this resumes from it.
 STEPS=${STEPS:-3047}
 if [ ! -d runs/cpu_wide_cont/checkpoints ] && [ -f state/cpu_wide_cont/last.pt ]; then
@@ -21,5 +22,12 @@ if [ ! -d runs/cpu_wide_cont/checkpoints ] && [ -f state/cpu_wide_cont/last.pt ]
 fi
 if [ -d runs/cpu_wide_cont/checkpoints ]; then RESUME=--resume; else RESUME=; fi
 $PY -m cogpose train --config configs/train_cpu_wide_cont.yaml $RESUME train.stop_at=$STEPS
-$PY -m cogpose train --config configs/train_cpu_wide_cont.yaml --export src/cogpose/assets/cog_default.pt
+$PY -m cogpose train --config configs/train_cpu_wide_cont.yaml --export src/cogpose/assets/cog_cont3047.pt
 $PY -m cogpose plot-training runs/cpu_wide_cont
+# last stage (session 9): that checkpoint fine-tuned at the paper's 1024 / 256 points for 800 steps on both cores
+# (configs/train_cpu_wide_1024.yaml) -> the shipped assets/cog_default.pt
+if [ -d runs/cpu_wide_1024/checkpoints ]; then RESUME=--resume; else RESUME=; fi
+OMP_NUM_THREADS=1 .venv/bin/torchrun --standalone --nproc_per_node 2 -m cogpose train \
+    --config configs/train_cpu_wide_1024.yaml $RESUME
+$PY -m cogpose train --config configs/train_cpu_wide_1024.yaml --export src/cogpose/assets/cog_default.pt
+$PY -m cogpose plot-training runs/cpu_wide_1024

@@ -16,24 +16,22 @@ only one of them solves and the two-sided exact sign test's p on those (:func:`c
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
+from cogpose.errors import InputError
+from cogpose.eval.runner import read_jsonl
 from cogpose.eval.wide import paired_comparison, pool_records
 
 
 def read_records(path: str | Path) -> list[dict]:
+    """One records file (:func:`cogpose.eval.runner.read_jsonl`: a torn last line of a killed run is ignored)."""
     p = Path(path)
     if not p.is_file():
         raise SystemExit(f"{p}: no such records file (bench_wide.py writes OUT/records/<method>.jsonl)")
-    out = []
-    for n, line in enumerate(p.read_text().splitlines(), 1):
-        if line.strip():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError as exc:
-                raise SystemExit(f"{p}:{n}: not a JSON record ({exc})") from None
-    return out
+    try:
+        return read_jsonl(p)
+    except InputError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

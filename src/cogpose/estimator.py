@@ -374,6 +374,25 @@ def read_checkpoint_info(path: str | Path) -> dict:
 
 
 # ------------------------------------------------------------------------------------------- estimator
+#: the estimator's sampling options a checkpoint records (training: ``meta[key]``; inference: ``meta["inference"]``)
+SAMPLING_KEYS = ("n_fine", "n_coarse", "image_size")
+
+
+def checkpoint_sampling(meta: Mapping[str, Any] | None) -> dict[str, int]:
+    """The sampling an estimator uses by default for a checkpoint's ``meta``: its own inference sampling
+    (``meta["inference"]``, written from the training config's ``export.inference``) where it names one, else the
+    sampling it was trained with (``meta["n_fine"]`` ...); keys it names neither way are left out."""
+    meta = meta or {}
+    inference = meta.get("inference") if isinstance(meta.get("inference"), Mapping) else {}
+    out: dict[str, int] = {}
+    for key in SAMPLING_KEYS:
+        if isinstance(inference.get(key), int):
+            out[key] = int(inference[key])
+        elif isinstance(meta.get(key), int):
+            out[key] = int(meta[key])
+    return out
+
+
 def _resolve_device(device: Any) -> torch.device:
     if device is None or device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -507,18 +526,8 @@ class PoseEstimator:
             model.load_state_dict(ckpt["model"])
         except RuntimeError as exc:
             raise CheckpointError(f"checkpoint '{path}': weights do not fit the model configuration ({exc})") from exc
-        # the default sampling: the checkpoint's own inference sampling (meta["inference"], written from the
-        # training config's export.inference) where it names one, else the sampling it was trained with;
-        # explicit options win
-        meta = ckpt.get("meta") or {}
-        inference = meta.get("inference") if isinstance(meta.get("inference"), Mapping) else {}
-        for key in ("n_fine", "n_coarse", "image_size"):
-            if key in est_opts:
-                continue
-            if isinstance(inference.get(key), int):
-                est_opts[key] = int(inference[key])
-            elif isinstance(meta.get(key), int):
-                est_opts[key] = int(meta[key])
+        # the checkpoint's default sampling (checkpoint_sampling); explicit options win
+        est_opts = {**checkpoint_sampling(ckpt.get("meta")), **est_opts}
         bopts = dict(ckpt.get("backbone_opts") or {})
         bopts.update(est_opts.pop("backbone_opts", None) or {})
         backbone = build_backbone(ckpt["backbone"], **bopts)

@@ -89,11 +89,13 @@ def default_checkpoint_path() -> Path:
 def _sampling_text(meta: Any) -> str | None:
     """``"1024 / 256 (trained on 512 / 128)"``: the points per view the estimator samples by default for a checkpoint
     (its ``meta["inference"]``, else its training sampling) and, when they differ, the training sampling."""
+    from cogpose.estimator import checkpoint_sampling
+
     if not isinstance(meta, dict) or not isinstance(meta.get("n_fine"), int):
         return None
     train = (meta["n_fine"], meta.get("n_coarse"))
-    inf = meta.get("inference") if isinstance(meta.get("inference"), dict) else {}
-    used = (inf.get("n_fine", train[0]), inf.get("n_coarse", train[1]))
+    sampling = checkpoint_sampling(meta)
+    used = (sampling["n_fine"], sampling.get("n_coarse"))
     text = f"{used[0]} / {used[1]}"
     return text if used == train else f"{text} (trained on {train[0]} / {train[1]})"
 

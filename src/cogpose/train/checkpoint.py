@@ -157,16 +157,14 @@ def find_resume_checkpoint(ckpt_dir: str | Path) -> Path | None:
     return None
 
 
-#: estimator sampling options a checkpoint may name for inference (``meta["inference"]``)
-INFERENCE_KEYS = ("n_fine", "n_coarse", "image_size")
-
-
 def check_inference(inference: Mapping[str, Any] | None) -> dict[str, int]:
     """``{n_fine, n_coarse, image_size}`` (any subset) as positive ints; InputError naming a bad entry."""
+    from cogpose.estimator import SAMPLING_KEYS
+
     out: dict[str, int] = {}
     for k, v in dict(inference or {}).items():
-        if k not in INFERENCE_KEYS:
-            raise InputError(f"export.inference: unknown key '{k}' (known: {', '.join(INFERENCE_KEYS)})")
+        if k not in SAMPLING_KEYS:
+            raise InputError(f"export.inference: unknown key '{k}' (known: {', '.join(SAMPLING_KEYS)})")
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise InputError(f"export.inference.{k}: expected a positive integer, got {v!r}")
         out[k] = int(v)

@@ -3,6 +3,9 @@
 #   data/wide/val    264 images: the 11 held-out validation meshes x 2 layouts x 12 cameras (the yardstick,
 #                    benchmarks/bench_wide.py; ~3-6 CPU minutes)
 #   data/wide/train  1376 images: the 86 training meshes x 2 layouts x 8 cameras (~16 CPU minutes)
+#   data/wide/train2 only with TRAIN2=1: 1376 more views of the same meshes, another seed, for the tried recipe
+#                    configs/train_cpu_wide_more.yaml (not part of the shipped checkpoint; 7.5 minutes with
+#                    --workers 2, 3 minutes of caching)
 # and the per-view caches of points + frozen backbone features beside them (cogpose cache-views; ~5 minutes,
 # 1.5 GB for train). Every step skips what is already there, so an interrupted run just continues.
 set -euo pipefail
@@ -14,3 +17,8 @@ $PY -m cogpose synth --meshes $M --split val --out data/wide/val --num-images 26
 $PY -m cogpose synth --meshes $M --split train --out data/wide/train --num-images 1376 --views-per-object 16 \
     --views-per-scene 8 --images-per-shard 96 --seed 21
 $PY -m cogpose cache-views data/wide/val data/wide/train
+if [ "${TRAIN2:-0}" = 1 ]; then
+    $PY -m cogpose synth --meshes $M --split train --out data/wide/train2 --num-images 1376 --views-per-object 16 \
+        --views-per-scene 8 --images-per-shard 96 --seed 22 --workers 2
+    $PY -m cogpose cache-views data/wide/train2
+fi

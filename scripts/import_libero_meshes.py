@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import itertools
 import json
 import subprocess
 import sys
@@ -96,9 +97,10 @@ def size_of(pts: np.ndarray) -> tuple[float, list[float]]:
     """(diameter, sorted oriented-box extents) of points [N, 3]."""
     import trimesh
 
-    hull = trimesh.points.PointCloud(pts).convex_hull.vertices
+    cloud = trimesh.points.PointCloud(pts)
+    hull = cloud.convex_hull.vertices
     d = np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max()
-    ext = sorted(trimesh.points.PointCloud(pts).bounding_box_oriented.primitive.extents.tolist())
+    ext = sorted(cloud.bounding_box_oriented.primitive.extents.tolist())
     return float(d), [float(e) for e in ext]
 
 
@@ -112,8 +114,11 @@ def size_lookalike(d: float, ext: list[float], ref: dict) -> bool:
 
 
 def aligned_chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean symmetric chamfer distance of points a and b after the best of 24 PCA alignments refined by ICP."""
+    """Mean symmetric chamfer distance (:func:`cogpose.geometry.pointcloud.chamfer_distance`) of points a and b
+    after the best of 24 PCA alignments refined by ICP."""
     import open3d as o3d
+
+    from cogpose.geometry.pointcloud import chamfer_distance
 
     def frame(x):
         c = x.mean(0)
@@ -124,10 +129,7 @@ def aligned_chamfer(a: np.ndarray, b: np.ndarray) -> float:
     cb, Ub = frame(b)
     pa = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(a))
     pb = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(b))
-    tb = o3d.geometry.KDTreeFlann(pb)
     best = np.inf
-    import itertools
-
     for perm in itertools.permutations(range(3)):
         for signs in itertools.product((1, -1), repeat=3):
             M = np.diag(signs) @ Ua[list(perm)]
@@ -140,9 +142,7 @@ def aligned_chamfer(a: np.ndarray, b: np.ndarray) -> float:
                 pa, pb, 0.05 * float(np.linalg.norm(b.max(0) - b.min(0))), T,
                 o3d.pipelines.registration.TransformationEstimationPointToPoint())  # fmt: skip
             x = a @ reg.transformation[:3, :3].T + reg.transformation[:3, 3]
-            d_ab = np.mean([np.sqrt(tb.search_knn_vector_3d(p, 1)[2][0]) for p in x])
-            d_ba = np.mean(np.min(np.linalg.norm(b[:, None] - x[None, ::4], axis=-1), axis=1))
-            best = min(best, 0.5 * (d_ab + d_ba))
+            best = min(best, float(chamfer_distance(x[None], b[None])[0]))
     return float(best)
 
 
@@ -175,7 +175,8 @@ def main() -> None:
     out = Path(args.out)
     extract(download(Path(args.wheels)), out)
     seen: dict[str, str] = {}
-    ref_meshes, ref_pts = reference_meshes(), {}
+    ref_meshes = reference_meshes()
+    ref_pts: dict[Path, np.ndarray] = {}  # surface samples of each reference mesh, sampled once
     rows, manifest = [], []
     for kind in KINDS:
         for folder in sorted(p for p in (out / kind).iterdir() if p.is_dir()):
@@ -192,14 +193,18 @@ def main() -> None:
             pts = surface_points(mesh)
             d, ext = size_of(pts)
             looks, copy = [], False
+            chamfers: dict[Path, float] = {}  # per reference mesh (the LM-O ape and "LM ape (published size)": one)
             for r in refs:
                 if not size_lookalike(d, ext, r):
                     continue
                 item: dict = {"ref": r["name"]}
-                if r["name"] in ref_meshes:
-                    if r["name"] not in ref_pts:
-                        ref_pts[r["name"]] = surface_points(ref_meshes[r["name"]], units="mm")
-                    ch = aligned_chamfer(pts, ref_pts[r["name"]])
+                ref_mesh = ref_meshes.get(r["name"])
+                if ref_mesh is not None:
+                    if ref_mesh not in ref_pts:
+                        ref_pts[ref_mesh] = surface_points(ref_mesh, units="mm")
+                    if ref_mesh not in chamfers:
+                        chamfers[ref_mesh] = aligned_chamfer(pts, ref_pts[ref_mesh])
+                    ch = chamfers[ref_mesh]
                     item.update(chamfer_mm=round(1000 * ch, 2), chamfer_rel=round(ch / r["diameter_m"], 4))
                     copy |= ch < 0.02 * r["diameter_m"]
                 else:

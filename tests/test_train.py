@@ -311,6 +311,46 @@ def test_plot_training_errors(tmp_path):
         plot_training(tmp_path)
 
 
+def _fake_run(folder: Path, steps: int, slope: float, with_inliers: bool = True) -> Path:
+    folder.mkdir(parents=True)
+    cols = "step,loss,inlier_ratio" if with_inliers else "step,loss"
+    rows = [f"{i},{10.0 - slope * i}" + (f",{0.3 + slope * i / 100}" if with_inliers else "") for i in range(1, steps + 1)]
+    (folder / "metrics.csv").write_text(cols + "\n" + "\n".join(rows) + "\n")
+    return folder
+
+
+def test_compare_training_overlays_runs(tmp_path):
+    from PIL import Image
+
+    from cogpose.train.plots import compare_training
+
+    a = _fake_run(tmp_path / "a", 120, 0.05)
+    b = _fake_run(tmp_path / "b", 60, 0.01, with_inliers=False)  # a run without a key is left out of its panel
+    png = compare_training([a, b], tmp_path / "cmp.png", labels=["fast", "slow"])
+    assert png.is_file() and Image.open(png).size[0] > 400
+    png2 = compare_training([a, b], tmp_path / "cmp2.png", keys=["loss"], smooth=1)
+    assert png2.is_file()
+    with pytest.raises(InputError, match="at least two runs"):
+        compare_training([a], tmp_path / "x.png")
+    with pytest.raises(InputError, match="--labels: 1 labels for 2 runs"):
+        compare_training([a, b], tmp_path / "x.png", labels=["one"])
+    with pytest.raises(InputError, match="--keys: nope logged by none"):
+        compare_training([a, b], tmp_path / "x.png", keys=["loss", "nope"])
+    with pytest.raises(InputError, match="no metrics.csv"):
+        compare_training([a, tmp_path], tmp_path / "x.png")
+
+
+def test_cli_plot_training_compare(tmp_path, capsys):
+    from cogpose.cli import main
+
+    a, b = _fake_run(tmp_path / "a", 30, 0.1), _fake_run(tmp_path / "b", 30, 0.2)
+    assert main(["plot-training", str(a), str(b), "--out", str(tmp_path / "c.png"), "--labels", "A,B"]) == 0
+    assert (tmp_path / "c.png").is_file()
+    assert main(["plot-training", str(a), str(b)]) == 2  # no folder owns a comparison: --out is required
+    assert "--out: required" in capsys.readouterr().err
+    assert main(["plot-training", str(a), "--labels", "A"]) == 2
+
+
 def test_cli_train_and_plot(tiny_shards, tmp_path, capsys):
     from cogpose.cli import main
 

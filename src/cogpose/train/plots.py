@@ -28,6 +28,17 @@ def _smooth(y: np.ndarray, window: int) -> np.ndarray:
         return np.where(den > 0, num / den, np.nan)
 
 
+def _training_metrics(run_dir: Path) -> dict[str, list[float]]:
+    """The training columns of a run folder, with a clear error when it has none."""
+    train_csv = run_dir / METRICS_CSV
+    if not train_csv.is_file():
+        raise InputError(f"RUN_DIR '{run_dir}': no {METRICS_CSV} (is it a `cogpose train` run folder?)")
+    tr = read_metrics(train_csv)
+    if not tr.get("step"):
+        raise InputError(f"RUN_DIR '{run_dir}': {METRICS_CSV} holds no rows yet")
+    return tr
+
+
 def plot_training(
     run_dir: str | Path,
     out: str | Path | None = None,
@@ -46,12 +57,7 @@ def plot_training(
     import matplotlib.pyplot as plt
 
     run_dir = Path(run_dir)
-    train_csv = run_dir / METRICS_CSV
-    if not train_csv.is_file():
-        raise InputError(f"RUN_DIR '{run_dir}': no {METRICS_CSV} (is it a `cogpose train` run folder?)")
-    tr = read_metrics(train_csv)
-    if not tr.get("step"):
-        raise InputError(f"RUN_DIR '{run_dir}': {METRICS_CSV} holds no rows yet")
+    tr = _training_metrics(run_dir)
     va = read_metrics(run_dir / VAL_CSV)
     steps = np.asarray(tr["step"])
     names = [k for k in tr if k not in _SKIP and np.isfinite(np.asarray(tr[k])).any()]
@@ -89,6 +95,76 @@ def plot_training(
     fig.suptitle(f"{run_dir.name}: {int(steps.max())} steps", fontsize=10)
     fig.tight_layout()
     out = Path(out) if out is not None else run_dir / "training_curves.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+#: the panels of a run comparison when no keys are given (those present in at least one run are drawn)
+COMPARE_KEYS = ("loss", "inlier_ratio", "coarse/match", "coarse/conf", "rot_err_deg")
+
+
+def compare_training(
+    run_dirs: Sequence[str | Path],
+    out: str | Path,
+    keys: Sequence[str] | None = None,
+    smooth: int = 0,
+    labels: Sequence[str] | None = None,
+) -> Path:
+    """Overlay the training curves of several runs: one panel per key, one smoothed line per run (x: step).
+
+    ``keys`` default to :data:`COMPARE_KEYS`; each must be logged by at least one run (a run without it is
+    left out of that panel). ``labels`` name the runs in the legend (default: the folder names). ``smooth`` is
+    the moving-average window (0 = automatic: ~1/25 of the longest run). Returns the PNG path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    dirs = [Path(d) for d in run_dirs]
+    if len(dirs) < 2:
+        raise InputError(f"RUN_DIR: a comparison needs at least two runs, got {len(dirs)}")
+    if labels is not None and len(labels) != len(dirs):
+        raise InputError(f"--labels: {len(labels)} labels for {len(dirs)} runs")
+    runs = [_training_metrics(d) for d in dirs]
+    wanted = list(keys) if keys else list(COMPARE_KEYS)
+    present = [k for k in wanted if any(k in tr and np.isfinite(np.asarray(tr[k])).any() for tr in runs)]
+    if keys:
+        missing = [k for k in keys if k not in present]
+        if missing:
+            raise InputError(f"--keys: {', '.join(missing)} logged by none of the runs")
+    if not present:
+        raise InputError(f"none of {', '.join(wanted)} is logged by these runs; pass --keys")
+    window = smooth if smooth > 0 else max(1, max(len(tr["step"]) for tr in runs) // 25)
+    ncols = min(3, len(present))
+    nrows = math.ceil(len(present) / ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.6 * ncols, 3.1 * nrows), squeeze=False)
+    names = list(labels) if labels is not None else [d.name for d in dirs]
+    for ax, k in zip(axes.flat, present):
+        for i, (tr, name) in enumerate(zip(runs, names)):
+            if k not in tr:
+                continue
+            y = np.asarray(tr[k], dtype=float)
+            ax.plot(np.asarray(tr["step"]), _smooth(y, window), lw=1.4, color=f"C{i % 10}", label=name)
+        if k.startswith("loss") and all(np.nanmin(np.asarray(tr[k], dtype=float)) > 0 for tr in runs if k in tr):
+            ax.set_yscale("log")
+        ax.set_title(k, fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    spare = list(axes.flat)[len(present):]
+    for ax in spare:
+        ax.axis("off")
+    handles, names_ = axes.flat[0].get_legend_handles_labels()
+    if spare:  # the legend in an empty panel, where it hides no curve
+        spare[0].legend(handles, names_, fontsize=8, loc="center")
+    else:
+        axes.flat[0].legend(fontsize=7)
+    fig.suptitle(f"{len(dirs)} runs, moving average over {window} steps", fontsize=10)
+    fig.tight_layout()
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)

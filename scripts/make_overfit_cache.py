@@ -1,0 +1,68 @@
+"""A small view cache for the overfit diagnostic of the whole-range issue (configs/ablations/overfit_wide6.yaml).
+
+Takes every cached view of a few training objects from an existing view cache (default: the wide recipe's
+``data/wide/train/cache_xfeat_mnv2``, built by ``scripts/make_data.sh``) and writes them as one cache folder.
+The objects are spread over the view-count ranking (every ``--stride``-th of the 40 most-seen objects), so the
+subset is neither only the best- nor only the worst-covered objects.
+
+    .venv/bin/python scripts/make_overfit_cache.py            # -> data/overfit/cache (6 objects, 361 views)
+    .venv/bin/python scripts/make_overfit_cache.py --src data/overfit/cache --ids 11,13 --max-views 6 \
+        --out data/overfit/tiny                                 # 2 objects x 6 views (the memorisation check)
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import shutil
+from pathlib import Path
+
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--src", default="data/wide/train/cache_xfeat_mnv2")
+    ap.add_argument("--out", default="data/overfit/cache")
+    ap.add_argument("--objects", type=int, default=6)
+    ap.add_argument("--stride", type=int, default=7)
+    ap.add_argument("--ids", default="", help="comma-separated object ids to keep instead of the ranking pick")
+    ap.add_argument("--max-views", type=int, default=0, help="at most this many views per object (0 = all)")
+    args = ap.parse_args()
+    src, out = Path(args.src), Path(args.out)
+    files = sorted(src.glob("shard-*.pt"))
+    if not files or not (src / "cache_meta.json").is_file():
+        raise SystemExit(f"--src {src}: not a view cache (no shard-*.pt / cache_meta.json); run scripts/make_data.sh")
+    parts = [torch.load(f, map_location="cpu", weights_only=False) for f in files]
+    counts = collections.Counter(i for p in parts for i in p["obj_id"].tolist())
+    if args.ids:
+        keep = [int(x) for x in args.ids.split(",")]
+        missing = [o for o in keep if o not in counts]
+        if missing:
+            raise SystemExit(f"--ids: objects {missing} are not in {src} (it has {sorted(counts)})")
+    else:
+        keep = [o for o, _ in counts.most_common(40)][:: args.stride][: args.objects]
+    taken: collections.Counter = collections.Counter()
+    keys = ("points", "valid", "feats", "pose", "obj_id", "image")
+    sub: dict = {k: [] for k in keys}
+    names: list[str] = []
+    for p in parts:
+        m = torch.isin(p["obj_id"], torch.tensor(keep))
+        if args.max_views > 0:
+            for i in m.nonzero()[:, 0].tolist():
+                o = int(p["obj_id"][i])
+                m[i] = taken[o] < args.max_views
+                taken[o] += int(m[i])
+        for k in keys:
+            sub[k].append(p[k][m])
+        names += [n for n, b in zip(p["name"], m.tolist()) if b]
+    sub = {k: torch.cat(v) for k, v in sub.items()}
+    sub["name"] = names
+    out.mkdir(parents=True, exist_ok=True)
+    torch.save(sub, out / "shard-000000.pt")
+    shutil.copy(src / "cache_meta.json", out / "cache_meta.json")
+    print(f"{out}: {len(names)} views of objects {keep}")
+
+
+if __name__ == "__main__":
+    main()

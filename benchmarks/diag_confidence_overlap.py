@@ -25,6 +25,11 @@ bins, ycbv 0.92 / 0.86; untrained plan 0.75, 0.58, 0.40, 0.31, 0.18, ycbv 0.82. 
 (``out/diag_confidence_overlap_inliers_1024.json``): shipped 0.95 / 0.85, 0.87 / 0.69, 0.70 / 0.47, 0.40 / 0.35,
 0.30 / 0.26, ycbv 0.93 / 0.87; AUC 0.93 / 0.91 / 0.86 / 0.71 / 0.62. The trained layers add 0.10-0.23 over the
 features up to 90 deg and only 0.04-0.07 above, where fewer than half of the matches are right.
+With ``--fpfh`` (session 11, ``--shards data/wide/val --ycbv ''``): FPFH nearest neighbours on the same points
+0.38 / 0.41 / 0.28 / 0.33 / 0.19, below the backbone features' 0.85 / 0.69 / 0.47 / 0.35 / 0.26 in every bin.
+With ``--shards data/wide/train`` / ``data/wide/train2`` (the shipped model's own training views / new views of its
+training objects) the plan's inlier ratio is that of held-out objects: 0.92 / 0.81 / 0.70 / 0.39 / 0.31 and 0.86 /
+0.82 / 0.75 / 0.44 / 0.34 (held out: 0.94 / 0.88 / 0.71 / 0.40 / 0.29): no overfitting (docs/TRAINING.md).
 """
 
 from __future__ import annotations
@@ -47,6 +52,8 @@ def main() -> None:
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
                     help="BOP folder whose cross-scene pairs are scored too, as bin 'ycbv' ('' = skip)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--fpfh", action="store_true",
+                    help="also the nearest neighbours of FPFH descriptors of the same points (radius 0.15 x size)")
     ap.add_argument("--out", default="out/diag_confidence_overlap.json")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -55,6 +62,8 @@ def main() -> None:
     from cogpose.estimator import PoseEstimator
     from cogpose.eval.overlap import gt_overlap_masks, match_inlier_share, roc_auc
     from cogpose.eval.wide import cross_scene_pairs, load_shard_views, select_binned_pairs, synth_symmetries
+    from cogpose.geometry.fpfh import fpfh
+    from cogpose.geometry.icp import estimate_normals
 
     views = load_shard_views(args.shards)
     _, _, degenerate = synth_symmetries(args.shards)
@@ -94,15 +103,23 @@ def main() -> None:
                 raise SystemExit("the re-prepared sample differs from the estimator's points (seeded sampling changed?)")
             nn = (fq @ fr.T).argmax(-1).numpy()
             feat, _ = match_inlier_share(pq_, pr, np.stack([np.arange(len(nn)), nn], 1), T_q_r, 0.1 * size)
+            geo = np.nan
+            if args.fpfh:  # a purely geometric descriptor on the same points, for comparison
+                hq, hr = (torch.nn.functional.normalize(fpfh(x, estimate_normals(x), 0.15 * size)[0], dim=-1)
+                          for x in (torch.from_numpy(pq_).float()[None], torch.from_numpy(pr).float()[None]))  # fmt: skip
+                nn_g = (hq @ hr.T).argmax(-1).numpy()
+                geo, _ = match_inlier_share(pq_, pr, np.stack([np.arange(len(nn_g)), nn_g], 1), T_q_r, 0.1 * size)
             if n_partner:
-                inl.setdefault(s["bin"], []).append((plan, feat))
+                inl.setdefault(s["bin"], []).append((plan, feat, geo))
         result[name] = {b: {"auc": float(np.mean([v[0] for v in vals])), "overlap": float(np.mean([v[1] for v in vals])),
                             "pairs": len(vals),
-                            "inlier_plan": float(np.mean([v[0] for v in inl.get(b, [(np.nan, np.nan)])])),
-                            "inlier_features": float(np.mean([v[1] for v in inl.get(b, [(np.nan, np.nan)])]))}
+                            "inlier_plan": float(np.mean([v[0] for v in inl.get(b, [(np.nan,) * 3])])),
+                            "inlier_features": float(np.mean([v[1] for v in inl.get(b, [(np.nan,) * 3])])),
+                            "inlier_fpfh": float(np.mean([v[2] for v in inl.get(b, [(np.nan,) * 3])]))}
                         for b, vals in per_bin.items()}  # fmt: skip
         cells = [f"{b}{'' if b == 'ycbv' else ' deg'} AUC {v['auc']:.2f} (overlap {v['overlap']:.2f}, {v['pairs']} pairs), "
                  f"inliers plan {v['inlier_plan']:.2f} / features {v['inlier_features']:.2f}"
+                 + (f" / fpfh {v['inlier_fpfh']:.2f}" if args.fpfh else "")
                  for b, v in result[name].items()]  # fmt: skip
         print(f"{name}: " + "; ".join(cells), flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

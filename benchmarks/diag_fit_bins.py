@@ -8,6 +8,11 @@ with a GT partner whose argmax match lands within 0.1 x the object extent of it)
 under 10 deg. Used for the underfitting diagnosis of the whole-range issue (docs/TRAINING.md).
 
     .venv/bin/python benchmarks/diag_fit_bins.py --cache data/overfit/cache --checkpoints cog_default,runs/X/export.pt
+
+Measured (2026-12-17, 32 pairs per bin, 512 / 128 points; docs/TRAINING.md "Underfitting, not overfitting"): on the
+six objects of ``data/overfit/cache`` the shipped checkpoint's plan inliers 0.57 / 0.62 / 0.44 / 0.19 / 0.21, a
+network trained on those objects only (runs/cap_small, 1433 steps) 0.59 / 0.56 / 0.40 / 0.23 / 0.21; with oracle
+object-frame features (``data/overfit/oracle``, runs/cap_small_oracle, 443 steps) 0.88 / 0.93 / 0.89 / 0.69 / 0.81.
 """
 
 from __future__ import annotations
@@ -59,7 +64,8 @@ def main() -> None:
                 R = out["R"].double()  # query -> reference; GT: inverse of T_q_r
                 R_gt = batch["T_q_r"][:, :3, :3].double().transpose(-1, -2)
                 err = rotation_error_deg(R, R_gt)
-            row[b] = {"pairs": len(pairs), "inlier_ratio": float(inl.mean()), "under_10deg": float((err < 10).double().mean())}
+            row[b] = {"pairs": len(pairs), "inlier_ratio": float(inl.mean()),
+                      "under_10deg": float((err < 10).double().mean())}
         result[name] = row
         print(name + ": " + "; ".join(f"{b} deg inliers {v['inlier_ratio']:.2f}, <10 deg {v['under_10deg']:.2f}"
                                       for b, v in row.items()), flush=True)  # fmt: skip

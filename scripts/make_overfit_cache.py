@@ -8,6 +8,13 @@ subset is neither only the best- nor only the worst-covered objects.
     .venv/bin/python scripts/make_overfit_cache.py            # -> data/overfit/cache (6 objects, 361 views)
     .venv/bin/python scripts/make_overfit_cache.py --src data/overfit/cache --ids 11,13 --max-views 6 \
         --out data/overfit/tiny                                 # 2 objects x 6 views (the memorisation check)
+    .venv/bin/python scripts/make_overfit_cache.py --oracle-noise 0 --out data/overfit/oracle
+
+``--oracle-noise F`` replaces the backbone features by an oracle that no camera can give: Fourier features of each
+point's GT coordinates in the object frame (``x_model = R^T (x_cam - t)`` with the view's GT pose), plus Gaussian
+noise of ``F`` x the object's radius. They are the same for a surface point in every view, so with them the wide
+pairs are a matter of the matching machinery alone (Sinkhorn, confidences, Umeyama, losses): the control that
+says whether the network fails on wide pairs for want of view-invariant features or for another reason.
 """
 
 from __future__ import annotations
@@ -20,6 +27,28 @@ from pathlib import Path
 import torch
 
 
+def oracle_features(cache: dict, noise: float, seed: int = 0) -> torch.Tensor:
+    """``[V, S, D]`` float16 unit-norm Fourier features of the points' object-frame coordinates (D as the cache's).
+
+    Coordinates are divided by each object's radius (the largest distance of its points, over all its views, from
+    the object-frame origin) and get Gaussian noise of ``noise`` radii; ``D / 2`` random frequencies (~3 cycles per
+    radius), sine and cosine."""
+    gen = torch.Generator().manual_seed(seed)
+    pose = cache["pose"].double()
+    pts = cache["points"].double()
+    x = torch.einsum("vji,vsj->vsi", pose[:, :3, :3], pts - pose[:, None, :3, 3])  # R^T (x - t) per view
+    radius = torch.ones(len(x), dtype=torch.float64)
+    for o in cache["obj_id"].unique():
+        m = cache["obj_id"] == o
+        radius[m] = x[m][cache["valid"][m]].norm(dim=-1).max()
+    x = x / radius[:, None, None]
+    x = x + noise * torch.randn(x.shape, generator=gen, dtype=torch.float64)
+    D = cache["feats"].shape[-1]
+    B = 3.0 * 2 * torch.pi * torch.randn(3, D // 2, generator=gen, dtype=torch.float64) / 3**0.5
+    f = torch.cat([torch.sin(x @ B), torch.cos(x @ B)], -1)
+    return torch.nn.functional.normalize(f, dim=-1).to(torch.float16)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--src", default="data/wide/train/cache_xfeat_mnv2")
@@ -28,6 +57,8 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=7)
     ap.add_argument("--ids", default="", help="comma-separated object ids to keep instead of the ranking pick")
     ap.add_argument("--max-views", type=int, default=0, help="at most this many views per object (0 = all)")
+    ap.add_argument("--oracle-noise", type=float, default=-1.0,
+                    help=">= 0: replace the features by object-frame oracle features with this noise (x radius)")
     args = ap.parse_args()
     src, out = Path(args.src), Path(args.out)
     files = sorted(src.glob("shard-*.pt"))
@@ -58,6 +89,8 @@ def main() -> None:
         names += [n for n, b in zip(p["name"], m.tolist()) if b]
     sub = {k: torch.cat(v) for k, v in sub.items()}
     sub["name"] = names
+    if args.oracle_noise >= 0:
+        sub["feats"] = oracle_features(sub, args.oracle_noise)
     out.mkdir(parents=True, exist_ok=True)
     torch.save(sub, out / "shard-000000.pt")
     shutil.copy(src / "cache_meta.json", out / "cache_meta.json")

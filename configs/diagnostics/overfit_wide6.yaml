@@ -12,6 +12,9 @@
 #   --run-dir runs/cap_small $C
 #   --run-dir runs/cap_paper $C model.hidden_dim=256 model.embedding.dim=256 model.coarse.num_blocks=3
 #       model.fine.num_blocks=3 model.local_k=16 model.semantic.dim=64
+#   the control with oracle view-invariant features (object-frame Fourier features instead of the backbone's):
+#   .venv/bin/python scripts/make_overfit_cache.py --oracle-noise 0 --out data/overfit/oracle
+#   --run-dir runs/cap_small_oracle $C data.train=[data/overfit/oracle] data.val=[data/overfit/oracle]  (stopped at 443)
 # and the memorisation check on 2 of the objects x 6 views (12 views, 60 ordered pairs, 46 of them 90-180 deg):
 #   .venv/bin/python scripts/make_overfit_cache.py --src data/overfit/cache --ids 11,13 --max-views 6 --out data/overfit/tiny
 #   --run-dir runs/overfit_tiny_full data.train=[data/overfit/tiny] data.val=[data/overfit/tiny] train.max_steps=300
@@ -26,6 +29,11 @@
 # * From random weights (all bins): paper size vs shipped size level at equal steps (inlier ratio 0.37 / 0.37 at
 #   steps 101-200, 0.40 / 0.40 at 201-300; the paper size takes 5-8x the time per step); the shipped size reaches
 #   0.47 (cross-entropy 3.63) at step 1433.
+# * The control, oracle features, from random weights: inlier ratio 0.75 over steps 1-100, 0.85 at 201-300; per bin
+#   after 443 steps (benchmarks/diag_fit_bins.py --cache data/overfit/oracle, 32 pairs per bin) plan inliers 0.88 /
+#   0.93 / 0.89 / 0.69 / 0.81, network pose under 10 deg 0.62 / 0.66 / 0.53 / 0.44 / 0.47; with the backbone features
+#   (runs/cap_small, 1433 steps, --cache data/overfit/cache) 0.59 / 0.56 / 0.40 / 0.23 / 0.21 and 0.28 / 0.09 / 0.09 /
+#   0.03 / 0.06. The machinery learns wide pairs when the features allow it.
 # * 12 views (the tiny set), 275 steps: inlier ratio 0.57 -> 0.71, coarse match cross-entropy 2.73 -> 1.05,
 #   confidence BCE 0.58 -> 0.19, rotation error 64 -> 42 deg: a dozen views it memorises (with the GT match loss
 #   alone at lr 1e-3: cross-entropy 1.70 -> 0.67, inlier ratio 0.60 -> 0.67).
@@ -34,10 +42,10 @@
 #   0.92 / 0.81 / 0.70 / 0.39 / 0.31, on new views of the same objects (data/wide/train2) 0.86 / 0.82 / 0.75 / 0.44 /
 #   0.34, on held-out objects (data/wide/val) 0.94 / 0.88 / 0.71 / 0.40 / 0.29.
 # So above 90 deg the network underfits, it does not overfit: no gap between seen views, unseen views and unseen
-# objects; six objects' wide pairs are out of reach at this budget while a dozen views are memorised, and neither
-# the learning rate nor the model size changes that. More views or objects (session 10) cannot help; the wide pairs
-# need matching that survives the change of visible side (view-invariant features), which this network does not
-# find from the frozen XFeat / MobileNetV2 features in CPU-sized runs. docs/TRAINING.md ("Underfitting, not
+# objects; six objects' wide pairs are out of reach at this budget while a dozen views are memorised; neither the
+# learning rate nor the model size changes that, and oracle view-invariant features make them learnable. More views
+# or objects (session 10) cannot help; the wide pairs need features that survive the change of visible side, which
+# this network does not build from the frozen XFeat / MobileNetV2 features. docs/TRAINING.md ("Underfitting, not
 # overfitting") has the reading.
 base: ../train_cpu_wide_cont.yaml
 run:

@@ -1,4 +1,4 @@
-"""A small view cache for the overfit diagnostic of the whole-range issue (configs/ablations/overfit_wide6.yaml).
+"""A small view cache for the overfit diagnostic of the whole-range issue (configs/diagnostics/overfit_wide6.yaml).
 
 Takes every cached view of a few training objects from an existing view cache (default: the wide recipe's
 ``data/wide/train/cache_xfeat_mnv2``, built by ``scripts/make_data.sh``) and writes them as one cache folder.
@@ -14,7 +14,9 @@ subset is neither only the best- nor only the worst-covered objects.
 point's GT coordinates in the object frame (``x_model = R^T (x_cam - t)`` with the view's GT pose), plus Gaussian
 noise of ``F`` x the object's radius. They are the same for a surface point in every view, so with them the wide
 pairs are a matter of the matching machinery alone (Sinkhorn, confidences, Umeyama, losses): the control that
-says whether the network fails on wide pairs for want of view-invariant features or for another reason.
+says whether the network fails on wide pairs for want of view-invariant features or for another reason. (The
+source's ``cache_meta.json`` is copied as it is, so the trainer reads the folder like any cache of that backbone;
+never mix an oracle cache with real ones in one run.)
 """
 
 from __future__ import annotations
@@ -74,7 +76,7 @@ def main() -> None:
     else:
         keep = [o for o, _ in counts.most_common(40)][:: args.stride][: args.objects]
     taken: collections.Counter = collections.Counter()
-    keys = ("points", "valid", "feats", "pose", "obj_id", "image")
+    keys = [k for k in ("points", "valid", "feats", "pose", "obj_id", "image") if k in parts[0]]
     sub: dict = {k: [] for k in keys}
     names: list[str] = []
     for p in parts:

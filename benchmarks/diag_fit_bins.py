@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    from cogpose.data.view_cache import CachedPairDataset
+    from cogpose.data.view_cache import ROTATION_BINS, CachedPairDataset
     from cogpose.estimator import PoseEstimator
     from cogpose.geometry.transforms import rotation_error_deg
     from cogpose.train.validate import match_inlier_ratio
@@ -44,7 +44,7 @@ def main() -> None:
     n_fine, n_coarse = (int(x) for x in args.points.split(","))
     ds = CachedPairDataset(args.cache, n_fine=n_fine, n_coarse=n_coarse, pairs_per_epoch=1, seed=args.seed)
     rng = np.random.default_rng(args.seed)
-    bins = ["0-30", "30-60", "60-90", "90-120", "120-180"]
+    bins = [f"{lo:.0f}-{hi:.0f}" for lo, hi in ROTATION_BINS]  # the bins of ds.by_obj_bin's lists
     chosen: dict[str, list[tuple[int, int]]] = {}
     for k, name in enumerate(bins):
         pool = [tuple(int(v) for v in p) for lists in ds.by_obj_bin.values() for p in lists[k]]

@@ -63,11 +63,15 @@ def main() -> None:
                     help=">= 0: replace the features by object-frame oracle features with this noise (x radius)")
     args = ap.parse_args()
     src, out = Path(args.src), Path(args.out)
-    files = sorted(src.glob("shard-*.pt"))
-    if not files or not (src / "cache_meta.json").is_file():
-        raise SystemExit(f"--src {src}: not a view cache (no shard-*.pt / cache_meta.json); run scripts/make_data.sh")
-    parts = [torch.load(f, map_location="cpu", weights_only=False) for f in files]
-    counts = collections.Counter(i for p in parts for i in p["obj_id"].tolist())
+    from cogpose.data.view_cache import load_view_cache
+    from cogpose.errors import InputError
+
+    try:
+        cache = load_view_cache(src)
+    except InputError as exc:
+        raise SystemExit(f"--src: {exc}; scripts/make_data.sh builds data/wide/train's") from exc
+    obj = cache["obj_id"]
+    counts = collections.Counter(obj.tolist())
     if args.ids:
         keep = [int(x) for x in args.ids.split(",")]
         missing = [o for o in keep if o not in counts]
@@ -75,22 +79,15 @@ def main() -> None:
             raise SystemExit(f"--ids: objects {missing} are not in {src} (it has {sorted(counts)})")
     else:
         keep = [o for o, _ in counts.most_common(40)][:: args.stride][: args.objects]
-    taken: collections.Counter = collections.Counter()
-    keys = [k for k in ("points", "valid", "feats", "pose", "obj_id", "image") if k in parts[0]]
-    sub: dict = {k: [] for k in keys}
-    names: list[str] = []
-    for p in parts:
-        m = torch.isin(p["obj_id"], torch.tensor(keep))
-        if args.max_views > 0:
-            for i in m.nonzero()[:, 0].tolist():
-                o = int(p["obj_id"][i])
-                m[i] = taken[o] < args.max_views
-                taken[o] += int(m[i])
-        for k in keys:
-            sub[k].append(p[k][m])
-        names += [n for n, b in zip(p["name"], m.tolist()) if b]
-    sub = {k: torch.cat(v) for k, v in sub.items()}
-    sub["name"] = names
+    m = torch.isin(obj, torch.tensor(keep))
+    if args.max_views > 0:  # the first views of each object, in cache order
+        taken: collections.Counter = collections.Counter()
+        for i in m.nonzero()[:, 0].tolist():
+            m[i] = taken[int(obj[i])] < args.max_views
+            taken[int(obj[i])] += int(m[i])
+    sub = {k: cache[k][m] for k in ("points", "valid", "feats", "pose", "obj_id")}
+    sub["name"] = [n for n, b in zip(cache["name"], m.tolist()) if b]
+    names = sub["name"]
     if args.oracle_noise >= 0:
         sub["feats"] = oracle_features(sub, args.oracle_noise)
     out.mkdir(parents=True, exist_ok=True)

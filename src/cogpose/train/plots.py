@@ -39,6 +39,17 @@ def _training_metrics(run_dir: Path) -> dict[str, list[float]]:
     return tr
 
 
+def _save(fig, out: Path) -> Path:
+    """Lay out, write (creating the folder) and close a figure; returns ``out``."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def plot_training(
     run_dir: str | Path,
     out: str | Path | None = None,
@@ -93,12 +104,7 @@ def plot_training(
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
     fig.suptitle(f"{run_dir.name}: {int(steps.max())} steps", fontsize=10)
-    fig.tight_layout()
-    out = Path(out) if out is not None else run_dir / "training_curves.png"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, Path(out) if out is not None else run_dir / "training_curves.png")
 
 
 #: the panels of a run comparison when no keys are given (those present in at least one run are drawn)
@@ -163,9 +169,4 @@ def compare_training(
     else:
         axes.flat[0].legend(fontsize=7)
     fig.suptitle(f"{len(dirs)} runs, moving average over {window} steps", fontsize=10)
-    fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, Path(out))

@@ -13,9 +13,9 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 M=../shared/meshes/train
 $PY -m cogpose synth --meshes $M --split val --out data/wide/val --num-images 264 --views-per-object 24 \
-    --views-per-scene 12 --images-per-shard 48 --seed 11
+    --views-per-scene 12 --images-per-shard 48 --seed 11 ${SYNTH_WORKERS:+--workers $SYNTH_WORKERS}
 $PY -m cogpose synth --meshes $M --split train --out data/wide/train --num-images 1376 --views-per-object 16 \
-    --views-per-scene 8 --images-per-shard 96 --seed 21
+    --views-per-scene 8 --images-per-shard 96 --seed 21 ${SYNTH_WORKERS:+--workers $SYNTH_WORKERS}
 $PY -m cogpose cache-views data/wide/val data/wide/train
 if [ "${TRAIN2:-0}" = 1 ]; then
     $PY -m cogpose synth --meshes $M --split train --out data/wide/train2 --num-images 1376 --views-per-object 16 \

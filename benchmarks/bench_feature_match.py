@@ -1,0 +1,190 @@
+"""The feature yardstick: nearest-neighbour inlier share of per-point features per GT-rotation bin.
+
+For held-out validation objects (a view cache of ``cogpose synth`` renders, ``data/wide/val``, made by
+``scripts/make_data.sh``) and, with ``--ycbv``, the real cross-scene pairs of ``ycbv_real``, each feature extractor
+describes the same points of every view; a query point's cosine nearest neighbour among the reference points is
+right when it lies within 0.1 x the object size of the point's GT partner (:mod:`cogpose.eval.feature_match`).
+Printed per bin with the time per view (one thread) and the parameters; ``--network`` adds the shipped COG
+network's plan inlier share (the trainer's ``inlier_ratio``) on the same pairs for the feature it was trained on.
+
+Rows:
+* ``xfeat_mnv2``: the default frozen backbone (cached features);
+* ``fpfh``: FPFH of the points (radius 0.15 x size; :func:`cogpose.geometry.fpfh.fpfh`);
+* ``oracle``: Fourier features of the GT object-frame coordinates (no camera gives them: the upper bound);
+* ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``).
+
+    .venv/bin/python benchmarks/bench_feature_match.py --descriptors fused=runs/desc_fused/descriptor.pt \\
+        --network cog_default --out docs/images/feature_match.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def oracle_cache(cache: dict) -> dict:
+    """A copy of ``cache`` whose features are Fourier features of each point's GT object-frame coordinates
+    (8 frequencies per axis, 100 mm units): what no camera gives, the upper bound of the yardstick."""
+    T = torch.linalg.inv(cache["pose"]).float()
+    x = (cache["points"].float() @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]) / 100.0
+    ang = x[..., None] * (2.0 ** torch.arange(8, dtype=torch.float32) * np.pi)
+    return {**cache, "feats": torch.cat([ang.sin(), ang.cos()], -1).flatten(-2)}
+
+
+def fpfh_extractor(points, valid, feats):
+    from cogpose.geometry.fpfh import fpfh
+    from cogpose.geometry.icp import estimate_normals
+
+    out = []
+    for i in range(points.shape[0]):
+        x = points[i : i + 1].clone()
+        v = valid[i : i + 1]
+        c = x[v].mean(0)
+        size = 2 * float((x[v] - c).norm(dim=-1).max())
+        x[~v] = c  # padded points: put them at the centroid (their rows are dropped afterwards)
+        out.append(fpfh(x, estimate_normals(x, v), 0.15 * size)[0])
+    return torch.stack(out)
+
+
+def _timed(fn, cache: dict, views: list[int]) -> float:
+    """Milliseconds per view of ``fn`` on ``views`` (batches of 8), one thread."""
+    t = time.perf_counter()
+    with torch.inference_mode():
+        for s in range(0, len(views), 8):
+            vs = views[s : s + 8]
+            fn(cache["points"][vs].float(), cache["valid"][vs], cache["feats"][vs].float())
+    return 1000 * (time.perf_counter() - t) / len(views)
+
+
+def _backbone_ms() -> float:
+    """Time per view of the default backbone on a 224 x 224 crop with 1024 points (its cached features' cost)."""
+    from cogpose.features import build_backbone
+
+    bb = build_backbone("xfeat_mnv2")
+    img = torch.randint(0, 255, (1, 224, 224, 3), dtype=torch.uint8)
+    uv = torch.rand(1, 1024, 2) * 223
+    with torch.inference_mode():
+        bb(img, uv)
+        t = time.perf_counter()
+        for _ in range(5):
+            bb(img, uv)
+    return 1000 * (time.perf_counter() - t) / 5
+
+
+def network_plan_inliers(name: str, cache_dir: str, pairs, n_fine: int = 1024, n_coarse: int = 256) -> dict:
+    """The COG network's plan inlier share per bin on the yardstick pairs (its cached inputs, as training sees)."""
+    from cogpose.data.view_cache import CachedPairDataset
+    from cogpose.estimator import PoseEstimator
+    from cogpose.eval.feature_match import bin_label
+    from cogpose.train.validate import match_inlier_ratio
+
+    ds = CachedPairDataset(cache_dir, n_fine=n_fine, n_coarse=n_coarse, pairs_per_epoch=1, seed=0)
+    model = PoseEstimator.from_pretrained(name, device="cpu").model.eval()
+    res = {}
+    for k in sorted({b for _, _, b in pairs}):
+        sel = [(q, r) for q, r, b in pairs if b == k]
+        vals = []
+        for s in range(0, len(sel), 8):
+            batch = torch.utils.data.default_collate(ds.samples(sel[s : s + 8], torch.Generator().manual_seed(0)))
+            with torch.inference_mode():
+                vals.append(match_inlier_ratio(model(batch), batch))
+        res[bin_label(k)] = float(torch.cat(vals).mean())
+    return res
+
+
+def plot(rows: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, r in rows.items():
+        bins = [b for b in r["bins"]]
+        ax.plot(range(len(bins)), [r["bins"][b] for b in bins], marker="o", label=name)
+    ax.set_xticks(range(len(bins)), [f"{b} deg" for b in bins])
+    ax.set_ylabel("nearest-neighbour inlier share")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Per-point features on held-out objects, by GT rotation")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cache", default="data/wide/val/cache_xfeat_mnv2")
+    ap.add_argument("--shards", default="data/wide/val", help="the synth folder (its shape-symmetric balls are left out)")
+    ap.add_argument("--per-bin", type=int, default=24)
+    ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--descriptors", nargs="*", default=[], help="NAME=PATH of learned descriptors")
+    ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
+    ap.add_argument("--network", default="", help="checkpoint whose plan inlier share is added (xfeat_mnv2 row)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default="out/feature_match.png", help="plot; the table goes beside it as .json/.md")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    from cogpose.data.view_cache import load_view_cache
+    from cogpose.eval.feature_match import feature_inlier_shares, select_cache_pairs
+    from cogpose.eval.wide import synth_symmetries
+    from cogpose.features.point_descriptor import load_descriptor
+
+    cache = load_view_cache(args.cache)
+    _, _, degenerate = synth_symmetries([args.shards])
+    pairs = select_cache_pairs(cache, args.per_bin, seed=args.seed, exclude_objects=degenerate)
+    views = sorted({v for q, r, _ in pairs for v in (q, r)})[:32]
+    extractors: dict = {}
+    if not args.no_baselines:
+        extractors["xfeat_mnv2 (frozen)"] = (lambda p, v, f: f, 0, _backbone_ms())
+        extractors["fpfh"] = (fpfh_extractor, 0, None)
+    for item in args.descriptors:
+        name, path = item.split("=", 1)
+        m = load_descriptor(path)
+        extractors[name] = (lambda p, v, f, m=m: m(p, v, f), sum(x.numel() for x in m.parameters()), None)
+    rows = {}
+    for name, (fn, params, ms) in extractors.items():
+        res = feature_inlier_shares(fn, cache, pairs)
+        t = ms if ms is not None else _timed(fn, cache, views)
+        bins = {k: v for k, v in res.items() if "/" not in k}
+        rows[name] = {"bins": bins, "ms_per_view": t, "params": params}
+        print(f"{name:24s} " + " ".join(f"{b} {v:.2f}" for b, v in bins.items()) + f"  {t:.0f} ms/view  {params} params",
+              flush=True)  # fmt: skip
+    if not args.no_baselines:
+        res = feature_inlier_shares(lambda p, v, f: f, oracle_cache(cache), pairs)
+        rows["oracle (GT object coords)"] = {"bins": {k: x for k, x in res.items() if "/" not in k},
+                                             "ms_per_view": float("nan"), "params": 0}  # fmt: skip
+        print("oracle (GT object coords) " + " ".join(f"{b} {x:.2f}" for b, x in rows["oracle (GT object coords)"]["bins"].items()))
+    if args.network:
+        plan = network_plan_inliers(args.network, args.cache, pairs)
+        print(f"network {args.network} plan inliers: " + " ".join(f"{b} {v:.2f}" for b, v in plan.items()))
+        if "xfeat_mnv2 (frozen)" in rows:
+            rows["xfeat_mnv2 (frozen)"]["network_plan"] = plan
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps({"rows": rows, "per_bin": args.per_bin, "seed": args.seed,
+                                                    "cache": args.cache, "pairs": len(pairs)}, indent=1))  # fmt: skip
+    bins = list(next(iter(rows.values()))["bins"])
+    lines = ["| feature | " + " | ".join(f"{b} deg" for b in bins) + " | ms / view | params | network plan (wide bins) |",
+             "|---|" + "---:|" * (len(bins) + 3)]
+    for name, r in rows.items():
+        plan = r.get("network_plan")
+        lines.append(f"| {name} | " + " | ".join(f"{r['bins'][b]:.2f}" for b in bins)
+                     + f" | {r['ms_per_view']:.0f} | {r['params']} | "
+                     + (f"{plan['90-120']:.2f} / {plan['120-180']:.2f}" if plan else "-") + " |")  # fmt: skip
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    plot(rows, out)
+    print(f"wrote {out}, {out.with_suffix('.json')}, {out.with_suffix('.md')}")
+
+
+if __name__ == "__main__":
+    main()

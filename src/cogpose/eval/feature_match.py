@@ -1,0 +1,121 @@
+"""The feature yardstick: how often a per-point feature's nearest neighbour lands on the right surface point.
+
+For a pair of views of one object with a known relative pose, a query point *has a partner* when, moved by the GT
+into the reference camera, it lies within ``0.1 x`` the object's size of some reference point; its feature match
+(the cosine nearest neighbour among the reference points) is *right* when the matched point lies within the same
+distance of it (:func:`cogpose.eval.overlap.match_inlier_share`, the trainer's ``inlier_ratio``). The share of
+right matches among the points with a partner, averaged over pairs, per GT-rotation bin
+(:data:`cogpose.data.view_cache.ROTATION_BINS`), is the number a matcher built on the feature can at best start
+from. Size = twice the largest distance of a reference point from the reference cloud's centroid, as in
+``benchmarks/diag_confidence_overlap.py``.
+
+Everything here works on view caches (``cogpose cache-views``: points + frozen backbone features of each view),
+so any extractor that maps ``(points, valid, feats)`` to descriptors is measured on exactly the same points.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+
+from cogpose.data.view_cache import ROTATION_BINS
+from cogpose.errors import InputError
+
+__all__ = ["Extractor", "bin_label", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares"]
+
+#: ``(points [B, N, 3] mm, valid [B, N] bool, feats [B, N, D]) -> descriptors [B, N, d]`` (any d)
+Extractor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def bin_label(k: int) -> str:
+    """``"0-30"``, ..., ``"120-180"`` for bin ``k`` of ``ROTATION_BINS``."""
+    lo, hi = ROTATION_BINS[k]
+    return f"{lo:.0f}-{min(hi, 180.0):.0f}"
+
+
+def pair_angles_deg(pose: torch.Tensor, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """GT relative rotation angle (deg) of view pairs ``(a[i], b[i])`` from camera poses ``pose [V, 4, 4]``."""
+    R = pose[:, :3, :3].double().numpy()
+    tr = np.einsum("nij,nij->n", R[a], R[b])
+    return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
+
+
+def select_cache_pairs(
+    cache: dict, per_bin: int, seed: int = 0, exclude_objects: Iterable[int] = (), min_valid: int = 64
+) -> list[tuple[int, int, int]]:
+    """Up to ``per_bin`` pairs ``(query view, reference view, bin)`` per GT-rotation bin, drawn with ``seed`` from
+    the pairs of views of one object (objects in ``exclude_objects`` left out, e.g. shape-symmetric ones whose GT
+    correspondences are ambiguous). Deterministic for a cache and a seed."""
+    if per_bin < 1:
+        raise InputError(f"per_bin: must be >= 1, got {per_bin}")
+    obj = cache["obj_id"].numpy()
+    ok = cache["valid"].sum(1).numpy() >= min_valid
+    excl = set(int(o) for o in exclude_objects)
+    cand: list[list[tuple[int, int]]] = [[] for _ in ROTATION_BINS]
+    for o in np.unique(obj):
+        if int(o) in excl:
+            continue
+        idx = np.nonzero((obj == o) & ok)[0]
+        if len(idx) < 2:
+            continue
+        a, b = np.triu_indices(len(idx), 1)
+        ang = pair_angles_deg(cache["pose"], idx[a], idx[b])
+        for k, (lo, hi) in enumerate(ROTATION_BINS):
+            sel = (ang >= lo) & (ang < hi)
+            cand[k].extend(zip(idx[a[sel]].tolist(), idx[b[sel]].tolist()))
+    rng = np.random.default_rng(seed)
+    out = []
+    for k, lst in enumerate(cand):
+        take = rng.permutation(len(lst))[:per_bin]
+        for i in take:
+            q, r = lst[int(i)]
+            out.append((q, r, k) if rng.random() < 0.5 else (r, q, k))
+    return out
+
+
+def nn_matches(desc_q: torch.Tensor, desc_r: torch.Tensor) -> np.ndarray:
+    """Cosine nearest neighbours ``[N, 2]`` (query index, reference index) of ``desc_q [N, d]`` in ``desc_r [M, d]``."""
+    fq = torch.nn.functional.normalize(desc_q.float(), dim=-1)
+    fr = torch.nn.functional.normalize(desc_r.float(), dim=-1)
+    nn = (fq @ fr.T).argmax(-1).numpy()
+    return np.stack([np.arange(len(nn)), nn], 1)
+
+
+def feature_inlier_shares(
+    extractor: Extractor,
+    cache: dict,
+    pairs: Sequence[tuple[int, int, int]],
+    threshold: float = 0.1,
+    batch_views: int = 32,
+) -> dict[str, float | int]:
+    """Mean nearest-neighbour inlier share per bin of ``extractor`` on ``pairs`` (:func:`select_cache_pairs`) of
+    ``cache``; returns ``{bin label: share, bin label + "/pairs": n}``. The extractor sees each view once, in
+    batches of ``batch_views`` views (all stored points, padded ones marked invalid)."""
+    from cogpose.eval.overlap import match_inlier_share
+
+    views = sorted({v for q, r, _ in pairs for v in (q, r)})
+    desc: dict[int, torch.Tensor] = {}
+    with torch.inference_mode():
+        for s in range(0, len(views), batch_views):
+            vs = views[s : s + batch_views]
+            pts, val = cache["points"][vs].float(), cache["valid"][vs]
+            out = extractor(pts, val, cache["feats"][vs].float())
+            for i, v in enumerate(vs):
+                desc[v] = out[i][val[i]].cpu()
+    shares: dict[int, list[float]] = {}
+    for q, r, k in pairs:
+        vq, vr = cache["valid"][q], cache["valid"][r]
+        pq, pr = cache["points"][q][vq].double().numpy(), cache["points"][r][vr].double().numpy()
+        T = (cache["pose"][q] @ torch.linalg.inv(cache["pose"][r])).numpy()
+        size = 2 * float(np.linalg.norm(pr - pr.mean(0), axis=1).max())
+        share, n = match_inlier_share(pq, pr, nn_matches(desc[q], desc[r]), T, threshold * size)
+        if n:
+            shares.setdefault(k, []).append(share)
+    res: dict[str, float | int] = {}
+    for k in range(len(ROTATION_BINS)):
+        v = shares.get(k, [])
+        res[bin_label(k)] = float(np.mean(v)) if v else float("nan")
+        res[bin_label(k) + "/pairs"] = len(v)
+    return res

@@ -3,8 +3,8 @@
 # recipe configs/train_cpu_wide.yaml, warm-started from the <= 45 deg checkpoint of the first recipe
 # (configs/train_cpu_ship.yaml, kept in git history and at assets/cog_ship45.pt) -> assets/cog_wide5060.pt; then
 # its continuation configs/train_cpu_wide_cont.yaml -> assets/cog_cont3047.pt, then its fine-tune at 1024 / 256
-# points configs/train_cpu_wide_1024.yaml -> assets/cog_default.pt. README.md ("The shipped
-# checkpoint") records the data, steps, time and the yardstick numbers.
+# points configs/train_cpu_wide_1024.yaml -> assets/cog_default.pt. docs/TRAINING.md ("The shipped
+# checkpoint") describes the stages; docs/tried/training.md records the data, steps, time and yardstick numbers.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
@@ -14,7 +14,7 @@ $PY -m cogpose train --config configs/train_cpu_wide.yaml $RESUME
 $PY -m cogpose train --config configs/train_cpu_wide.yaml --export src/cogpose/assets/cog_wide5060.pt
 $PY -m cogpose plot-training runs/cpu_wide
 # then the continuation (configs/train_cpu_wide_cont.yaml, warm start from cog_wide5060.pt); cog_cont3047.pt (the
-# shipped checkpoint until session 9) is its step 3047 (it was stopped there: STEPS=3047, train.stop_at). Its resumable state is
+# shipped checkpoint of 0.1.0.dev4 and dev5) is its step 3047 (it was stopped there: STEPS=3047, train.stop_at). Its resumable state is
 # committed (state/cpu_wide_cont/last.pt): copied into the run folder when there is none, so this resumes from it.
 STEPS=${STEPS:-3047}
 if [ ! -d runs/cpu_wide_cont/checkpoints ] && [ -f state/cpu_wide_cont/last.pt ]; then
@@ -24,7 +24,7 @@ if [ -d runs/cpu_wide_cont/checkpoints ]; then RESUME=--resume; else RESUME=; fi
 $PY -m cogpose train --config configs/train_cpu_wide_cont.yaml $RESUME train.stop_at=$STEPS
 $PY -m cogpose train --config configs/train_cpu_wide_cont.yaml --export src/cogpose/assets/cog_cont3047.pt
 $PY -m cogpose plot-training runs/cpu_wide_cont
-# last stage (session 9): that checkpoint fine-tuned at the paper's 1024 / 256 points for 800 steps on both cores
+# last stage (0.1.0.dev6): that checkpoint fine-tuned at the paper's 1024 / 256 points for 800 steps on both cores
 # (configs/train_cpu_wide_1024.yaml) -> the shipped assets/cog_default.pt
 if [ -d runs/cpu_wide_1024/checkpoints ]; then RESUME=--resume; else RESUME=; fi
 OMP_NUM_THREADS=1 .venv/bin/torchrun --standalone --nproc_per_node 2 -m cogpose train \

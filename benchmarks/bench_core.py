@@ -1,4 +1,4 @@
-"""CPU timings of the numerical core (issue: foundation). Run: `.venv/bin/python benchmarks/bench_core.py`.
+"""CPU timings of the numerical core. Run: `.venv/bin/python benchmarks/bench_core.py`.
 
 Prints a markdown table: Sinkhorn (B=32, N=M=1024, T=2), the Eq. (2) kernel build, the weighted Umeyama solve
 (joint, 2N points), and FPS 20k -> 256. Median of several repeats after a warm-up.

@@ -12,7 +12,7 @@ GPU memory is given, and a batched run (``estimate_batch``) gives pairs per seco
 
 Configurations: ``default`` (the paper-sized network, :data:`cogpose.model.default_conf`), ``small``
 (:data:`cogpose.model.small_conf`), ``shipped`` (the packaged checkpoint, when present). Weights are random
-for ``default`` / ``small`` (the compute is the same). Targets (issue 4): CPU <= 1.0 s per pair and <= 2 GiB
+for ``default`` / ``small`` (the compute is the same). Targets: CPU <= 1.0 s per pair and <= 2 GiB
 peak RSS; GPU <= 50 ms per pair unbatched and >= 100 pairs/s batched. Medians and minima are reported:
 timings on a shared machine are inflated by other processes.
 """

@@ -1,4 +1,4 @@
-"""IoU of the depth-only prompt segmenter (``cogpose segment``) on a BOP dataset (issue 16).
+"""IoU of the depth-only prompt segmenter (``cogpose segment``) on a BOP dataset.
 
 Every annotated instance is segmented from its GT box (``bbox_visib``; ``--prompt point``: the innermost pixel
 of its visible mask) and compared with its visible GT mask (``mask_visib``). Prints per-object and overall mean

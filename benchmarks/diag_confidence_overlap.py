@@ -7,7 +7,7 @@ view, how well the confidences rank the points that have a GT partner (within 5 
 :func:`cogpose.eval.overlap.gt_overlap_masks`) above those that have none: the ROC AUC (0.5 = no better than
 chance, 1 = perfect). Printed per bin, with the share of points that have a partner, for each checkpoint given.
 
-With them, the number the whole-range issue says training must raise: the **match inlier ratio**, the share of
+With them, the number training must raise to work over the whole rotation range: the **match inlier ratio**, the share of
 the query points with a GT partner whose plan match (argmax of the last plan) is right, both within 0.1 x the
 reference cloud's extent (the trainer's ``inlier_ratio``; :func:`cogpose.eval.overlap.match_inlier_share`),
 and the same for the nearest neighbours of the raw backbone features (cosine) on the same points: what the
@@ -19,17 +19,17 @@ Measured (2026-12-16, ``--per-bin 16 --seed 5``): the shipped model 0.94 / 0.92 
 bins 0-30 / 30-60 / 60-90 / 90-120 / 120-180 deg (overlap share 0.91 / 0.90 / 0.78 / 0.72 / 0.43), the untrained
 copy 0.48-0.56 everywhere: the learned overlap fades with the rotation and is near chance above 120 deg. On the 8
 real cross-scene pairs of ``ycbv_real`` (48 deg apart) 0.91 (untrained 0.69).
-Match inlier ratio (2026-12-16, session 9, same pairs, ``--out out/diag_confidence_overlap_inliers.json``; 512 / 128
+Match inlier ratio (2026-12-16, same pairs, ``--out out/diag_confidence_overlap_inliers.json``; 512 / 128
 points), plan / raw features: shipped 0.93 / 0.83, 0.87 / 0.69, 0.69 / 0.46, 0.40 / 0.35, 0.32 / 0.25 over the five
 bins, ycbv 0.92 / 0.86; untrained plan 0.75, 0.58, 0.40, 0.31, 0.18, ycbv 0.82. At the default 1024 / 256 points
 (``out/diag_confidence_overlap_inliers_1024.json``): shipped 0.95 / 0.85, 0.87 / 0.69, 0.70 / 0.47, 0.40 / 0.35,
 0.30 / 0.26, ycbv 0.93 / 0.87; AUC 0.93 / 0.91 / 0.86 / 0.71 / 0.62. The trained layers add 0.10-0.23 over the
 features up to 90 deg and only 0.04-0.07 above, where fewer than half of the matches are right.
-With ``--fpfh`` (session 11, ``--shards data/wide/val --ycbv ''``): FPFH nearest neighbours on the same points
+With ``--fpfh`` (2026-12-17, ``--shards data/wide/val --ycbv ''``): FPFH nearest neighbours on the same points
 0.38 / 0.41 / 0.28 / 0.33 / 0.19, below the backbone features' 0.85 / 0.69 / 0.47 / 0.35 / 0.26 in every bin.
 With ``--shards data/wide/train`` / ``data/wide/train2`` (the shipped model's own training views / new views of its
 training objects) the plan's inlier ratio is that of held-out objects: 0.92 / 0.81 / 0.70 / 0.39 / 0.31 and 0.86 /
-0.82 / 0.75 / 0.44 / 0.34 (held out: 0.94 / 0.88 / 0.71 / 0.40 / 0.29): no overfitting (docs/TRAINING.md).
+0.82 / 0.75 / 0.44 / 0.34 (held out: 0.94 / 0.88 / 0.71 / 0.40 / 0.29): no overfitting (docs/tried/training.md).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ this draws ``--per-bin`` fixed pairs of every GT-rotation bin (0-30 / 30-60 / 60
 runs the network on them exactly as training does (the cached points and features, ``n_fine`` / ``n_coarse``
 points), printing per bin the plan's match inlier ratio (the trainer's ``inlier_ratio``: share of the query points
 with a GT partner whose argmax match lands within 0.1 x the object extent of it) and the share of network poses
-under 10 deg. Used for the underfitting diagnosis of the whole-range issue (docs/TRAINING.md).
+under 10 deg. Used for the underfitting diagnosis (docs/tried/training.md).
 
     .venv/bin/python benchmarks/diag_fit_bins.py --cache data/overfit/cache --checkpoints cog_default,runs/X/export.pt
 

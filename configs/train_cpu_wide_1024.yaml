@@ -1,4 +1,4 @@
-# The shipped checkpoint's last stage (session 9): the step-3047 checkpoint of train_cpu_wide_cont.yaml (shipped
+# The shipped checkpoint's last stage (0.1.0.dev6): the step-3047 checkpoint of train_cpu_wide_cont.yaml (shipped
 # before, kept as assets/cog_cont3047.pt) fine-tuned at the points it runs at, the paper's 1024 fine / 256 coarse
 # (it was trained on 512 / 128). On both cores:
 #   OMP_NUM_THREADS=1 torchrun --standalone --nproc_per_node 2 -m cogpose train --config configs/train_cpu_wide_1024.yaml

@@ -1,4 +1,4 @@
-# Continuing the shipped checkpoint's training (issue: train for the whole rotation range for as long as it keeps
+# Continuing the shipped checkpoint's training (goal: train for the whole rotation range for as long as it keeps
 # improving). The shipped run (configs/train_cpu_wide.yaml, 5060 steps) was still improving slowly at its end
 # (validation median rotation error, paper pipeline, 200 pairs: 40.8 deg at step 500, 35.7 at step 5000), but its
 # checkpoints were not kept, so this run warm-starts from the exported weights (a fresh Adam state) instead of
@@ -18,7 +18,7 @@ data:
   cache:
     curriculum: [[0, 180.0]]
 # The exported checkpoint runs at the paper's 1024 fine / 256 coarse points by default, though trained on 512 / 128
-# (the CPU budget: a step at 1024 / 256 takes ~5x as long, 2.3-2.9 s vs ~0.5 s on both cores). Measured 2026-12-16 (session 9; yardstick,
+# (the CPU budget: a step at 1024 / 256 takes ~5x as long, 2.3-2.9 s vs ~0.5 s on both cores). Measured 2026-12-16 (yardstick,
 # default pipeline, 5 draws = 836 distinct pairs, share under 10 deg): 666 vs 655 pairs for 1024 / 256 vs 512 / 128
 # (90-120 deg 127 vs 119 of 176), the untrained copy 651 vs 649 (more points help only the trained network, so the
 # trained model is ahead of its untrained copy in every bin with 1024 / 256 and behind at 120-180 with 512 / 128);
@@ -40,12 +40,12 @@ train:
 # 500-3047 (noisy, no clear trend; the shipped run ended at 35.7). Yardstick (bench_wide.py, seed 0, 200 pairs):
 # network alone share < 10 deg 0.51 vs 0.47 before (better in 4 of 5 bins); default pipeline 0.78 vs 0.81
 # (90-120 deg 0.60 vs 0.65); ycbv_real cross-scene pairs under 15 deg 6 / 8 vs 4 / 8, ycbv_real AR 93.2 vs 92.4.
-# Resumed to the end (2026-12-16, session 7; from state/cpu_wide_cont/last.pt, 53 min on one thread): validation
+# Resumed to the end (2026-12-16; from state/cpu_wide_cont/last.pt, 53 min on one thread): validation
 # 36.2 / 38.1 / 36.5 / 35.3 / 36.8 / 36.8 deg at steps 3500-6000, flat. Yardstick (default pipeline, share < 10 deg,
 # seeds 0 / 1 / 2): 0.83 / 0.795 / 0.805 vs 0.83 / 0.80 / 0.81 for step 3047; network alone 0.485 vs 0.505 (seed 0);
 # ycbv_real cross-scene 7 / 8 under 15 deg as before. Level: step 3047 stays the shipped checkpoint; the run is
 # finished (the curve has flattened). docs/TRAINING.md has the confidence-overlap diagnosis that says why.
-# Tried (session 7), not kept: the wide pairs emphasised, to teach the confidences the overlap above 90 deg
+# Tried (2026-12-16), not kept: the wide pairs emphasised, to teach the confidences the overlap above 90 deg
 # (warm start from the shipped step 3047, data.cache.bin_weights=[0.25,0.25,0.5,1.5,2.5], lr 1e-4, run dir
 # runs/wide_focus): over 1000 steps the training inlier ratio stayed at 0.39-0.42 and the training rotation error at
 # 78-83 deg (no learning on those pairs), the confidence-overlap AUC (benchmarks/diag_confidence_overlap.py) moved

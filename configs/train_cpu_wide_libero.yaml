@@ -1,4 +1,4 @@
-# Session 10 (2026-12-17): the shipped checkpoint fine-tuned at 1024 / 256 points with 34 more distinct objects:
+# Tried 2026-12-17, not kept: the shipped checkpoint fine-tuned at 1024 / 256 points with 34 more distinct objects:
 # data/wide/train plus data/libero/train, 544 views (34 objects x 2 layouts x 8 cameras) of the LIBERO-PRO meshes
 # that pass the evaluation-object check (scripts/import_libero_meshes.py; HOPE groceries, scanned kitchenware,
 # TurboSquid models; colour variants and look-alikes of YCB-V / LINEMOD objects dropped). Why: twice the views of
@@ -21,7 +21,7 @@ run:
 data:
   train: [data/wide/train, data/libero/train]
 train:
-  # the checkpoint shipped since session 9 (train_cpu_wide_1024.yaml; cog_default.pt as of commit 9685cac)
+  # the checkpoint shipped since 0.1.0.dev6 (train_cpu_wide_1024.yaml; cog_default.pt as of commit 9685cac)
   init_from: src/cogpose/assets/cog_default.pt
   max_steps: 500
   lr: 5.0e-5

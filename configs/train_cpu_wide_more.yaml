@@ -1,4 +1,4 @@
-# Session 10 (2026-12-17): the shipped checkpoint (train_cpu_wide_1024.yaml) fine-tuned further at 1024 / 256
+# Tried 2026-12-17, not kept: the shipped checkpoint (train_cpu_wide_1024.yaml) fine-tuned further at 1024 / 256
 # points on twice the training views: data/wide/train plus data/wide/train2, a second render of the same 86
 # training meshes with another seed (TRAIN2=1 bash scripts/make_data.sh renders it). Why: the runs before saw 1376 training
 # images (86 meshes x 16 views) for 11k+ steps; their training curves went flat while validation stayed at a
@@ -24,7 +24,7 @@ run:
 data:
   train: [data/wide/train, data/wide/train2]
 train:
-  # the checkpoint shipped since session 9 (train_cpu_wide_1024.yaml; cog_default.pt as of commit 9685cac)
+  # the checkpoint shipped since 0.1.0.dev6 (train_cpu_wide_1024.yaml; cog_default.pt as of commit 9685cac)
   init_from: src/cogpose/assets/cog_default.pt
   max_steps: 1500
   lr: 5.0e-5

@@ -1,4 +1,4 @@
-"""A small view cache for the overfit diagnostic of the whole-range issue (configs/diagnostics/overfit_wide6.yaml).
+"""A small view cache for the overfit diagnostic (configs/diagnostics/overfit_wide6.yaml).
 
 Takes every cached view of a few training objects from an existing view cache (default: the wide recipe's
 ``data/wide/train/cache_xfeat_mnv2``, built by ``scripts/make_data.sh``) and writes them as one cache folder.

@@ -1,4 +1,4 @@
-# Deliver-4 diagnostic of the whole-range issue (session 11): can the shipped network fit wide pairs at all?
+# Underfitting diagnostic (2026-12-17): can the shipped network fit wide pairs at all?
 # Six training objects only (361 cached views of data/wide/train; one of them, id 40, has a continuous symmetry,
 # which the yardstick leaves out and which caps its inlier ratio against one GT), pairs 90-180 deg only, from the
 # shipped checkpoint at 512 / 128 points, lr 2e-4 constant, one thread:
@@ -44,8 +44,8 @@
 # So above 90 deg the network underfits, it does not overfit: no gap between seen views, unseen views and unseen
 # objects; six objects' wide pairs are out of reach at this budget while a dozen views are memorised; neither the
 # learning rate nor the model size changes that, and oracle view-invariant features make them learnable. More views
-# or objects (session 10) cannot help; the wide pairs need features that survive the change of visible side, which
-# this network does not build from the frozen XFeat / MobileNetV2 features. docs/TRAINING.md ("Underfitting, not
+# or objects (2026-12-17, configs/train_cpu_wide_more.yaml, train_cpu_wide_libero.yaml) cannot help; the wide pairs need features that survive the change of visible side, which
+# this network does not build from the frozen XFeat / MobileNetV2 features. docs/tried/training.md ("Underfitting, not
 # overfitting") has the reading.
 base: ../train_cpu_wide_cont.yaml
 run:

@@ -1,0 +1,42 @@
+"""Find the object of a reference view in a query RGB-D scene (no mask, no prompt): :class:`Detector`.
+
+* :mod:`cogpose.detect.proposals` - class-agnostic proposals from depth and colour;
+* :mod:`cogpose.detect.scoring` - colour, metric size and descriptor cues against the reference;
+* :mod:`cogpose.detect.detector` - :class:`Detector` (``default_conf``, ``detect``) and BOP detection output;
+* :func:`mask_query` - the hook of :meth:`cogpose.estimator.PoseEstimator.estimate` for a query without mask.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cogpose.detect.detector import Detector, ObjectNotFound, ScoredDetection, default_conf
+
+__all__ = ["Detector", "ObjectNotFound", "ScoredDetection", "default_conf", "mask_query", "needs_mask"]
+
+
+def needs_mask(view: Any) -> bool:
+    """True when ``view`` has no usable object mask (``None`` or empty): the query must be detected first."""
+    import numpy as np
+
+    m = getattr(view, "mask", None)
+    return m is None or not np.asarray(m).any()
+
+
+def mask_query(query: Any, reference: Any, detector: Detector | None = None, backbone: Any = None) -> Any:
+    """``query`` with its mask replaced by the best detection of ``reference``'s object in it.
+
+    The returned view's ``sources["mask"]`` says it was detected (with the score), and ``detection`` holds the
+    :class:`ScoredDetection`. ``backbone``: reuse an already built feature backbone (the estimator's).
+
+    Raises:
+        ObjectNotFound: the best score is under the detector's threshold.
+        InputError: a query without depth or a reference without a mask.
+    """
+    det = detector or Detector(backbone=backbone)
+    name = getattr(query, "name", "") or "query"
+    mask, best = det.best_mask(query, reference, name=name)
+    view = query.with_mask(mask)
+    view.sources["mask"] = f"detected from the reference (score {best.score:.3f}, {best.kind} proposal)"
+    view.detection = best
+    return view

@@ -40,6 +40,7 @@ COMMANDS: dict[str, str] = {
     "bench": "cogpose.commands.bench",
     "analyze": "cogpose.commands.analyze",
     "segment": "cogpose.commands.segment",
+    "detect": "cogpose.commands.detect",
 }
 
 

@@ -33,7 +33,8 @@ import numpy as np
 
 from cogpose.data.detections import Detection, encode_mask
 from cogpose.detect import scoring as S
-from cogpose.detect.proposals import ProposalConf, ProposalSet, full_resolution_mask, propose, rgb_to_lab
+from cogpose.detect.proposals import (Proposal, ProposalConf, ProposalSet, full_resolution_mask, propose,
+                                      refine_by_colour, rgb_to_lab)
 from cogpose.errors import InputError
 
 __all__ = ["Detector", "ScoredDetection", "ObjectNotFound", "default_conf", "check_scene", "check_reference"]
@@ -59,6 +60,8 @@ default_conf: dict[str, Any] = {
     "backbone": "xfeat_mnv2",
     "crop_size": 160,  # backbone crop (px) of the reference and of each reranked proposal
     "desc_points": 192,  # pixels sampled per region for the descriptor cue
+    "refine": 3,  # best proposals re-cut with the reference's colours (proposals.refine_by_colour); 0: off
+    "refine_bins": (5, 12, 12),  # L*, a*, b* bins of that colour model
     "threshold": 0.45,
     "proposals": {},  # overrides of ProposalConf
     "seed": 0,
@@ -165,7 +168,7 @@ class Detector:
         from cogpose.geometry.pointcloud import backproject
 
         pts, _ = backproject(np.asarray(reference.depth), np.asarray(reference.K, np.float64), m)
-        return {"shape": S.shape_stats(np.asarray(pts), seed=self.conf["seed"]),
+        return {"shape": S.shape_stats(np.asarray(pts)),
                 "colour": S.colour_stats(rgb_to_lab(np.asarray(reference.rgb)[m]))}
 
     # -------------------------------------------------------------- detect
@@ -178,7 +181,7 @@ class Detector:
         rows = []
         for i, p in enumerate(props.proposals):
             cues = {"colour": S.colour_similarity(S.colour_stats(props.lab[p.mask]), ref["colour"]),
-                    "size": S.size_similarity(S.shape_stats(props.points[p.mask], seed=c["seed"]), ref["shape"],
+                    "size": S.size_similarity(S.shape_stats(props.points[p.mask]), ref["shape"],
                                               sigma=c["size_sigma"])}
             rows.append({"index": i, "kind": p.kind, "cues": cues, "score": S.combine(cues, w)})
         rows.sort(key=lambda r: -r["score"])
@@ -205,7 +208,36 @@ class Detector:
             head = sorted(rows[:n_re], key=lambda r: -r["score"])
             # proposals without the descriptor cue rank below the reranked ones
             rows = head + rows[n_re:]
+        n_ref = min(int(c["refine"]), len(rows))
+        if n_ref > 0:
+            rows = self._refine(props, reference, ref, rows, n_ref)
         return rows
+
+    def _refine(self, props: ProposalSet, reference: Any, ref: dict, rows: list[dict], n: int) -> list[dict]:
+        """Add the colour re-cut (:func:`refine_by_colour`) of the ``n`` best rows, scored with their own colour
+        and size and their parent's descriptor cue; best first again."""
+        c = self.conf
+        bins = tuple(int(b) for b in c["refine_bins"])
+        m = np.asarray(reference.mask, bool)
+        hist = S.colour_stats(rgb_to_lab(np.asarray(reference.rgb)[m]), bins)
+        min_px = max(4, int(round(self.proposal_conf.min_pixels / props.stride**2)))
+        new = []
+        for r in rows[:n]:
+            parent = props.proposals[r["index"]].mask
+            cut = refine_by_colour(props, parent, hist, bins)
+            if cut is None or cut.sum() < min_px or np.array_equal(cut, parent):
+                continue
+            cues = dict(r["cues"])
+            cues["colour"] = S.colour_similarity(S.colour_stats(props.lab[cut]), ref["colour"])
+            cues["size"] = S.size_similarity(S.shape_stats(props.points[cut & props.off_plane]), ref["shape"],
+                                             sigma=c["size_sigma"])
+            props.proposals.append(Proposal(cut, "refined", (r["index"],)))
+            new.append({"index": len(props.proposals) - 1, "kind": "refined", "cues": cues,
+                        "score": S.combine(cues, c["weights"])})
+        if not new:
+            return rows
+        head = sorted(rows[:n] + new, key=lambda r: -r["score"])
+        return head + rows[n:]
 
     def detect(self, scene_view: Any, reference_view: Any, top_k: int | None = None) -> list[ScoredDetection]:
         """The ``top_k`` (default ``conf["top_k"]``) best proposals as detections, best first.
@@ -219,6 +251,8 @@ class Detector:
             InputError: a scene without depth, a reference without a mask (:func:`check_scene`,
                 :func:`check_reference`), ``top_k < 1``.
         """
+        if self.conf["descriptors"]:
+            self.backbone  # built (weights loaded) once, outside the per-image time
         t0 = time.perf_counter()
         k = int(self.conf["top_k"] if top_k is None else top_k)
         if k < 1:

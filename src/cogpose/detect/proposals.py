@@ -27,7 +27,8 @@ import numpy as np
 from cogpose.data.segment import SegmentParams, _backproject, _clusters, _close_holes, _plane_removed, _support_plane
 from cogpose.errors import require
 
-__all__ = ["ProposalConf", "Proposal", "ProposalSet", "propose", "full_resolution_mask", "rgb_to_lab"]
+__all__ = ["ProposalConf", "Proposal", "ProposalSet", "propose", "refine_by_colour", "full_resolution_mask",
+           "rgb_to_lab"]
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,7 @@ class ProposalConf:
     pair_min_contacts: int = 4
     colour_k: tuple[int, ...] = (2, 3)
     kmeans_iters: int = 8
-    kmeans_points: int = 2000
+    kmeans_points: int = 1000
     lightness_weight: float = 0.5
     dedupe_iou: float = 0.92
     max_proposals: int = 80
@@ -129,20 +130,25 @@ def _downsample_rgb(rgb: np.ndarray, s: int) -> np.ndarray:
     return rgb[: h * s, : w * s].astype(np.float32).reshape(h, s, w, s, 3).mean((1, 3))
 
 
+def _sq_dist(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Squared distances ``[N, k]`` of points ``x [N, d]`` to centres ``c [k, d]``."""
+    return (x * x).sum(1)[:, None] - 2.0 * x @ c.T + (c * c).sum(1)[None]
+
+
 def _kmeans(x: np.ndarray, k: int, iters: int, n_fit: int, rng: np.random.Generator) -> np.ndarray:
     """Labels ``int [N]`` of k-means (k-means++ start) on ``x [N, d]``, centres fit on at most ``n_fit`` points."""
     fit = x if len(x) <= n_fit else x[rng.choice(len(x), n_fit, replace=False)]
-    centres = [fit[rng.integers(len(fit))]]
+    c = fit[rng.integers(len(fit))][None].copy()
     for _ in range(1, k):
-        d2 = np.min(((fit[:, None, :] - np.asarray(centres)[None]) ** 2).sum(-1), 1)
-        centres.append(fit[rng.choice(len(fit), p=d2 / d2.sum())] if d2.sum() > 0 else fit[rng.integers(len(fit))])
-    c = np.asarray(centres)
+        d2 = np.maximum(_sq_dist(fit, c).min(1), 0.0)
+        nxt = fit[rng.choice(len(fit), p=d2 / d2.sum())] if d2.sum() > 0 else fit[rng.integers(len(fit))]
+        c = np.concatenate([c, nxt[None]], 0)
     for _ in range(iters):
-        lab = np.argmin(((fit[:, None, :] - c[None]) ** 2).sum(-1), 1)
+        lab = np.argmin(_sq_dist(fit, c), 1)
         for j in range(k):
             if np.any(lab == j):
                 c[j] = fit[lab == j].mean(0)
-    return np.argmin(((x[:, None, :] - c[None]) ** 2).sum(-1), 1)
+    return np.argmin(_sq_dist(x, c), 1)
 
 
 # ------------------------------------------------------------------------------------------------ neighbours
@@ -225,19 +231,24 @@ def propose(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, conf: Proposal
             for i, m in fine_masks.items():
                 if m.sum() < 2 * min_px:
                     continue
-                x = lab[m] * wts
+                ys, xs = np.nonzero(m)
+                box = (slice(max(ys.min() - 1, 0), ys.max() + 2), slice(max(xs.min() - 1, 0), xs.max() + 2))
+                mc = m[box]
+                x = lab[box][mc] * wts
                 for k in c.colour_k:
                     km = _kmeans(x, k, c.kmeans_iters, c.kmeans_points, rng)
                     for j in range(k):
-                        sub = np.zeros_like(m)
-                        sub[m] = km == j
+                        sub = np.zeros_like(mc)
+                        sub[mc] = km == j
                         sub = ndimage.binary_opening(sub, structure=struct) & sub
                         pieces, n_p = ndimage.label(sub, structure=struct)
                         if n_p == 0:
                             continue
                         sizes = np.bincount(pieces.ravel())[1:]
                         for q in np.nonzero(sizes >= min_px)[0]:
-                            add(pieces == q + 1, "colour", (i,))
+                            piece = np.zeros_like(m)
+                            piece[box] = pieces == q + 1
+                            add(piece, "colour", (i,))
     # near-duplicates: drop a proposal overlapping an earlier one by more than dedupe_iou
     kept: list[Proposal] = []
     for prop in out:
@@ -296,4 +307,45 @@ def full_resolution_mask(mask: np.ndarray, depth_mm: np.ndarray, stride: int, pa
     closed = _close_holes(up[sub], z[sub] <= 0, region[sub], radius)
     out = up.copy()
     out[sub] = closed
+    return out
+
+
+def refine_by_colour(props: ProposalSet, mask: np.ndarray, object_hist: Any, bins: tuple[int, int, int],
+                     grow: float = 0.5, smooth_px: int = 1) -> np.ndarray | None:
+    """Re-cut a proposal with the reference's colours: a mask ``bool [h, w]`` or ``None`` (nothing left).
+
+    The region searched is the proposal dilated by ``grow`` x its bounding box's larger side, off the plane. Each
+    pixel there gets the back-projected probability of being the object (:func:`~cogpose.detect.scoring.
+    colour_probability`: the reference histogram against the region's), averaged over a ``(2 smooth_px + 1)^2``
+    window; the pixels above 0.5 that are connected (in the image) to the proposal's own such pixels form the new
+    mask. This separates touching objects of different colours that depth merged (an object lying on another,
+    the end of a pen in front of a box).
+    """
+    from cogpose.detect.scoring import colour_probability, colour_stats
+
+    ndimage = require("scipy.ndimage", "data")
+    ys, xs = np.nonzero(mask)
+    if len(ys) == 0:
+        return None
+    r = max(2, int(round(grow * max(np.ptp(ys) + 1, np.ptp(xs) + 1))))
+    h, w = mask.shape
+    box = (slice(max(ys.min() - r, 0), min(ys.max() + r + 1, h)), slice(max(xs.min() - r, 0), min(xs.max() + r + 1, w)))
+    m = mask[box]
+    dist = ndimage.distance_transform_edt(~m)
+    region = (dist <= r) & props.off_plane[box]
+    lab = props.lab[box]
+    prob = np.where(region, colour_probability(lab, object_hist, colour_stats(lab[region], bins), bins), 0.0)
+    if smooth_px > 0:
+        prob = ndimage.uniform_filter(prob, size=2 * smooth_px + 1, mode="constant")
+    fg = (prob > 0.5) & region
+    fg = ndimage.binary_opening(fg, structure=np.ones((3, 3), bool)) & fg
+    lab_cc, n = ndimage.label(fg, structure=np.ones((3, 3), bool))
+    if n == 0:
+        return None
+    ids = np.unique(lab_cc[m & fg])
+    ids = ids[ids > 0]
+    if len(ids) == 0:
+        return None
+    out = np.zeros_like(mask)
+    out[box] = np.isin(lab_cc, ids)
     return out

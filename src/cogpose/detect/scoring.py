@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ShapeStats", "ColourStats", "shape_stats", "colour_stats", "size_similarity", "colour_similarity",
+__all__ = ["ShapeStats", "ColourStats", "shape_stats", "colour_stats", "lab_bin", "colour_probability", "size_similarity", "colour_similarity",
            "combine"]
 
 #: L*, a*, b* bins of the colour histogram and the a*, b* range covered (beyond it: the edge bins).
@@ -46,11 +46,12 @@ class ColourStats:
     hist: np.ndarray
 
 
-def shape_stats(points: np.ndarray, max_points: int = 3000, seed: int = 0) -> ShapeStats:
-    """:class:`ShapeStats` of camera-frame points ``[N, 3]`` (mm): PCA axes, 5-95th percentile extents."""
+def shape_stats(points: np.ndarray, max_points: int = 1000) -> ShapeStats:
+    """:class:`ShapeStats` of camera-frame points ``[N, 3]`` (mm): PCA axes, 5-95th percentile extents (of at
+    most ``max_points``, every n-th point)."""
     p = np.asarray(points, np.float64).reshape(-1, 3)
     if len(p) > max_points:
-        p = p[np.random.default_rng(seed).choice(len(p), max_points, replace=False)]
+        p = p[:: int(np.ceil(len(p) / max_points))]
     if len(p) < 4:
         return ShapeStats(np.zeros(3), p.mean(0) if len(p) else np.zeros(3), len(p))
     centre = np.median(p, 0)
@@ -62,15 +63,31 @@ def shape_stats(points: np.ndarray, max_points: int = 3000, seed: int = 0) -> Sh
     return ShapeStats(ext, centre, len(points))
 
 
-def colour_stats(lab: np.ndarray) -> ColourStats:
+def lab_bin(lab: np.ndarray, bins: tuple[int, int, int] = LAB_BINS) -> np.ndarray:
+    """Histogram bin ``int [...]`` of Lab colours ``[..., 3]``."""
+    x = np.asarray(lab, np.float32)
+    nl, na, nb = bins
+    li = np.clip((x[..., 0] / 100.0 * nl).astype(np.int64), 0, nl - 1)
+    ai = np.clip(((x[..., 1] + AB_RANGE) / (2 * AB_RANGE) * na).astype(np.int64), 0, na - 1)
+    bi = np.clip(((x[..., 2] + AB_RANGE) / (2 * AB_RANGE) * nb).astype(np.int64), 0, nb - 1)
+    return (li * na + ai) * nb + bi
+
+
+def colour_stats(lab: np.ndarray, bins: tuple[int, int, int] = LAB_BINS) -> ColourStats:
     """:class:`ColourStats` of Lab pixels ``[N, 3]``."""
     x = np.asarray(lab, np.float32).reshape(-1, 3)
-    nl, na, nb = LAB_BINS
-    li = np.clip((x[:, 0] / 100.0 * nl).astype(np.int64), 0, nl - 1)
-    ai = np.clip(((x[:, 1] + AB_RANGE) / (2 * AB_RANGE) * na).astype(np.int64), 0, na - 1)
-    bi = np.clip(((x[:, 2] + AB_RANGE) / (2 * AB_RANGE) * nb).astype(np.int64), 0, nb - 1)
-    h = np.bincount((li * na + ai) * nb + bi, minlength=nl * na * nb).astype(np.float64)
+    nl, na, nb = bins
+    h = np.bincount(lab_bin(x, bins), minlength=nl * na * nb).astype(np.float64)
     return ColourStats(h / max(h.sum(), 1.0))
+
+
+def colour_probability(lab: np.ndarray, object_hist: ColourStats, region_hist: ColourStats,
+                       bins: tuple[int, int, int] = LAB_BINS) -> np.ndarray:
+    """Histogram back-projection: ``h_obj(c) / (h_obj(c) + h_region(c))`` for Lab pixels ``[..., 3]`` -> ``[...]``
+    in ``[0, 1]``; above 0.5 where a colour is more typical of the object than of the region around it."""
+    b = lab_bin(lab, bins)
+    ho, hr = object_hist.hist[b], region_hist.hist[b]
+    return ho / np.maximum(ho + hr, 1e-12)
 
 
 def size_similarity(query: ShapeStats, reference: ShapeStats, sigma: float = 0.25,

@@ -902,11 +902,21 @@ class PoseEstimator:
     def estimate(self, query: Any, reference: Any) -> PoseResult:
         """Pose of the reference camera in the query camera from two masked views of the same object.
 
-        Raises :class:`~cogpose.errors.InputError` for invalid views (empty mask, too few depth points...).
+        A query without a mask (``None`` or empty) is searched for the reference's object first
+        (:func:`cogpose.detect.mask_query`); ``extra["detection"]`` then describes the detection.
+
+        Raises :class:`~cogpose.errors.InputError` for invalid views (empty mask, too few depth points...);
+        :class:`cogpose.detect.ObjectNotFound` when a query without a mask does not show the object.
         """
         t0 = time.perf_counter()
+        from cogpose.detect import mask_query  # a query without a mask: find the reference's object first
+
+        query = mask_query(self, query, reference)
         sample = self._prepare(query, reference)
-        return self._run([sample], time.perf_counter() - t0, [(query, reference)])[0]
+        result = self._run([sample], time.perf_counter() - t0, [(query, reference)])[0]
+        if getattr(query, "detection", None) is not None:
+            result.extra["detection"] = query.detection.summary()
+        return result
 
     def estimate_batch(self, pairs: Iterable[tuple[Any, Any]], batch_size: int = 8) -> list[PoseResult]:
         """:meth:`estimate` for many ``(query, reference)`` pairs, ``batch_size`` pairs per network call.

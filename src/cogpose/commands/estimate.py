@@ -171,6 +171,10 @@ def load_view(folder: str | Path, mask_file: str | Path | None = None, role: str
         view.sources["mask"] = mask_source(role, box=box, point=point)
         return view.validate(min_points=MIN_MASK_POINTS)
     if mask_file is None:
+        if not (folder / "mask.png").is_file() and role == "query":  # no mask, no prompt: detect (cogpose.detect)
+            from cogpose.detect.io import load_scene
+
+            return load_scene(folder, camera, name="--query")
         if not (folder / "mask.png").is_file():
             raise InputError(f"{folder / 'mask.png'}: file not found (give {mask_opt} FILE, or segment the object "
                              f"from depth with --{role}-box X0,Y0,X1,Y1 or --{role}-point U,V)")
@@ -334,6 +338,12 @@ def run(args: argparse.Namespace) -> int:
     elif reference.pose is not None:
         T_r_model = np.asarray(reference.pose, dtype=np.float64)
         pose_source = str(Path(args.reference) / "reference_pose.json")
+    from cogpose.detect import mask_query, needs_mask
+
+    detected = needs_mask(query)
+    if detected:  # no query mask and no prompt: find the reference's object in the query first
+        query = mask_query(None, query, reference)
+        print(f"cogpose estimate: no query mask: {query.sources['mask']}", file=sys.stderr)
     report = check_pair(query, reference, allow_scale_mismatch=args.allow_scale_mismatch)
     for w in report.warnings:
         print(f"cogpose estimate: warning: {w}", file=sys.stderr)
@@ -354,12 +364,16 @@ def run(args: argparse.Namespace) -> int:
                "reference_pose_source": pose_source}
     doc = build_result_json(query, reference, result, estimator, device, report, T_r_model, sources)
     doc["timings"].setdefault("load_model", t_load)
+    if detected:
+        doc["query_mask"], doc["detection"] = query.sources["mask"], query.detection.summary()
 
     T_gt = None
     if query.pose is not None and T_r_model is not None:
         T_gt = np.asarray(doc["ground_truth"]["T_query_reference"])
     lines = [f"score {doc['score']:.3f}  overlap {doc['overlap']:.2f}  "
              f"t = {np.round(np.asarray(doc['T_query_reference'])[:3, 3], 1).tolist()} mm"]
+    if detected:
+        lines.insert(0, f"query mask: {query.sources['mask']}")
     if "ground_truth" in doc:
         gt = doc["ground_truth"]
         lines.append(f"error vs GT: rotation {gt['rotation_error_deg']:.2f} deg, translation {gt['translation_error_mm']:.1f} mm")

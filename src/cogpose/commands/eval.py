@@ -31,7 +31,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default=None, help="split folder (default: test, else the first split with scenes)")
     parser.add_argument("--pairs", default=None, help="pairs JSON (cogpose make-pairs); default: the protocol's pairs "
                         "(seed 0), made once and kept in OUT/pairs.json")  # fmt: skip
-    parser.add_argument("--masks", default="gt", help="query masks: 'gt' (visible GT masks) or a detections JSON "
+    parser.add_argument("--masks", default="gt", help="query masks: 'gt' (visible GT masks), 'detect' (found in the "
+                        "query image from the pair's reference alone, cogpose.detect) or a detections JSON "
                         "(BOP default CNOS / UnoSeg segmentations)  (default: %(default)s)")  # fmt: skip
     parser.add_argument("--checkpoint", default=None, help="COG checkpoint (default: the shipped one)")
     parser.add_argument("--limit", type=int, default=None, help="only the first N pairs (whole targets)")

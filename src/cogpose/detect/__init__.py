@@ -23,19 +23,27 @@ def needs_mask(view: Any) -> bool:
     return m is None or not np.asarray(m).any()
 
 
-def mask_query(query: Any, reference: Any, detector: Detector | None = None, backbone: Any = None) -> Any:
-    """``query`` with its mask replaced by the best detection of ``reference``'s object in it.
+def mask_query(estimator: Any, query: Any, reference: Any, detector: Detector | None = None) -> Any:
+    """``query`` itself when it has a mask, else ``query`` with the mask of the best detection of
+    ``reference``'s object in it.
 
-    The returned view's ``sources["mask"]`` says it was detected (with the score), and ``detection`` holds the
-    :class:`ScoredDetection`. ``backbone``: reuse an already built feature backbone (the estimator's).
+    The detected view's ``sources["mask"]`` says it was detected (with the score) and its ``detection`` holds
+    the :class:`ScoredDetection`. ``estimator`` (a :class:`~cogpose.estimator.PoseEstimator` or ``None``): its
+    feature backbone is reused when it is the detector's (no second copy of the weights).
 
     Raises:
         ObjectNotFound: the best score is under the detector's threshold.
         InputError: a query without depth or a reference without a mask.
     """
-    det = detector or Detector(backbone=backbone)
+    if not needs_mask(query):
+        return query
+    if detector is None:
+        backbone = None
+        if estimator is not None and getattr(estimator, "backbone_name", None) == default_conf["backbone"]:
+            backbone = estimator.backbone
+        detector = Detector(backbone=backbone)
     name = getattr(query, "name", "") or "query"
-    mask, best = det.best_mask(query, reference, name=name)
+    mask, best = detector.best_mask(query, reference, name=name)
     view = query.with_mask(mask)
     view.sources["mask"] = f"detected from the reference (score {best.score:.3f}, {best.kind} proposal)"
     view.detection = best

@@ -76,6 +76,13 @@ class ScoredDetection(Detection):
     kind: str = ""
     cues: dict[str, float] = field(default_factory=dict)
 
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready ``score, bbox [x, y, w, h], pixels, kind, cues, time``."""
+        m = self._mask
+        return {"score": float(self.score), "bbox": [float(v) for v in self.bbox], "kind": self.kind,
+                "pixels": int(m.sum()) if m is not None else None,
+                "cues": {k: float(v) for k, v in self.cues.items()}, "time": float(self.time)}
+
 
 def _merge(base: Mapping[str, Any], over: Mapping[str, Any] | None, name: str = "conf") -> dict[str, Any]:
     out = dict(base)

@@ -237,9 +237,10 @@ class EvalRun:
 class _Context:
     """Per-run caches: dataset, detections, symmetries."""
 
-    def __init__(self, ds: Any, detections: Any) -> None:
+    def __init__(self, ds: Any, detections: Any, masks: str = "gt") -> None:
         self.ds = ds
         self.detections = detections
+        self.masks = masks
         self._syms: dict[int, np.ndarray] = {}
         self.det_used: dict[tuple[int, int, int], set[int]] = defaultdict(set)
 
@@ -298,8 +299,13 @@ def _estimate_pair(ctx: _Context, method: Any, pair: Any, predicts_conf: bool, p
 
     ds = ctx.ds
     q, r = pair.query, pair.reference
-    qv, det_info = ctx.query_view(q)
     rv = ds.view(r.scene_id, r.im_id, r.gt_id, mask="visib")
+    if ctx.masks == "detect":  # the query mask found from the reference alone
+        from cogpose.detect.evaluation import detect_query_view
+
+        qv, det_info = detect_query_view(ctx, q, rv)
+    else:
+        qv, det_info = ctx.query_view(q)
     t0 = time.perf_counter()
     res = method.estimate(qv, rv)
     dt = time.perf_counter() - t0
@@ -454,7 +460,8 @@ def evaluate(
         out: output folder; an existing run there is resumed (same method / dataset / masks / pairs).
         pairs: pairs JSON (or a :class:`~cogpose.data.pairs.PairSet`); default: the folder's ``pairs.json``
             from an earlier run, else :func:`~cogpose.data.pairs.make_pairs` (default protocol).
-        masks: ``"gt"`` (visible GT masks) or a detections JSON (CNOS / UnoSeg format, :mod:`cogpose.data.detections`);
+        masks: ``"gt"`` (visible GT masks), ``"detect"`` (:func:`cogpose.detect.evaluation.detect_query_view`:
+            the query image searched for the pair's reference object) or a detections JSON (CNOS / UnoSeg format, :mod:`cogpose.data.detections`);
             the detection assigned to a query instance is its best mask-IoU match among the unassigned
             detections of that object in the image, and the image's detection time is added to its time.
         checkpoint: COG checkpoint (``--checkpoint``).
@@ -479,7 +486,7 @@ def evaluate(
         method_obj = method
     masks_s = str(masks)
     detections = None
-    if masks_s != "gt":
+    if masks_s not in ("gt", "detect"):
         from cogpose.data.detections import load_detections
 
         detections = load_detections(masks_s)
@@ -505,7 +512,7 @@ def evaluate(
     for p in selected:
         by_image[(p.query.scene_id, p.query.im_id)].append(p)
     pending = [p for p in selected if pair_key(p.query) not in journal]
-    ctx = _Context(ds, detections)
+    ctx = _Context(ds, detections, masks_s)
     det_times: dict[tuple[int, int], float] = {}
     if detections is not None:
         det_times = {k: detections.image_time(*k) for k in by_image}

@@ -5,7 +5,8 @@ instance from another image per query target) the query *image* is searched for 
 :class:`cogpose.detect.Detector` and the detections are compared with the query's visible GT mask:
 
 * top-1 IoU (mean), the share of targets whose top-1 IoU >= 0.5, recall in the top 3 (any of the three best
-  detections at IoU >= 0.5), and the time per detection call (one query image against one reference).
+  detections at IoU >= 0.5), and the time per detection call (one query image against one reference): wall
+  clock and this process's CPU time (one thread: the wall time of a quiet machine).
 
     OMP_NUM_THREADS=1 python benchmarks/bench_detect.py --dataset ../shared/data/ycbv_real
     python benchmarks/bench_detect.py --calibrate          # the "not found" threshold on rendered scenes
@@ -44,26 +45,30 @@ def bench_dataset(dataset: str, limit: int | None, conf: dict, out: str | None) 
         q, r = p.query, p.reference
         scene = ds.view(q.scene_id, q.im_id, q.gt_id)
         ref = ds.view(r.scene_id, r.im_id, r.gt_id)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         dets = det.detect(scene, ref, top_k=3)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         gt = ds.load_mask(q.scene_id, q.im_id, q.gt_id, visib=True)
         ious = [mask_iou(d.mask(gt.shape), gt) for d in dets]
         rows.append({"query": q.to_json(), "reference": r.to_json(), "obj_id": int(q.obj_id),
                      "top1_iou": ious[0] if ious else 0.0, "top3_best_iou": max(ious) if ious else 0.0,
                      "score": dets[0].score if dets else 0.0, "kind": dets[0].kind if dets else "",
-                     "cues": dets[0].cues if dets else {}, "time": dt})
+                     "cues": dets[0].cues if dets else {}, "time": dt, "cpu": cpu})
     top1 = np.array([x["top1_iou"] for x in rows])
     top3 = np.array([x["top3_best_iou"] for x in rows])
     times = np.array([x["time"] for x in rows])
+    cpus = np.array([x["cpu"] for x in rows])
     summary = {"dataset": str(dataset), "targets": len(rows), "mean_top1_iou": float(top1.mean()),
                "top1_iou_ge_0.5": float((top1 >= 0.5).mean()), "recall_top3": float((top3 >= 0.5).mean()),
                "time_mean_s": float(times.mean()), "time_median_s": float(np.median(times)),
+               "cpu_mean_s": float(cpus.mean()), "cpu_median_s": float(np.median(cpus)),
                "found_share": float(np.mean([x["score"] >= det.conf["threshold"] for x in rows]))}
-    print(f"\n| targets | mean top-1 IoU | top-1 IoU >= 0.5 | recall@3 (IoU >= 0.5) | time / image (mean, median) |")
-    print("|---|---|---|---|---|")
+    print("\n| targets | mean top-1 IoU | top-1 IoU >= 0.5 | recall@3 (IoU >= 0.5) | wall s / image (mean, median) "
+          "| CPU s / image (mean, median) |")
+    print("|---|---|---|---|---|---|")
     print(f"| {summary['targets']} | {summary['mean_top1_iou']:.3f} | {100 * summary['top1_iou_ge_0.5']:.1f} % | "
-          f"{100 * summary['recall_top3']:.1f} % | {summary['time_mean_s']:.2f} s, {summary['time_median_s']:.2f} s |")
+          f"{100 * summary['recall_top3']:.1f} % | {summary['time_mean_s']:.2f}, {summary['time_median_s']:.2f} | "
+          f"{summary['cpu_mean_s']:.2f}, {summary['cpu_median_s']:.2f} |")
     per_obj: dict[int, list[float]] = {}
     for x in rows:
         per_obj.setdefault(x["obj_id"], []).append(x["top1_iou"])

@@ -49,17 +49,19 @@ class ObjectNotFound(InputError):
 #: ``threshold`` ("not found" below it) was calibrated on rendered scenes only (``benchmarks/bench_detect.py
 #: --calibrate``: procedural objects on a table, the target present in half of them, absent in the others; the
 #: threshold is the midpoint between the 95th percentile of the best score when absent and the 5th percentile of
-#: the true detection's score when present). The cue weights and ``size_sigma`` were chosen by reasoning and on
-#: rendered scenes; ``size_weight`` 0.5 (rather than 1) and ``rerank`` 4 were set after seeing ycbv_real results.
+#: the true detection's score when present). The cue weights, ``size_sigma`` and ``desc_chance`` were chosen by
+#: reasoning and on rendered scenes (a look-alike of another size must lose), ``rerank`` 4 and ``refine`` 3 after
+#: seeing ycbv_real results (the per-cue scores of its true detections: size >= 0.55, colour >= 0.69).
 default_conf: dict[str, Any] = {
     "top_k": 3,  # detections returned
     "rerank": 4,  # proposals that get the backbone descriptor cue
-    "weights": {"colour": 1.0, "size": 0.5, "descriptor": 1.0},
+    "weights": {"colour": 1.0, "size": 1.0, "descriptor": 1.0},
     "size_sigma": 0.35,  # log-ratio tolerance of the extents (0.35: about x1.4 at one sigma)
     "descriptors": True,  # False: colour + size only (no backbone)
     "backbone": "xfeat_mnv2",
     "crop_size": 160,  # backbone crop (px) of the reference and of each reranked proposal
     "desc_points": 192,  # pixels sampled per region for the descriptor cue
+    "desc_chance": 0.4,  # descriptor similarity of unrelated regions, mapped to 0 (same object: 0.7-0.95)
     "refine": 3,  # best proposals re-cut with the reference's colours (proposals.refine_by_colour); 0: off
     "refine_bins": (5, 12, 12),  # L*, a*, b* bins of that colour model
     "threshold": 0.45,
@@ -208,7 +210,9 @@ class Detector:
                 masks.append(up)
                 uvs.append(self._sample_uv(pm, n, s, rng))
             f_q = self._descriptors(np.asarray(scene_rgb), masks, uvs)
-            sims = (f_q @ f_ref.T).amax(-1).mean(-1).clamp(0, 1).tolist()  # [B]
+            raw = (f_q @ f_ref.T).amax(-1).mean(-1)  # [B] mean best cosine of the proposal's pixels
+            lo = float(c["desc_chance"])
+            sims = ((raw - lo) / (1.0 - lo)).clamp(0, 1).tolist()
             for r, sim in zip(rows[:n_re], sims):
                 r["cues"]["descriptor"] = float(sim)
                 r["score"] = S.combine(r["cues"], w)

@@ -64,7 +64,7 @@ default_conf: dict[str, Any] = {
     "desc_chance": 0.4,  # descriptor similarity of unrelated regions, mapped to 0 (same object: 0.7-0.95)
     "refine": 3,  # best proposals re-cut with the reference's colours (proposals.refine_by_colour); 0: off
     "refine_bins": (5, 12, 12),  # L*, a*, b* bins of that colour model
-    "threshold": 0.45,
+    "threshold": 0.63,  # calibrated on rendered scenes (above; 16 scenes: absent p95 0.590, present p5 0.677)
     "proposals": {},  # overrides of ProposalConf
     "seed": 0,
 }

@@ -102,7 +102,7 @@ def detections_picture(scene: Any, reference: Any, detections: Sequence[Any], fo
 
         crop = np.asarray(Image.fromarray(crop.astype(np.uint8)).resize(
             (max(1, int(crop.shape[1] * scale)), max(1, int(crop.shape[0] * scale)))), np.float32)
-    panel = np.zeros((H, crop.shape[1] + 12, 3), np.uint8)
+    panel = np.zeros((H, max(crop.shape[1] + 12, 110), 3), np.uint8)
     panel[30:30 + crop.shape[0], 6:6 + crop.shape[1]] = crop.astype(np.uint8)[: H - 30]
     panel = _text(panel, ["reference"], (6, 6), size=14)
     return side_by_side([out, panel])

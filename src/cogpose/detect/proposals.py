@@ -56,8 +56,8 @@ class ProposalConf:
     pair_gap_mm: float = 100.0
     pair_min_contacts: int = 4
     colour_k: tuple[int, ...] = (2, 3)
-    kmeans_iters: int = 8
-    kmeans_points: int = 1000
+    kmeans_iters: int = 6
+    kmeans_points: int = 600
     lightness_weight: float = 0.5
     dedupe_iou: float = 0.92
     max_proposals: int = 80
@@ -249,18 +249,26 @@ def propose(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, conf: Proposal
                             piece = np.zeros_like(m)
                             piece[box] = pieces == q + 1
                             add(piece, "colour", (i,))
-    # near-duplicates: drop a proposal overlapping an earlier one by more than dedupe_iou
+    # near-duplicates: drop a proposal overlapping an earlier one by more than dedupe_iou (boxes first)
     kept: list[Proposal] = []
+    meta: list[tuple[int, int, int, int, int]] = []
     for prop in out:
-        n = prop.mask.sum()
+        ys, xs = np.nonzero(prop.mask)
+        box = (int(ys.min()), int(ys.max()), int(xs.min()), int(xs.max()), len(ys))
         dup = False
-        for other in kept:
-            inter = np.count_nonzero(prop.mask & other.mask)
-            if inter and inter / (n + other.mask.sum() - inter) > c.dedupe_iou:
+        for other, (y0, y1, x0, x1, n) in zip(kept, meta):
+            if y0 > box[1] or box[0] > y1 or x0 > box[3] or box[2] > x1:
+                continue
+            if min(n, box[4]) < c.dedupe_iou * max(n, box[4]):
+                continue  # sizes too different for the IoU to reach dedupe_iou
+            sl = (slice(min(y0, box[0]), max(y1, box[1]) + 1), slice(min(x0, box[2]), max(x1, box[3]) + 1))
+            inter = np.count_nonzero(prop.mask[sl] & other.mask[sl])
+            if inter and inter / (n + box[4] - inter) > c.dedupe_iou:
                 dup = True
                 break
         if not dup:
             kept.append(prop)
+            meta.append(box)
         if len(kept) >= c.max_proposals:
             break
     info["proposals"] = len(kept)

@@ -100,7 +100,8 @@ def _est(q, r, *extra):
 @pytest.mark.parametrize("missing", ["rgb.png", "depth.png", "mask.png", "camera.json"])
 def test_missing_file(capsys, pair, missing):
     q, r = pair
-    (q / missing).unlink()
+    # a query without mask.png is searched for the object (cogpose.detect); the reference needs its mask
+    ((r if missing == "mask.png" else q) / missing).unlink()
     _err(capsys, _est(q, r), missing, "not found")
 
 
@@ -345,7 +346,7 @@ def test_out_is_a_folder(capsys, pair, tmp_path):
 # --------------------------------------------------------------------------------------------- process level
 def test_subprocess_one_line_and_debug_traceback(pair):
     q, r = pair
-    (q / "mask.png").unlink()
+    (r / "mask.png").unlink()
     cmd = [sys.executable, "-m", "cogpose", "estimate", "--query", str(q), "--reference", str(r)]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2

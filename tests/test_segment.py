@@ -245,7 +245,11 @@ def test_estimate_with_prompts_and_no_mask_png(capsys, demo, folders, tmp_path, 
 def test_estimate_prompt_errors(capsys, demo, folders, tmp_path):
     q, r = str(folders["query"]), str(folders["reference"])
     base = ["estimate", "--query", q, "--reference", r, "--device", "cpu"]
-    _one_error_line(capsys, base + ["--reference-point", "320,240"], "mask.png: file not found", "--query-box")
+    # a query without mask.png is searched for the object (cogpose.detect); a reference needs a mask or a prompt
+    from cogpose.data.segment import interior_point
+
+    on_query = ",".join(str(v) for v in interior_point(demo.query.mask, demo.query.depth))
+    _one_error_line(capsys, base + ["--query-point", on_query], "mask.png: file not found", "--reference-box")
     mask = tmp_path / "m.png"
     demo.query.with_mask(demo.query.mask).to_folder(tmp_path / "tmpview")
     (tmp_path / "tmpview" / "mask.png").rename(mask)

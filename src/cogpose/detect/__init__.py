@@ -42,7 +42,7 @@ def mask_query(estimator: Any, query: Any, reference: Any, detector: Detector | 
         if estimator is not None and getattr(estimator, "backbone_name", None) == default_conf["backbone"]:
             backbone = estimator.backbone
         detector = Detector(backbone=backbone)
-    name = getattr(query, "name", "") or "query"
+    name = f"{getattr(query, 'name', '') or 'query'} (no object mask given)"
     mask, best = detector.best_mask(query, reference, name=name)
     view = query.with_mask(mask)
     view.sources["mask"] = f"detected from the reference (score {best.score:.3f}, {best.kind} proposal)"

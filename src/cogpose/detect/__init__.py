@@ -19,6 +19,8 @@ def needs_mask(view: Any) -> bool:
     """True when ``view`` has no usable object mask (``None`` or empty): the query must be detected first."""
     import numpy as np
 
+    if not all(hasattr(view, a) for a in ("rgb", "depth", "K")):
+        return False  # not a view: the estimator's own checks say so
     m = getattr(view, "mask", None)
     return m is None or not np.asarray(m).any()
 

@@ -106,6 +106,9 @@ def check_scene(view: Any, name: str = "scene") -> None:
     if n < 0.01 * depth.size:
         raise InputError(f"{label}: the scene has no usable depth ({n} of {depth.size} pixels have a measurement); "
                          "detection needs depth")
+    from cogpose.data.views import check_intrinsics
+
+    check_intrinsics(getattr(view, "K", None), src.get("K", f"{name}: K"))
     rgb = np.asarray(getattr(view, "rgb", None))
     if rgb.ndim != 3 or rgb.shape[:2] != depth.shape:
         raise InputError(f"{src.get('rgb', name)}: the scene's colour image must be [H, W, 3] of the depth's size "

@@ -19,6 +19,7 @@ numpy + scipy (``cogpose[data]``).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -211,7 +212,7 @@ def propose(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, conf: Proposal
 
     info: dict[str, Any] = {"plane_fraction": 0.0 if plane is None else plane.inlier_fraction}
     if keep.sum() >= min_px:
-        no_crease = SegmentParams(**{**p.__dict__, "crease_mm": 1e9, "crease_rel": 1e9})
+        no_crease = dataclasses.replace(p, crease_mm=1e9, crease_rel=1e9)  # depth steps only
         coarse, _ = _clusters(z, keep, Ks, no_crease)
         fine, _ = _clusters(z, keep, Ks, p)
         coarse_masks = _label_masks(coarse, min_px)

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ShapeStats", "ColourStats", "shape_stats", "colour_stats", "lab_bin", "colour_probability", "size_similarity", "colour_similarity",
-           "combine"]
+__all__ = ["ShapeStats", "ColourStats", "shape_stats", "colour_stats", "lab_bin", "colour_probability",
+           "size_similarity", "colour_similarity", "combine"]
 
 #: L*, a*, b* bins of the colour histogram and the a*, b* range covered (beyond it: the edge bins).
 LAB_BINS = (4, 8, 8)

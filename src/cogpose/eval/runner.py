@@ -461,7 +461,8 @@ def evaluate(
         pairs: pairs JSON (or a :class:`~cogpose.data.pairs.PairSet`); default: the folder's ``pairs.json``
             from an earlier run, else :func:`~cogpose.data.pairs.make_pairs` (default protocol).
         masks: ``"gt"`` (visible GT masks), ``"detect"`` (:func:`cogpose.detect.evaluation.detect_query_view`:
-            the query image searched for the pair's reference object) or a detections JSON (CNOS / UnoSeg format, :mod:`cogpose.data.detections`);
+            the query image searched for the pair's reference object) or a detections JSON (CNOS / UnoSeg
+            format, :mod:`cogpose.data.detections`);
             the detection assigned to a query instance is its best mask-IoU match among the unassigned
             detections of that object in the image, and the image's detection time is added to its time.
         checkpoint: COG checkpoint (``--checkpoint``).

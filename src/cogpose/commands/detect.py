@@ -35,7 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threshold", type=float, default=None,
                         help="score under which the object counts as not found (default: the detector's calibrated one)")
     parser.add_argument("--no-descriptors", action="store_true",
-                        help="colour and size cues only (no image backbone; faster, less discriminative)")
+                        help="colour and size cues only (no image backbone; faster, less discriminative; the "
+                             "default threshold was calibrated with the backbone, so scores run higher without it)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -35,7 +35,7 @@ from cogpose.data.detections import Detection, encode_mask
 from cogpose.detect import scoring as S
 from cogpose.detect.proposals import (Proposal, ProposalConf, ProposalSet, full_resolution_mask, propose,
                                       refine_by_colour, rgb_to_lab)
-from cogpose.errors import InputError
+from cogpose.errors import InputError, require
 
 __all__ = ["Detector", "ScoredDetection", "ObjectNotFound", "default_conf", "check_scene", "check_reference"]
 
@@ -142,6 +142,8 @@ class Detector:
         self.conf = _merge(default_conf, conf)
         self.proposal_conf = dataclasses.replace(ProposalConf(), **self.conf["proposals"])
         self._backbone = backbone
+        for module in ("scipy.ndimage", "scipy.sparse.csgraph", "pycocotools.mask"):  # fail early, time no import
+            require(module, "data")
 
     # -------------------------------------------------------------- backbone
     @property
@@ -176,11 +178,12 @@ class Detector:
     def reference_stats(self, reference: Any) -> dict[str, Any]:
         """What proposals are compared with: shape and colour statistics of the reference mask."""
         check_reference(reference)
-        m = np.asarray(reference.mask, bool)
-        from cogpose.geometry.pointcloud import backproject
+        from cogpose.data.segment import _backproject
 
-        pts, _ = backproject(np.asarray(reference.depth), np.asarray(reference.K, np.float64), m)
-        return {"shape": S.shape_stats(np.asarray(pts)),
+        depth = np.asarray(reference.depth, np.float64)
+        m = np.asarray(reference.mask, bool)
+        pts = _backproject(depth, np.asarray(reference.K, np.float64), 0, 0)[m & (depth > 0)]
+        return {"shape": S.shape_stats(pts),
                 "colour": S.colour_stats(rgb_to_lab(np.asarray(reference.rgb)[m]))}
 
     # -------------------------------------------------------------- detect

@@ -11,7 +11,11 @@ Rows:
 * ``xfeat_mnv2``: the default frozen backbone (cached features);
 * ``fpfh``: FPFH of the points (radius 0.15 x size; :func:`cogpose.geometry.fpfh.fpfh`);
 * ``oracle``: Fourier features of the GT object-frame coordinates (no camera gives them: the upper bound);
-* ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``).
+* ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``); a
+  geometry-only one also as ``NAME + xfeat_mnv2`` (both unit vectors concatenated: the mean of the two cosines).
+
+Times per view are one thread on this machine's shared CPU, the descriptors' without the backbone pass that their
+input features cost (the ``xfeat_mnv2`` row's time).
 
     .venv/bin/python benchmarks/bench_feature_match.py --descriptors fused=runs/desc_fused/descriptor.pt \\
         --network cog_default --out docs/images/feature_match.png
@@ -30,10 +34,10 @@ import torch
 
 def oracle_cache(cache: dict) -> dict:
     """A copy of ``cache`` whose features are Fourier features of each point's GT object-frame coordinates
-    (8 frequencies per axis, 100 mm units): what no camera gives, the upper bound of the yardstick."""
+    (4 frequencies per axis, wavelengths 200 to 25 mm): what no camera gives, the upper bound of the yardstick."""
     T = torch.linalg.inv(cache["pose"]).float()
     x = (cache["points"].float() @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]) / 100.0
-    ang = x[..., None] * (2.0 ** torch.arange(8, dtype=torch.float32) * np.pi)
+    ang = x[..., None] * (2.0 ** torch.arange(4, dtype=torch.float32) * np.pi)  # wavelengths 200 ... 25 mm
     return {**cache, "feats": torch.cat([ang.sin(), ang.cos()], -1).flatten(-2)}
 
 
@@ -106,7 +110,7 @@ def plot(rows: dict, out: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, r in rows.items():
-        bins = [b for b in r["bins"]]
+        bins = [b for b in r["bins"] if b != "ycbv"]
         ax.plot(range(len(bins)), [r["bins"][b] for b in bins], marker="o", label=name)
     ax.set_xticks(range(len(bins)), [f"{b} deg" for b in bins])
     ax.set_ylabel("nearest-neighbour inlier share")
@@ -128,6 +132,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--descriptors", nargs="*", default=[], help="NAME=PATH of learned descriptors")
     ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
+    ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
+                    help="BOP folder whose cross-scene pairs are scored too, as column 'ycbv' ('' = skip)")
     ap.add_argument("--network", default="", help="checkpoint whose plan inlier share is added (xfeat_mnv2 row)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="out/feature_match.png", help="plot; the table goes beside it as .json/.md")
@@ -150,17 +156,35 @@ def main() -> None:
         name, path = item.split("=", 1)
         m = load_descriptor(path)
         extractors[name] = (lambda p, v, f, m=m: m(p, v, f), sum(x.numel() for x in m.parameters()), None)
+        if m.conf["d_in"] == 0:  # a geometry-only descriptor: also beside the frozen features, equal cosine weight
+            extractors[f"{name} + xfeat_mnv2"] = (
+                lambda p, v, f, m=m: torch.cat([m(p, v, f), torch.nn.functional.normalize(f, dim=-1)], -1),
+                sum(x.numel() for x in m.parameters()), None)  # fmt: skip
+    real = None
+    if args.ycbv and Path(args.ycbv).is_dir():
+        from cogpose.eval.feature_match import views_cache
+        from cogpose.eval.wide import cross_scene_pairs
+        from cogpose.features import build_backbone
+
+        real = views_cache(cross_scene_pairs(args.ycbv), build_backbone("xfeat_mnv2"))
+
+    def measure(fn, c: dict, real_c: dict | None) -> dict:
+        res = {k: v for k, v in feature_inlier_shares(fn, c, pairs).items() if "/" not in k and k != "all"}
+        if real is not None:
+            res["ycbv"] = feature_inlier_shares(fn, real_c, real[1])["all"]
+        return res
+
     rows = {}
     for name, (fn, params, ms) in extractors.items():
-        res = feature_inlier_shares(fn, cache, pairs)
+        res = measure(fn, cache, real[0] if real else None)
         t = ms if ms is not None else _timed(fn, cache, views)
-        bins = {k: v for k, v in res.items() if "/" not in k}
+        bins = res
         rows[name] = {"bins": bins, "ms_per_view": t, "params": params}
         print(f"{name:24s} " + " ".join(f"{b} {v:.2f}" for b, v in bins.items()) + f"  {t:.0f} ms/view  {params} params",
               flush=True)  # fmt: skip
     if not args.no_baselines:
-        res = feature_inlier_shares(lambda p, v, f: f, oracle_cache(cache), pairs)
-        rows["oracle (GT object coords)"] = {"bins": {k: x for k, x in res.items() if "/" not in k},
+        res = measure(lambda p, v, f: f, oracle_cache(cache), oracle_cache(real[0]) if real else None)
+        rows["oracle (GT object coords)"] = {"bins": res,
                                              "ms_per_view": float("nan"), "params": 0}  # fmt: skip
         print("oracle (GT object coords) " + " ".join(f"{b} {x:.2f}" for b, x in rows["oracle (GT object coords)"]["bins"].items()))
     if args.network:
@@ -173,7 +197,7 @@ def main() -> None:
     out.with_suffix(".json").write_text(json.dumps({"rows": rows, "per_bin": args.per_bin, "seed": args.seed,
                                                     "cache": args.cache, "pairs": len(pairs)}, indent=1))  # fmt: skip
     bins = list(next(iter(rows.values()))["bins"])
-    lines = ["| feature | " + " | ".join(f"{b} deg" for b in bins) + " | ms / view | params | network plan (wide bins) |",
+    lines = ["| feature | " + " | ".join(b if b == "ycbv" else f"{b} deg" for b in bins) + " | ms / view | params | network plan (wide bins) |",
              "|---|" + "---:|" * (len(bins) + 3)]
     for name, r in rows.items():
         plan = r.get("network_plan")

@@ -3,6 +3,9 @@
 #   data/wide/val    264 images: the 11 held-out validation meshes x 2 layouts x 12 cameras (the yardstick,
 #                    benchmarks/bench_wide.py; ~3-6 CPU minutes)
 #   data/wide/train  1376 images: the 86 training meshes x 2 layouts x 8 cameras (~16 CPU minutes)
+#   data/wide/hard   only with HARD=1: the hard split of the yardstick, the same 11 held-out meshes at 0.6 x their
+#                    size among up to 8 distractors, occluders in 90 % of the images (small, occluded masks; the
+#                    can and the boxes are shape-symmetric but textured); 264 images, ~5 CPU minutes + caching
 #   data/wide/train2 only with TRAIN2=1: 1376 more views of the same meshes, another seed, for the tried recipe
 #                    configs/train_cpu_wide_more.yaml (not part of the shipped checkpoint; 7.5 minutes with
 #                    --workers 2, 3 minutes of caching)
@@ -21,4 +24,10 @@ if [ "${TRAIN2:-0}" = 1 ]; then
     $PY -m cogpose synth --meshes $M --split train --out data/wide/train2 --num-images 1376 --views-per-object 16 \
         --views-per-scene 8 --images-per-shard 96 --seed 22 --workers 2
     $PY -m cogpose cache-views data/wide/train2
+fi
+if [ "${HARD:-0}" = 1 ]; then
+    $PY -m cogpose synth --meshes $M --split val --out data/wide/hard --num-images 264 --views-per-object 24 \
+        --views-per-scene 12 --images-per-shard 48 --seed 12 --mesh-scale 0.6 --max-distractors 8 --occluder-prob 0.9 \
+        ${SYNTH_WORKERS:+--workers $SYNTH_WORKERS}
+    $PY -m cogpose cache-views data/wide/hard
 fi

@@ -131,7 +131,7 @@ def _toy_cache(n_obj: int = 2, views: int = 6, n: int = 128, seed: int = 0) -> d
             feats.append(desc + 0.01 * k)
     return {"points": torch.stack(pts), "valid": torch.ones(len(pts), n, dtype=torch.bool),
             "feats": torch.stack(feats).half(), "pose": torch.stack(poses), "obj_id": torch.tensor(obj),
-            "name": [f"v{i}" for i in range(len(pts))]}  # fmt: skip
+            "name": [f"{i:06d}/0" for i in range(len(pts))]}  # fmt: skip
 
 
 def test_feature_yardstick_scores_perfect_and_random_features():
@@ -179,3 +179,14 @@ def test_descriptor_training_checkpoints_and_resumes(tmp_path):
     assert torch.load(out / "state.pt", weights_only=False)["step"] == 6
     with pytest.raises(InputError, match="unknown key"):
         load_descriptor_config(None, ["model.nope=1"])
+
+
+def test_skip_in_starts_from_the_input_feature():
+    m = PointDescriptor({"d_in": 8, "width": 8, "d_app": 8, "d_out": 4, "skip_in": 1000.0}).eval()
+    pts = _box_surface(64, torch.Generator().manual_seed(0))[None]
+    f = torch.randn(1, 64, 8)
+    out = m(pts, torch.ones(1, 64, dtype=torch.bool), f)
+    assert out.shape == (1, 64, 12) and m.d_out == 12
+    assert torch.allclose(out[..., :8], torch.nn.functional.normalize(f, dim=-1), atol=1e-5)
+    with pytest.raises(InputError, match="skip_in"):
+        PointDescriptor({"d_in": 0, "skip_in": 1.0})

@@ -34,7 +34,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from cogpose.errors import InputError
 
-__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "CachedPairDataset", "cache_dir_for"]
+__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "CachedPairDataset", "cache_dir_for"]
 
 CACHE_VERSION = 1
 #: GT relative rotation bins (deg, [lo, hi)) of the pair sampler; the wide-baseline yardstick uses the same ones
@@ -463,3 +463,21 @@ class CachedPairDataset(IterableDataset):
                 chunk = []
         if chunk:
             yield from self.samples(chunk, gen)
+
+
+def view_records(
+    items: Sequence[tuple[Any, np.ndarray, int, str]], backbone: torch.nn.Module, n_store: int = 1024,
+    image_size: int = 224, seed: int = 0,
+) -> dict:
+    """The cache record (``points, valid, feats, pose, obj_id, name``, as :func:`load_view_cache` returns it, without
+    ``meta``) of in-memory views: ``items`` = ``[(view, pose [4, 4], obj_id, name)]``, each view with ``rgb, depth,
+    K, mask``; the same sampling and features as :func:`build_view_cache`."""
+    if not items:
+        raise InputError("view_records: no views given")
+    rec = _ViewRecords(backbone, n_store, image_size, seed, batch_size=16)
+    for view, pose, obj_id, name in items:
+        rec.add(view, pose, obj_id, name)
+    rec._flush()
+    r = rec.rec
+    return {"points": torch.stack(r["points"]), "valid": torch.stack(r["valid"]), "feats": torch.stack(r["feats"]),
+            "pose": torch.stack(r["pose"]), "obj_id": torch.tensor(r["obj_id"], dtype=torch.int64), "name": list(r["name"])}  # fmt: skip

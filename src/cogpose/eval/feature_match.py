@@ -23,16 +23,34 @@ import torch
 from cogpose.data.view_cache import ROTATION_BINS
 from cogpose.errors import InputError
 
-__all__ = ["Extractor", "bin_label", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares"]
+__all__ = ["Extractor", "bin_label", "views_cache", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares"]
 
 #: ``(points [B, N, 3] mm, valid [B, N] bool, feats [B, N, D]) -> descriptors [B, N, d]`` (any d)
 Extractor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def bin_label(k: int) -> str:
-    """``"0-30"``, ..., ``"120-180"`` for bin ``k`` of ``ROTATION_BINS``."""
-    lo, hi = ROTATION_BINS[k]
-    return f"{lo:.0f}-{min(hi, 180.0):.0f}"
+    """``"0-30"``, ..., ``"120-180"`` for bin ``k`` of ``ROTATION_BINS`` (the pose yardstick's labels)."""
+    from cogpose.eval.wide import bin_label as label_of
+
+    return label_of(ROTATION_BINS[k])
+
+
+def views_cache(pairs: Sequence[dict], backbone: torch.nn.Module, n_store: int = 1024, seed: int = 0) -> tuple[dict, list]:
+    """A view cache (as ``cogpose cache-views`` writes it) of the views of pose-yardstick pairs
+    (``[{"query": view, "reference": view, "bin": label}]``, e.g. :func:`cogpose.eval.wide.cross_scene_pairs`) and
+    their pairs ``(query index, reference index, bin index)``: the feature yardstick on real views."""
+    from cogpose.data.view_cache import view_records
+
+    labels = [bin_label(k) for k in range(len(ROTATION_BINS))]
+    items, out_pairs = [], []
+    for i, p in enumerate(pairs):
+        for role in ("query", "reference"):
+            v = p[role]
+            items.append((v, np.asarray(v.pose, dtype=np.float64), int(p.get("obj_id", 0)), f"pair{i:04d}_{role}/0"))
+        out_pairs.append((2 * i, 2 * i + 1, labels.index(p["bin"])))
+    cache = view_records(items, backbone, n_store=n_store, seed=seed)
+    return cache, out_pairs
 
 
 def pair_angles_deg(pose: torch.Tensor, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -43,15 +61,20 @@ def pair_angles_deg(pose: torch.Tensor, a: np.ndarray, b: np.ndarray) -> np.ndar
 
 
 def select_cache_pairs(
-    cache: dict, per_bin: int, seed: int = 0, exclude_objects: Iterable[int] = (), min_valid: int = 64
+    cache: dict, per_bin: int, seed: int = 0, exclude_objects: Iterable[int] = (), min_valid: int = 64,
+    targets_only: bool = True,
 ) -> list[tuple[int, int, int]]:
     """Up to ``per_bin`` pairs ``(query view, reference view, bin)`` per GT-rotation bin, drawn with ``seed`` from
-    the pairs of views of one object (objects in ``exclude_objects`` left out, e.g. shape-symmetric ones whose GT
-    correspondences are ambiguous). Deterministic for a cache and a seed."""
+    the pairs of views of one object (objects in ``exclude_objects`` left out, e.g. shape-degenerate ones whose GT
+    correspondences are ambiguous). ``targets_only``: only each image's target instance (cache names ending in
+    ``/0``, the instance ``cogpose synth`` frames; the pose yardstick's views, :func:`cogpose.eval.wide.load_shard_views`),
+    not the other, often occluded, objects of the scene. Deterministic for a cache and a seed."""
     if per_bin < 1:
         raise InputError(f"per_bin: must be >= 1, got {per_bin}")
     obj = cache["obj_id"].numpy()
     ok = cache["valid"].sum(1).numpy() >= min_valid
+    if targets_only:
+        ok &= np.array([str(n).endswith("/0") for n in cache["name"]])
     excl = set(int(o) for o in exclude_objects)
     cand: list[list[tuple[int, int]]] = [[] for _ in ROTATION_BINS]
     for o in np.unique(obj):
@@ -91,7 +114,7 @@ def feature_inlier_shares(
     batch_views: int = 32,
 ) -> dict[str, float | int]:
     """Mean nearest-neighbour inlier share per bin of ``extractor`` on ``pairs`` (:func:`select_cache_pairs`) of
-    ``cache``; returns ``{bin label: share, bin label + "/pairs": n}``. The extractor sees each view once, in
+    ``cache``; returns ``{bin label: share, bin label + "/pairs": n}`` and the same over all pairs as ``"all"``. The extractor sees each view once, in
     batches of ``batch_views`` views (all stored points, padded ones marked invalid)."""
     from cogpose.eval.overlap import match_inlier_share
 
@@ -114,6 +137,8 @@ def feature_inlier_shares(
         if n:
             shares.setdefault(k, []).append(share)
     res: dict[str, float | int] = {}
+    every = [x for v in shares.values() for x in v]
+    res["all"], res["all/pairs"] = (float(np.mean(every)) if every else float("nan")), len(every)
     for k in range(len(ROTATION_BINS)):
         v = shares.get(k, [])
         res[bin_label(k)] = float(np.mean(v)) if v else float("nan")

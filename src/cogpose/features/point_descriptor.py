@@ -22,12 +22,13 @@ differ in what each view sees: its visible part of the surface and the appearanc
 
 Trained with :mod:`cogpose.train.descriptor` (multi-positive InfoNCE on GT correspondences of rendered view
 pairs). Shapes: ``points [B, N, 3]`` (mm, camera frame), ``valid [B, N]`` bool, ``feats [B, N, d_in]``,
-output ``[B, N, d_out]`` with unit rows.
+output ``[B, N, d_out]`` with unit rows (``d_out + d_in`` with ``skip_in``).
 """
 
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -47,6 +48,8 @@ default_conf: dict[str, Any] = {
     "neighbours": [[12, 1], [12, 2], [12, 4]],  # (k, dilation) per layer: k edges from the k * dilation nearest
     "normal_k": 12,  # neighbours of the PCA normal (cogpose.geometry.icp.estimate_normals)
     "residual_app": True,  # add the projected appearance to the output head's input (keeps what the pixel says)
+    "skip_in": 0.0,  # > 0: the unit input feature is concatenated to the output with a learned weight that starts at
+    # this value (cosine = (w^2 cos_in + cos_learned) / (w^2 + 1)): training starts from the backbone's own matches
 }
 
 #: fixed metric scale of the second distance channel (mm): partial views change the extent, not metric lengths
@@ -140,10 +143,15 @@ class PointDescriptor(nn.Module):
         self.layers = nn.ModuleList(layers)
         d_head = d_h + (c["d_app"] if (self.app is not None and c["residual_app"]) else 0)
         self.head = nn.Sequential(nn.Linear(d_head, c["width"]), nn.ReLU(), nn.Linear(c["width"], c["d_out"]))
+        self.log_skip = None
+        if c["skip_in"] > 0:
+            if c["d_in"] <= 0:
+                raise InputError("PointDescriptor conf: skip_in > 0 needs an input feature (d_in > 0)")
+            self.log_skip = nn.Parameter(torch.tensor(math.log(float(c["skip_in"]))))
 
     @property
     def d_out(self) -> int:
-        return int(self.conf["d_out"])
+        return int(self.conf["d_out"]) + (int(self.conf["d_in"]) if self.log_skip is not None else 0)
 
     def _check(self, points: torch.Tensor, valid: torch.Tensor, feats: torch.Tensor | None) -> None:
         if points.ndim != 3 or points.shape[-1] != 3:
@@ -181,7 +189,11 @@ class PointDescriptor(nn.Module):
             h = layer(h, ppf, idx)
         if a is not None and self.conf["residual_app"]:
             h = torch.cat([h, a], -1)
-        return F.normalize(self.head(h), dim=-1)
+        out = F.normalize(self.head(h), dim=-1)
+        if self.log_skip is not None:
+            w = self.log_skip.exp()
+            out = torch.cat([w * F.normalize(feats.float(), dim=-1), out], -1) / torch.sqrt(w * w + 1)
+        return out
 
 
 # ------------------------------------------------------------------------------------------- weights file

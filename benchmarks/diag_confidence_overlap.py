@@ -92,7 +92,7 @@ def main() -> None:
                 per_bin.setdefault(s["bin"], []).append((float(np.mean(aucs)), float(gq.mean())))
             # the plan's argmax matches vs the raw backbone features' nearest neighbours, on the same sampled points
             plan, n_partner = match_inlier_share(pq_, pr, res.extra["matches"], T_q_r, 0.1 * size)
-            sample = est._prepare(q, r)  # the points the network saw (same seed)
+            sample = est.prepare(q, r)  # the points the network saw (same seed)
             with torch.inference_mode():
                 f = est.backbone(torch.stack([sample["q_image"], sample["r_image"]]),
                                  torch.stack([sample["q_uv"], sample["r_uv"]]))  # fmt: skip

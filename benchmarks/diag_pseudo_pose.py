@@ -63,7 +63,7 @@ def main() -> None:
         batch = default_collate(with_gt.samples(pairs[b0: b0 + 8], gen))
         with torch.no_grad():
             out = est.model(batch)
-            R_rq, t_rq, score, _ = est._post(out, cached_post_batch(batch), None)
+            R_rq, t_rq, score, _ = est.postprocessor.from_network(out, cached_post_batch(batch))
         R_qr, t_qr = rq_to_qr(R_rq, t_rq)
         err, _ = pose_errors(R_qr.float(), t_qr.float(), batch["T_q_r"])
         eye = torch.eye(3, dtype=torch.float64).expand_as(R_qr)

@@ -393,7 +393,7 @@ def tiny_checkpoint(tmp_path_factory):
     from cogpose.model import COG, make_conf, small_conf
 
     model = COG(make_conf({"feat_dim": 0}, small_conf))
-    return estimator.save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone_name="none",
+    return estimator.save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone="none",
                                      meta={"note": "untrained test model"})
 
 

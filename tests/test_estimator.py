@@ -116,7 +116,7 @@ def test_input_errors(estimator, views):
 
 def test_checkpoint_roundtrip(tmp_path, estimator, views):
     q, r = views
-    path = save_checkpoint(tmp_path / "c.pt", estimator.model, "none", {"note": "test"})
+    path = save_checkpoint(tmp_path / "c.pt", estimator.model, backbone="none", meta={"note": "test"})
     ck = load_checkpoint(path)
     assert ck["format"] == "cogpose-checkpoint" and ck["backbone"] == "none" and ck["meta"]["note"] == "test"
     info = read_checkpoint_info(path)
@@ -127,13 +127,18 @@ def test_checkpoint_roundtrip(tmp_path, estimator, views):
     # model-conf override through from_pretrained
     est3 = PoseEstimator.from_pretrained(path, device="cpu", n_fine=256, n_coarse=64, refine_iters=2)
     assert est3.estimate(q, r).extra["refine_iters"] == 2
-    # (model, path) argument order and backbone dicts are accepted as well
-    p2 = save_checkpoint(estimator.model, tmp_path / "d.pt", backbone={"name": "none"})
-    assert load_checkpoint(p2)["backbone"] == "none"
+    # one signature: no (model, path) order, no backbone dicts, no positional options
+    with pytest.raises(InputError, match="model"):
+        save_checkpoint(estimator.model, tmp_path / "d.pt")
+    with pytest.raises(InputError, match="backbone"):
+        save_checkpoint(tmp_path / "d.pt", estimator.model, backbone={"name": "none"})
+    with pytest.raises(TypeError):
+        save_checkpoint(tmp_path / "d.pt", estimator.model, "none")
+    assert load_checkpoint(save_checkpoint(tmp_path / "d.pt", estimator.model))["backbone"] == "none"
 
 
 def test_checkpoint_errors(tmp_path, estimator):
-    path = save_checkpoint(tmp_path / "c.pt", estimator.model, "none", {})
+    path = save_checkpoint(tmp_path / "c.pt", estimator.model, backbone="none")
     data = path.read_bytes()
     trunc = tmp_path / "trunc.pt"
     trunc.write_bytes(data[: len(data) // 2])
@@ -230,7 +235,7 @@ def test_pipelines_switches_and_identity_polish(views):
     paper = PoseEstimator(model, n_fine=256, n_coarse=64, pipeline="paper")
     full = PoseEstimator(model, n_fine=256, n_coarse=64)
     a = paper.estimate(q, r)
-    out = model.eval()({k: v[None] for k, v in paper._prepare(q, r).items() if torch.is_tensor(v)})
+    out = model.eval()({k: v[None] for k, v in paper.prepare(q, r).items() if torch.is_tensor(v)})
     R_rq = out["R"][0].detach().double().numpy()
     assert np.allclose(a.R, R_rq.T, atol=1e-3) and a.extra["pipeline"] == "paper" and "hypothesis" not in a.extra
     for est in (full, PoseEstimator(model, n_fine=256, n_coarse=64, post={"hypotheses": False, "verify": False})):
@@ -292,7 +297,7 @@ def test_appearance_term_selects_backbone_parts():
 
     def cols(name):
         est = PoseEstimator(model, backbone=_Parts(), post={"appearance": name})
-        sl = est._appearance_slice()
+        sl = est.postprocessor.appearance
         return None if sl is None else torch.arange(10)[sl].tolist()
 
     assert cols("b") == [4, 5] and cols("all") == list(range(10)) and cols("none") is None
@@ -387,9 +392,14 @@ def test_grid_hypotheses_reach_a_far_rotation():
     batch = {"q_dense": P[None].float(), "q_dense_valid": torch.ones(1, 1024, dtype=torch.bool),
              "r_dense": Q[None].float(), "r_dense_valid": torch.ones(1, 1024, dtype=torch.bool)}  # fmt: skip
     size = torch.tensor(240.0)
-    Rh, th = PoseEstimator._grid_hypotheses(batch, 0, size, 128)
+    from cogpose.inference.post import PairCache
+    from cogpose.matching.hypotheses import grid_hypotheses
+
+    dq, dqv = batch["r_dense"], batch["r_dense_valid"]
+    normals = PairCache(batch, 0).normals("r")
+    Rh, th = grid_hypotheses(P.float(), batch["q_dense_valid"][0], dq, dqv, normals, size, 128)
     assert Rh.shape == (128, 3, 3) and th.shape == (128, 3)
     err = rotation_error_deg(R_gt.expand(128, 3, 3), Rh.double())
     assert float(err.min()) < 3.0, float(err.min())
-    one, _ = PoseEstimator._grid_hypotheses(batch, 0, size, 1)  # a single start: a local method
+    one, _ = grid_hypotheses(P.float(), batch["q_dense_valid"][0], dq, dqv, normals, size, 1)  # a local method
     assert float(rotation_error_deg(R_gt, one[0].double())) > 30.0

@@ -101,7 +101,7 @@ def test_free_space_window_forgives_silhouette_edges():
     """An object surface at 500 mm before a wall at 1000 mm: a surface point that projects 2 px beside the
     object's silhouette is a free-space violation against its own pixel (the wall), not against the nearest
     surface within a 5 px window; a point well away from the object still is one."""
-    from cogpose.estimator import _nearest_surface
+    from cogpose.matching.hypotheses import nearest_surface
 
     K = torch.tensor([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
     depth = torch.full((48, 64), 1000.0)
@@ -110,10 +110,10 @@ def test_free_space_window_forgives_silhouette_edges():
     near_edge = torch.tensor([[[(43 - 32) * 5.0, 0.0, 500.0]]])  # u = 43: 2 px right of the silhouette
     far_away = torch.tensor([[[(60 - 32) * 5.0, 0.0, 500.0]]])  # u = 60
     m = torch.tensor(10.0)
-    d1, d5 = _nearest_surface(depth, 1, "cpu"), _nearest_surface(depth, 5, "cpu")
+    d1, d5 = nearest_surface(depth, 1, "cpu"), nearest_surface(depth, 5, "cpu")
     assert torch.equal(d1, depth) and d5.shape == depth.shape
     assert free_space_violation(near_edge, d1, K, m).item() == 1.0
     assert free_space_violation(near_edge, d5, K, m).item() == 0.0
     assert free_space_violation(far_away, d5, K, m).item() == 1.0
     hole = torch.zeros(8, 8)
-    assert (_nearest_surface(hole, 5, "cpu") == 0).all()  # no measurement in the window: still none
+    assert (nearest_surface(hole, 5, "cpu") == 0).all()  # no measurement in the window: still none

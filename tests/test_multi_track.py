@@ -68,7 +68,7 @@ def tiny_checkpoint(tmp_path_factory):
 
     torch.manual_seed(0)
     model = COG(make_conf({"feat_dim": 0}, small_conf))
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone_name="none")
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone="none")
 
 
 # --------------------------------------------------------------------------------------------- several references

@@ -223,7 +223,7 @@ def tiny_checkpoint(tmp_path_factory):
     from cogpose.model import COG, make_conf, small_conf
 
     model = COG(make_conf({"feat_dim": 0}, small_conf))
-    return estimator.save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone_name="none")
+    return estimator.save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone="none")
 
 
 def test_estimate_with_prompts_and_no_mask_png(capsys, demo, folders, tmp_path, tiny_checkpoint):

@@ -1,12 +1,23 @@
-"""Small file helpers shared by the package: atomic writes (a reader never sees a partial file)."""
+"""Small file helpers shared by the package: atomic writes (a reader never sees a partial file) and the one
+conversion of results (numpy / torch values, paths) to JSON."""
 
 from __future__ import annotations
 
+import io
+import json
 import os
 import tempfile
 from pathlib import Path
+from typing import Any, Iterable
 
-__all__ = ["atomic_write_bytes"]
+__all__ = [
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "atomic_write_jsonl",
+    "atomic_torch_save",
+    "to_jsonable",
+]
 
 
 def atomic_write_bytes(data: bytes, path: str | Path, durable: bool = True) -> Path:
@@ -40,3 +51,47 @@ def atomic_write_bytes(data: bytes, path: str | Path, durable: bool = True) -> P
         finally:
             os.close(dfd)
     return path
+
+
+def atomic_write_text(text: str, path: str | Path, durable: bool = True) -> Path:
+    """:func:`atomic_write_bytes` of ``text`` encoded as UTF-8."""
+    return atomic_write_bytes(text.encode("utf-8"), path, durable=durable)
+
+
+def atomic_write_json(obj: Any, path: str | Path, indent: int | None = 2, trailing_newline: bool = False) -> Path:
+    """``obj`` (dicts / lists / numpy / torch values, see :func:`to_jsonable`) as JSON, written atomically."""
+    text = json.dumps(to_jsonable(obj), indent=indent)
+    return atomic_write_text(text + ("\n" if trailing_newline else ""), path)
+
+
+def atomic_write_jsonl(records: Iterable[Any], path: str | Path) -> Path:
+    """One JSON line per record (:func:`to_jsonable`), the whole file written atomically."""
+    return atomic_write_text("".join(json.dumps(to_jsonable(r)) + "\n" for r in records), path)
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> Path:
+    """``torch.save(obj, path)`` through :func:`atomic_write_bytes` (crash-safe)."""
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return atomic_write_bytes(buf.getvalue(), path)
+
+
+def to_jsonable(x: Any) -> Any:
+    """``x`` with every value JSON can hold as is: dict keys as strings, tuples as lists, numpy arrays and torch
+    tensors as (nested) lists, numpy / torch scalars as Python numbers, paths as strings; any other object as its
+    ``str``."""
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if x is None or isinstance(x, (str, bool, int, float)):
+        return x
+    if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor
+        x = x.detach().cpu().numpy()
+    if hasattr(x, "tolist") and hasattr(x, "dtype"):  # numpy arrays and scalars
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    return str(x)

@@ -33,6 +33,7 @@ __all__ = [
     "split_transform",
     "compose",
     "invert",
+    "invert_rt",
     "apply_transform",
     "transform_points",
     "random_rotation",
@@ -87,11 +88,17 @@ def compose(T_a_b: torch.Tensor, T_b_c: torch.Tensor) -> torch.Tensor:
 
 @numpy_compatible
 def invert(T: torch.Tensor) -> torch.Tensor:
-    """Inverse of a rigid transform: ``[[R^T, -R^T t], [0, 1]]`` (exact, no matrix inverse)."""
+    """Inverse of a rigid transform ``T [..., 4, 4]``: ``[[R^T, -R^T t], [0, 1]]`` (exact, no matrix inverse)."""
     _check_T(T)
-    R, t = T[..., :3, :3], T[..., :3, 3]
+    return make_transform(*invert_rt(T[..., :3, :3], T[..., :3, 3]))
+
+
+@numpy_compatible
+def invert_rt(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of the rigid transform ``(R [..., 3, 3], t [..., 3])`` -> ``(R^T, -R^T t)``."""
+    _check_rt(R, t)
     Rt = R.transpose(-1, -2)
-    return make_transform(Rt, -(Rt @ t.unsqueeze(-1)).squeeze(-1))
+    return Rt, -(Rt @ t.unsqueeze(-1)).squeeze(-1)
 
 
 @numpy_compatible

@@ -23,11 +23,23 @@ hypotheses ``R [B, H, 3, 3], t [B, H, 3]`` mapping query to reference (``q ~= R 
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 import torch
 
 from cogpose.geometry.alignment import weighted_umeyama
 
-__all__ = ["sample_hypotheses", "refine_hypotheses", "score_hypotheses", "free_space_violation"]
+__all__ = [
+    "sample_hypotheses",
+    "plan_hypotheses",
+    "fpfh_hypotheses",
+    "grid_hypotheses",
+    "refine_hypotheses",
+    "score_hypotheses",
+    "free_space_violation",
+    "nearest_surface",
+]
 
 
 def sample_hypotheses(
@@ -75,6 +87,103 @@ def sample_hypotheses(
     ok = torch.gather(err, 1, order) < rigidity
     ali = weighted_umeyama(p3.reshape(B * n, 3, 3), q3.reshape(B * n, 3, 3))
     return ali.R.view(B, n, 3, 3), ali.t.view(B, n, 3), ok
+
+
+def plan_hypotheses(
+    P: torch.Tensor,
+    Q: torch.Tensor,
+    M_pq: torch.Tensor,
+    c_p: torch.Tensor,
+    valid_p: torch.Tensor,
+    valid_q: torch.Tensor,
+    n: int,
+    size: torch.Tensor,
+    generator: torch.Generator | None = None,
+    refit_tol: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``n`` hypotheses ``R [n, 3, 3], t [n, 3]`` (query -> reference, mm) of ONE pair from its plan ``M_pq [N, M]``:
+    each valid query point's most likely valid reference point is a match, drawn by ``max_j M_pq * c_p``
+    (:func:`sample_hypotheses`). ``P [N, 3]``, ``Q [M, 3]`` (mm), ``c_p [N]``, ``valid_p [N]``, ``valid_q [M]``;
+    ``size``: object size (mm, scalar tensor). With ``refit_tol`` (mm) each hypothesis is re-fitted on the
+    matches it explains (:func:`refine_hypotheses`).
+
+    Returns None when fewer than 3 matches have a weight.
+    """
+    M = M_pq.float().masked_fill(~valid_q[None, :], 0)
+    mv, mj = M.max(-1)
+    w = (mv * c_p.float()) * valid_p
+    if int((w > 0).sum()) < 3:
+        return None
+    Rh, th, _ = sample_hypotheses(P[None], Q[None], mj[None], w[None], n, size[None], generator=generator)
+    Rh, th = Rh[0], th[0]
+    if refit_tol is not None:
+        Rh, th, _ = refine_hypotheses(Rh, th, P[valid_p], Q[mj[valid_p]], w[valid_p], refit_tol)
+    return Rh, th
+
+
+def fpfh_hypotheses(
+    P: torch.Tensor,
+    P_valid: torch.Tensor,
+    P_normals: torch.Tensor,
+    Q: torch.Tensor,
+    Q_valid: torch.Tensor,
+    Q_normals: torch.Tensor,
+    size: torch.Tensor,
+    n: int,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``n`` hypotheses (query -> reference, mm) from mutual FPFH matches of ONE pair's dense clouds
+    ``P [1, N, 3]``, ``Q [1, M, 3]`` (with validity ``[1, N]`` / ``[1, M]`` and normals ``[1, N, 3]`` / ``[1, M, 3]``).
+
+    Scales follow Open3D's global-registration recipe: FPFH radius 25 % of the object ``size`` (mm, scalar
+    tensor). Returns None when fewer than 3 mutual matches exist.
+    """
+    from cogpose.geometry.fpfh import fpfh, mutual_matches
+
+    radius = 0.25 * size
+    fp = fpfh(P, P_normals, radius, P_valid)
+    fq = fpfh(Q, Q_normals, radius, Q_valid)
+    idx, mutual = mutual_matches(fp, fq, P_valid, Q_valid)
+    if int(mutual.sum()) < 3:
+        return None
+    Rh, th, _ = sample_hypotheses(P, Q, idx, mutual.float(), n, size[None], generator=generator)
+    return Rh[0], th[0]
+
+
+def grid_hypotheses(
+    P: torch.Tensor,
+    P_valid: torch.Tensor,
+    Q: torch.Tensor,
+    Q_valid: torch.Tensor,
+    Q_normals: torch.Tensor,
+    size: torch.Tensor,
+    n: int,
+    n_src: int = 256,
+    iters: int = 8,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` hypotheses ``R [n, 3, 3], t [n, 3]`` (query -> reference, mm) of ONE pair from a global search.
+
+    The rotations of :func:`~cogpose.geometry.transforms.rotation_grid`, each with the translation that maps the
+    query's dense centroid onto the reference's, aligned by ``iters`` point-to-plane ICP steps of ``n_src`` query
+    points onto the reference's dense cloud (wide gate: 30 % of the object size down to 3 %).
+
+    Args:
+        P, P_valid: ``[N, 3]``, ``[N]`` the query's dense cloud (random order). Q, Q_valid, Q_normals:
+            ``[1, M, 3]``, ``[1, M]``, ``[1, M, 3]`` the reference's. size: object size (mm, scalar tensor).
+    """
+    from cogpose.geometry.icp import icp_point_to_plane
+    from cogpose.geometry.transforms import rotation_grid
+
+    src = P[P_valid][:n_src]  # the dense sample is in random order
+    cp = src.mean(0)
+    cq = Q[0][Q_valid[0]].mean(0)
+    R0 = rotation_grid(n, device=src.device)
+    t0 = cq[None] - (R0 @ cp[:, None])[..., 0]
+    res = icp_point_to_plane(
+        src[None].expand(n, -1, -1), Q.expand(n, -1, -1), Q_normals.expand(n, -1, -1),
+        R0, t0, max_dist=0.3 * size, min_dist=0.03 * size, iters=iters, dst_valid=Q_valid.expand(n, -1),
+    )  # fmt: skip
+    return res.R.float(), res.t.float()
 
 
 def refine_hypotheses(
@@ -127,6 +236,19 @@ def free_space_violation(
     known = inside & (d > 0)
     viol = known & (z < d - margin)
     return viol.sum(-1).float() / known.sum(-1).clamp_min(1).float()
+
+
+def nearest_surface(depth: Any, window: int, device: torch.device | str) -> torch.Tensor:
+    """``[H, W]`` depth (mm, 0 = none) -> the smallest valid depth in a ``window`` x ``window`` neighbourhood
+    (0 where the window holds none): the nearest measured surface around each pixel, for
+    :func:`free_space_violation` (a window forgives a silhouette's pixel rounding)."""
+    d = torch.as_tensor(np.asarray(depth), dtype=torch.float32, device=device)
+    if window <= 1:
+        return d
+    big = torch.where(d > 0, d, torch.full_like(d, float("inf")))
+    m = -torch.nn.functional.max_pool2d(-big[None, None], window, stride=1, padding=window // 2)[0, 0]
+    m = m[: d.shape[0], : d.shape[1]]
+    return torch.where(torch.isfinite(m), m, torch.zeros_like(m))
 
 
 def score_hypotheses(

@@ -28,20 +28,11 @@ import torch
 
 from cogpose import __version__
 from cogpose.errors import CheckpointError, InputError
-from cogpose.io import atomic_write_bytes as _atomic_write_bytes
+from cogpose.io import atomic_torch_save, atomic_write_bytes
 
 FORMAT = "cogpose-train-ckpt-v1"
 LAST = "last.pt"
 _STEP_RE = re.compile(r"^step_(\d+)\.pt$")
-
-
-def atomic_torch_save(obj: Any, path: str | Path) -> Path:
-    """``torch.save(obj, path)`` via temp file + ``os.replace`` (crash-safe)."""
-    path = Path(path)
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    _atomic_write_bytes(buf.getvalue(), path)
-    return path
 
 
 def capture_rng_state() -> dict[str, Any]:
@@ -106,8 +97,8 @@ def save_training_checkpoint(
     payload = buf.getvalue()
     last = ckpt_dir / LAST
     if keep_last > 0 or (keep_every > 0 and step % keep_every == 0):
-        _atomic_write_bytes(payload, step_path(ckpt_dir, step))
-    _atomic_write_bytes(payload, last)
+        atomic_write_bytes(payload, step_path(ckpt_dir, step))
+    atomic_write_bytes(payload, last)
     if keep_last >= 0:
         steps = list_step_checkpoints(ckpt_dir)
         old = steps[: max(len(steps) - keep_last, 0)]
@@ -159,7 +150,7 @@ def find_resume_checkpoint(ckpt_dir: str | Path) -> Path | None:
 
 def check_inference(inference: Mapping[str, Any] | None) -> dict[str, int]:
     """``{n_fine, n_coarse, image_size}`` (any subset) as positive ints; InputError naming a bad entry."""
-    from cogpose.estimator import SAMPLING_KEYS
+    from cogpose.inference.checkpoint import SAMPLING_KEYS
 
     out: dict[str, int] = {}
     for k, v in dict(inference or {}).items():
@@ -178,13 +169,13 @@ def export_for_inference(
 ) -> Path:
     """Turn a training checkpoint (or a run folder) into the estimator's checkpoint file.
 
-    Uses :func:`cogpose.estimator.save_checkpoint` (model weights + the model and backbone configuration only;
+    Uses :func:`cogpose.inference.checkpoint.save_checkpoint` (model weights + the model and backbone configuration only;
     no optimiser state), so :meth:`cogpose.estimator.PoseEstimator.from_pretrained` can load it. ``inference``
     (``{n_fine, n_coarse, image_size}``, config ``export.inference``) is stored as ``meta["inference"]``: the
     sampling the estimator then uses by default instead of the training sampling (``meta["n_fine"]`` ...).
     """
     inference = check_inference(inference)
-    from cogpose.estimator import save_checkpoint
+    from cogpose.inference.checkpoint import save_checkpoint
     from cogpose.model import COG
 
     train_ckpt = Path(train_ckpt)
@@ -214,4 +205,7 @@ def export_for_inference(
     }
     if inference:
         meta["inference"] = inference
-    return Path(save_checkpoint(Path(out_path), model, backbone=cfg.get("backbone"), meta=meta))
+    backbone = cfg.get("backbone")
+    opts = dict(backbone) if isinstance(backbone, Mapping) else {"name": backbone}
+    name = opts.pop("name", None)
+    return save_checkpoint(Path(out_path), model, backbone=name, backbone_opts=opts, meta=meta)

@@ -254,7 +254,7 @@ def build_model(cfg: Mapping[str, Any], device: torch.device) -> torch.nn.Module
 
 
 def cached_post_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
-    """A training batch (no images, no denser clouds) made ready for :meth:`PoseEstimator._post`: the ICP polish
+    """A training batch (no images, no denser clouds) made ready for :meth:`~cogpose.inference.post.PostProcessor.from_network`: the ICP polish
     and the FPFH hypotheses run on the pair's own points when there are no denser ones."""
     post_batch = dict(batch)
     for side in ("q", "r"):
@@ -360,7 +360,7 @@ class Trainer:
         if pp["enabled"]:
             from cogpose.estimator import PoseEstimator
 
-            # the estimator only lends its hypotheses + verification (_post) to the training model's outputs
+            # the estimator only lends its hypotheses + verification (its postprocessor) to the training model's outputs
             self._pseudo = PoseEstimator(
                 model, self.backbone, device=self.device, backbone_name=bname,
                 post={"polish": bool(pp["polish"]), "n_hypotheses": int(pp["n_hypotheses"]),
@@ -575,7 +575,7 @@ class Trainer:
         from cogpose.geometry.transforms import make_transform, rotation_error_deg
 
         with torch.no_grad():
-            R_rq, t_rq, score, _ = self._pseudo._post(out, post_batch, None)
+            R_rq, t_rq, score, _ = self._pseudo.postprocessor.from_network(out, post_batch)
             R_qr, t_qr = rq_to_qr(R_rq, t_rq)
         accept = score >= self._pseudo_min
         if self._pseudo_max_angle < 180.0:

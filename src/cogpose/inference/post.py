@@ -1,0 +1,409 @@
+"""Inference after the network pass: hypotheses, verification and polish (:class:`PostProcessor`).
+
+The network's fine pose is one confidence-weighted solve over its whole plan. The full pipeline instead
+(:mod:`cogpose.matching.hypotheses`)
+
+1. gathers candidates: the network's pose, its starting pose, RANSAC-style hypotheses from the fine and coarse
+   plans, FPFH hypotheses of the dense clouds and, optionally, a global rotation grid
+   (:meth:`PostProcessor.hypotheses`);
+2. **verifies** them (:meth:`PostProcessor.verify`): every candidate on the coarse points, the best few on all fine
+   points, by the appearance- and visibility-aware score of :func:`~cogpose.matching.hypotheses.score_hypotheses`;
+3. **polishes** the best few by point-to-plane ICP on the dense clouds (:meth:`PostProcessor.polish`).
+
+:meth:`PostProcessor.from_network` runs all three on a network pass from scratch (:meth:`PoseEstimator.estimate`);
+:meth:`PostProcessor.from_pose` verifies and polishes the two candidates of a pass that started from a given pose
+(:meth:`PoseEstimator.refine`, the ``refine_winner`` pass). :class:`PostConfig` holds the options; what was tried
+and measured for them is in ``docs/tried/post_processing.md``.
+
+Poses are query -> reference (the network's direction, ``q ~= R p + t``), in mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping, NamedTuple, Sequence
+
+import numpy as np
+import torch
+
+from cogpose.errors import InputError
+
+__all__ = ["PostConfig", "PostProcessor", "PostOutput", "PairCache", "appearance_columns", "dense_clouds"]
+
+
+@dataclass(frozen=True)
+class PostConfig:
+    """Options of the inference after the network pass (defaults: the shipped pipeline)."""
+
+    hypotheses: bool = True  #: RANSAC-style hypotheses from the fine and coarse plans (+ the network's own poses)
+    verify: bool = True  #: appearance- and visibility-aware verification (off: plain inlier share, as RANSAC)
+    polish: bool = True  #: robust point-to-plane ICP on the observed clouds, from the best hypotheses
+    n_hypotheses: int = 256  #: from the fine plan; a quarter as many again from the coarse plan
+    geo_hypotheses: int = 256  #: from FPFH matches of the dense clouds (0 = none)
+    grid_hypotheses: int = 0  #: rotations spread over SO(3), each ICP-aligned from the centroids (0 = none)
+    refit: bool = False  #: re-fit each hypothesis on the matches it explains (LO-RANSAC)
+    refit_tol: float = 0.08  #: consensus distance of the re-fit, x object size
+    verify_top: int = 16  #: hypotheses re-scored on all fine points (after a first pass on the coarse points)
+    polish_top: int = 3  #: hypotheses polished; the best after polishing wins
+    polish_dense_check: bool = True  #: also take a polish that lowers the score when it fits the dense clouds better
+    refine_winner: bool = True  #: run the fine phase once more from the winner; keep it when it scores higher
+    icp_iters: int = 15  #: ICP steps of the polish
+    dense_points: int = 1024  #: points per view for the polish (a fresh sample of the masked depth)
+    tau: float = 0.03  #: inlier distance of the verification, x object size (the reference cloud's extent)
+    appearance: str = "mnv2_b6_s8"  #: appearance term: "none", "all", a backbone part or parts joined by "+"
+    visibility_window: int = 5  #: the free-space test uses the nearest surface in this many pixels (1: the pixel)
+    visibility_power: float = 3.0  #: the free-space factor (share of non-violating points) enters to this power
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            kind = type(f.default)
+            if kind is bool:
+                if not (isinstance(value, (bool, np.bool_)) or value in (0, 1)):
+                    raise InputError(f"post.{f.name}: expected true / false, got {value!r}")
+                value = bool(value)
+            else:
+                try:
+                    value = kind(value)
+                except (TypeError, ValueError) as exc:
+                    raise InputError(f"post.{f.name}: expected a {kind.__name__}, got {value!r}") from exc
+            object.__setattr__(self, f.name, value)
+
+    @classmethod
+    def paper(cls) -> "PostConfig":
+        """The paper's inference: no hypotheses, verification or polish (the network's fine pose is the answer)."""
+        return cls(hypotheses=False, verify=False, polish=False)
+
+    @classmethod
+    def from_overrides(cls, overrides: "PostConfig | Mapping[str, Any] | None" = None,
+                       base: "PostConfig | None" = None) -> "PostConfig":
+        """``base`` (default: the defaults) with the entries of ``overrides`` (a mapping of field names)."""
+        base = base or cls()
+        if overrides is None:
+            return base
+        if isinstance(overrides, PostConfig):
+            return overrides
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(overrides) - known
+        if unknown:
+            raise InputError(f"post: unknown option(s) {sorted(unknown)}; known: {sorted(known)}")
+        return dataclasses.replace(base, **dict(overrides))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @property
+    def active(self) -> bool:
+        """Whether anything runs after the network (hypotheses, verification or polish)."""
+        return self.hypotheses or self.verify or self.polish
+
+    @property
+    def needs_dense(self) -> bool:
+        """Whether the views' dense clouds are sampled (the polish and the FPFH hypotheses use them)."""
+        return self.polish or (self.hypotheses and self.geo_hypotheses > 0)
+
+
+def appearance_columns(name: str, backbone: Any, device: torch.device | str = "cpu") -> slice | torch.Tensor | None:
+    """The backbone feature columns used by the verification (:attr:`PostConfig.appearance`): a slice, an index
+    tensor (for several parts joined by ``+``, e.g. ``"xfeat+mnv2_b6_s8"``: the cosine of the joined, re-normalised
+    vector is the mean of the per-part cosines, the parts having equal norms), or None (geometry only)."""
+    dim = int(getattr(backbone, "dim", 0))
+    if name == "none" or dim == 0:
+        return None
+    if name == "all":
+        return slice(0, dim)
+    spans, start = {}, 0
+    for part, d in getattr(backbone, "parts", []) or []:
+        spans[part] = (start, start + d)
+        start += d
+    wanted = name.split("+")
+    if not all(w in spans for w in wanted):
+        return slice(0, dim)  # a backbone without that part: all of its features
+    if len(wanted) == 1:
+        return slice(*spans[wanted[0]])
+    return torch.cat([torch.arange(*spans[w], device=device) for w in wanted])
+
+
+def dense_clouds(query: Any, reference: Any, n: int, seed: int) -> dict[str, torch.Tensor]:
+    """The views' dense clouds for the polish and the FPFH hypotheses: ``{q,r}_dense [n, 3]`` (mm, a random sample
+    of the masked depth) and ``{q,r}_dense_valid [n]``."""
+    from cogpose.geometry.pointcloud import backproject, random_subsample
+
+    out = {}
+    for s, view in (("q", query), ("r", reference)):
+        pts, _ = backproject(view.depth, view.K, view.mask)
+        # a view's sample depends on the view and the seed only (not on its role), so the same view given twice
+        # gives the same points and the polish then recovers the identity exactly
+        g = torch.Generator().manual_seed(seed + 7919)
+        sub = random_subsample(torch.from_numpy(pts), int(n), generator=g)
+        out[f"{s}_dense"], out[f"{s}_dense_valid"] = sub.points.float(), sub.valid
+    return out
+
+
+class PairCache:
+    """What the post-processing computes once per pair and reuses across passes (the ``refine_winner`` pass uses
+    the same maps as the first): the dense clouds' normals and the nearest-surface depth maps."""
+
+    def __init__(self, batch: Mapping[str, Any], b: int):
+        self.batch, self.b = batch, b
+        self._normals: dict[str, torch.Tensor] = {}
+        self._surface: dict[tuple[str, int], torch.Tensor] = {}
+
+    @classmethod
+    def for_batch(cls, batch: Mapping[str, Any], size: int) -> list["PairCache"]:
+        """One cache for each of the ``size`` pairs of ``batch``."""
+        return [cls(batch, b) for b in range(size)]
+
+    def dense(self, side: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """The dense cloud ``[1, M, 3]`` (mm) and its validity ``[1, M]`` of ``side`` (``"q"`` / ``"r"``)."""
+        b = self.b
+        return self.batch[f"{side}_dense"][b][None].float(), self.batch[f"{side}_dense_valid"][b][None]
+
+    def normals(self, side: str) -> torch.Tensor:
+        """Normals ``[1, M, 3]`` of the dense cloud of ``side``."""
+        if side not in self._normals:
+            from cogpose.geometry.icp import estimate_normals
+
+            self._normals[side] = estimate_normals(*self.dense(side))
+        return self._normals[side]
+
+    def nearest_surface(self, side: str, depth: Any, window: int, device: torch.device) -> torch.Tensor:
+        """:func:`~cogpose.matching.hypotheses.nearest_surface` of the ``side`` view's depth."""
+        if (side, window) not in self._surface:
+            from cogpose.matching.hypotheses import nearest_surface
+
+            self._surface[(side, window)] = nearest_surface(depth, window, device)
+        return self._surface[(side, window)]
+
+
+class PostOutput(NamedTuple):
+    """The chosen poses of a batch: ``R [B, 3, 3]``, ``t [B, 3]`` (float64, query -> reference, mm), their
+    verification scores ``score [B]`` and per-pair details ``info`` (``hypothesis``, ``n_hypotheses``,
+    ``verify_score``) for ``PoseResult.extra``."""
+
+    R: torch.Tensor
+    t: torch.Tensor
+    score: torch.Tensor
+    info: list[dict]
+
+
+@dataclass
+class _Points:
+    """One pass's points of ONE pair in mm, valid ones only (fine or coarse phase), and the per-point evidence."""
+
+    p: torch.Tensor  # [N, 3] query points
+    q: torch.Tensor  # [M, 3] reference points
+    c_p: torch.Tensor  # [N] confidences
+    c_q: torch.Tensor  # [M]
+    F_p: torch.Tensor | None  # [N, D] unit appearance features (None: geometry only)
+    F_q: torch.Tensor | None  # [M, D]
+
+
+def _in_mm(stage: Mapping[str, Any], norm: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """A phase's normalised points -> ``P [B, N, 3]``, ``Q [B, M, 3]`` in mm."""
+    sc = norm["scale"][:, None, None].float()
+    return (stage["P"].float() * sc + norm["center_p"][:, None].float(),
+            stage["Q"].float() * sc + norm["center_q"][:, None].float())  # fmt: skip
+
+
+class PostProcessor:
+    """Hypotheses, verification and polish on the network's outputs (module docstring).
+
+    Args:
+        config: the options (:class:`PostConfig`).
+        appearance: the backbone columns of the appearance term (:func:`appearance_columns`; None: geometry only).
+        seed: every call draws its hypotheses from a fresh generator seeded with it (deterministic).
+        device: where the results live.
+    """
+
+    def __init__(self, config: PostConfig, appearance: slice | torch.Tensor | None = None, seed: int = 0,
+                 device: torch.device | str = "cpu"):
+        self.config = config
+        self.appearance = appearance
+        self.seed = int(seed)
+        self.device = torch.device(device)
+
+    # ------------------------------------------------------------------ the two entry points
+    def from_network(self, out: Mapping[str, Any], batch: Mapping[str, Any],
+                     views: Sequence[tuple[Any, Any]] | None = None,
+                     caches: Sequence[PairCache] | None = None) -> PostOutput:
+        """Candidates from a network pass from scratch (``out["coarse"]`` present): the network's pose, the coarse
+        pose and the hypotheses; verified on the coarse then the fine points; polished.
+
+        Args:
+            out: the model's outputs (:class:`cogpose.model.COG`); batch: its input, with ``{q,r}_dense`` and
+                ``{q,r}_dense_valid`` clouds for the polish / FPFH hypotheses and ``{q,r}_feats`` for the
+                appearance term; views: the ``(query, reference)`` views (depth, K) for the free-space test (None:
+                no such test); caches: one :class:`PairCache` per pair, shared with later passes.
+        """
+        if out.get("coarse") is None:
+            raise InputError("out: from_network needs a network pass with a coarse phase (use from_pose)")
+        return self._choose(out, batch, views, caches, from_plans=True)
+
+    def from_pose(self, out: Mapping[str, Any], batch: Mapping[str, Any],
+                  views: Sequence[tuple[Any, Any]] | None = None,
+                  caches: Sequence[PairCache] | None = None) -> PostOutput:
+        """Two candidates from a pass that started at a given pose (``out["start"]``: ``R_mm``, ``t_mm``): the fine
+        phase's pose (``"network"``) and the start (``"init"``), scored on all fine points, polished. Arguments as
+        :meth:`from_network`."""
+        if out.get("start") is None or not out.get("fine"):
+            raise InputError("out: from_pose needs a fine pass from a given pose (out['start'])")
+        return self._choose(out, batch, views, caches, from_plans=False)
+
+    # ------------------------------------------------------------------ the pipeline
+    def _choose(self, out, batch, views, caches, from_plans: bool) -> PostOutput:
+        fine = out["fine"][-1] if out["fine"] else out["coarse"]
+        coarse = out["coarse"] if from_plans else None
+        start = coarse if from_plans else out["start"]
+        P, Q = _in_mm(fine, out["norm"])
+        Pc, Qc = _in_mm(coarse, out["norm"]) if from_plans else (None, None)
+        B, dev = P.shape[0], self.device
+        caches = caches if caches is not None else PairCache.for_batch(batch, B)
+        gen = torch.Generator(device="cpu").manual_seed(self.seed)
+        R_out = torch.zeros(B, 3, 3, dtype=torch.float64, device=dev)
+        t_out = torch.zeros(B, 3, dtype=torch.float64, device=dev)
+        s_out = torch.zeros(B, dtype=torch.float64, device=dev)
+        infos = []
+        for b in range(B):
+            vp, vq = fine["valid_p"][b], fine["valid_q"][b]
+            q = Q[b][vq]
+            size = 2 * (q - q.mean(0)).norm(dim=-1).max().clamp_min(1.0)  # extent of the reference cloud (mm)
+            cands_R = [out["R"][b].float()[None], start["R_mm"][b].float()[None]]
+            cands_t = [out["t"][b].float()[None], start["t_mm"][b].float()[None]]
+            source = ["network", "coarse" if from_plans else "init"]
+            if from_plans and self.config.hypotheses:
+                self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,
+                                cands_R, cands_t, source)  # fmt: skip
+            Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
+            F_p, F_q, vis = self._evidence(batch, b, views, caches[b], size)
+            pts = _Points(P[b][vp], q, fine["c_p"][b].float()[vp], fine["c_q"][b].float()[vq],
+                          None if F_p is None else F_p[vp], None if F_q is None else F_q[vq])  # fmt: skip
+            first = None
+            if from_plans:
+                vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
+                first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
+                                None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp],
+                                None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip
+            tau = self.config.tau * size
+            order, s2 = self.verify(Rc, tc, pts, tau, vis, first)
+            best_R, best_t, best_s, won = Rc[order[0]], tc[order[0]], float(s2.max()), source[int(order[0])]
+            if self.config.polish:
+                polished = self.polish(Rc, tc, order, (best_R, best_t, best_s), pts, tau, vis, caches[b], size)
+                if polished is not None:
+                    best_R, best_t, best_s, j = polished
+                    won = source[int(order[j])] + "+icp"
+            R_out[b], t_out[b], s_out[b] = best_R.double(), best_t.double(), best_s
+            infos.append({"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s})
+        return PostOutput(R_out, t_out, s_out, infos)
+
+    def hypotheses(self, fine: Mapping[str, Any], coarse: Mapping[str, Any], points: tuple[torch.Tensor, ...],
+                   b: int, size: torch.Tensor, cache: PairCache, gen: torch.Generator,
+                   cands_R: list, cands_t: list, source: list) -> None:
+        """Append pair ``b``'s hypotheses (``R [H, 3, 3]``, ``t [H, 3]``) and their sources to the candidate lists:
+        from the fine and the coarse plan, from FPFH matches, from the rotation grid (as configured).
+        ``points``: the pair's fine and coarse points in mm ``(P [N, 3], Q [M, 3], Pc, Qc)``."""
+        from cogpose.matching.hypotheses import fpfh_hypotheses, grid_hypotheses, plan_hypotheses
+
+        o = self.config
+        P, Q, Pc, Qc = points
+        refit_tol = o.refit_tol * size if o.refit else None
+        for st, pp, qq, nh, name in ((fine, P, Q, o.n_hypotheses, "ransac_fine"),
+                                     (coarse, Pc, Qc, max(o.n_hypotheses // 4, 1), "ransac_coarse")):  # fmt: skip
+            got = plan_hypotheses(pp, qq, st["M_pq"][b], st["c_p"][b], st["valid_p"][b], st["valid_q"][b], nh, size,
+                                  generator=gen, refit_tol=refit_tol)  # fmt: skip
+            if got is not None:
+                cands_R.append(got[0])
+                cands_t.append(got[1])
+                source += [name] * nh
+        if o.geo_hypotheses > 0:
+            (dp, dpv), (dq, dqv) = cache.dense("q"), cache.dense("r")
+            got = fpfh_hypotheses(dp, dpv, cache.normals("q"), dq, dqv, cache.normals("r"), size, o.geo_hypotheses,
+                                  generator=gen)  # fmt: skip
+            if got is not None:
+                cands_R.append(got[0])
+                cands_t.append(got[1])
+                source += ["fpfh"] * len(got[0])
+        if o.grid_hypotheses > 0:
+            (dp, dpv), (dq, dqv) = cache.dense("q"), cache.dense("r")
+            Rg, tg = grid_hypotheses(dp[0], dpv[0], dq, dqv, cache.normals("r"), size, o.grid_hypotheses)
+            cands_R.append(Rg)
+            cands_t.append(tg)
+            source += ["grid"] * len(Rg)
+
+    def _evidence(self, batch, b: int, views, cache: PairCache, size: torch.Tensor):
+        """Pair ``b``'s appearance features ``F_p [N, D]``, ``F_q [M, D]`` (all fine points; None: geometry only) and
+        the free-space inputs of :func:`~cogpose.matching.hypotheses.score_hypotheses` (None without views)."""
+        if not self.config.verify:
+            return None, None, None
+        F_p = F_q = vis = None
+        sl = self.appearance
+        if sl is not None:  # geometry-only models (feat_dim 0) verify by geometry alone
+            F_p = torch.nn.functional.normalize(batch["q_feats"][b].float()[:, sl], dim=-1)
+            F_q = torch.nn.functional.normalize(batch["r_feats"][b].float()[:, sl], dim=-1)
+        if views is not None:
+            qv, rv = views[b]
+            win, dev = self.config.visibility_window, self.device
+            vis = {
+                "q_depth": cache.nearest_surface("q", qv.depth, win, dev),
+                "q_K": torch.as_tensor(np.asarray(qv.K), dtype=torch.float32, device=dev),
+                "r_depth": cache.nearest_surface("r", rv.depth, win, dev),
+                "r_K": torch.as_tensor(np.asarray(rv.K), dtype=torch.float32, device=dev),
+                "margin": torch.clamp(0.05 * size, min=8.0),
+                "power": self.config.visibility_power,
+            }
+        return F_p, F_q, vis
+
+    def verify(self, R: torch.Tensor, t: torch.Tensor, pts: _Points, tau: torch.Tensor, vis: dict | None,
+               first: _Points | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rank candidates ``R [H, 3, 3]``, ``t [H, 3]``: with ``first`` (the coarse points) every candidate is
+        scored there and the ``verify_top`` best again on the fine points ``pts``; without, all on ``pts``.
+
+        Returns the candidate indices best first ``[K]`` and their fine-point scores ``[K]`` (in candidate order)."""
+        from cogpose.matching.hypotheses import score_hypotheses
+
+        if first is not None:
+            s1 = score_hypotheses(R, t, first.p, first.q, first.c_p, first.c_q, first.F_p, first.F_q, tau, vis)
+            top = s1.topk(min(self.config.verify_top, len(s1))).indices
+        else:
+            top = torch.arange(len(R), device=R.device)
+        s2 = score_hypotheses(R[top], t[top], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
+        return top[s2.argsort(descending=True)], s2
+
+    def polish(self, R: torch.Tensor, t: torch.Tensor, order: torch.Tensor, best: tuple, pts: _Points,
+               tau: torch.Tensor, vis: dict | None, cache: PairCache, size: torch.Tensor):
+        """ICP (point-to-plane, dense clouds) from the ``polish_top`` best candidates; the best polished pose by
+        score is taken when it keeps the score within 80 % of the winner's ``best = (R, t, score)`` or, with
+        ``polish_dense_check``, when it fits the dense clouds better.
+
+        Returns ``(R, t, score, j)`` of the taken polish (``j``: its rank in ``order``) or None."""
+        from cogpose.geometry.icp import icp_point_to_plane
+        from cogpose.matching.hypotheses import score_hypotheses
+
+        o = self.config
+        k = min(o.polish_top, len(order))
+        ids = order[:k]
+        (dp, dpv), (dq, dqv) = cache.dense("q"), cache.dense("r")
+        res = icp_point_to_plane(
+            dp.expand(k, -1, -1), dq.expand(k, -1, -1), cache.normals("r").expand(k, -1, -1), R[ids], t[ids],
+            max_dist=0.1 * size, min_dist=torch.clamp(0.01 * size, min=2.0), iters=o.icp_iters,
+            src_valid=dpv.expand(k, -1), dst_valid=dqv.expand(k, -1),
+        )  # fmt: skip
+        s3 = score_hypotheses(res.R, res.t, pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
+        j = int(s3.argmax())
+        best_R, best_t, best_s = best
+        # a polish that clearly lowers the score is not taken (ICP slides away at small overlaps); one that keeps it
+        # about level is (it is the more precise pose)
+        take = float(s3[j]) >= 0.8 * best_s
+        if not take and o.polish_dense_check:
+            # the winner's score on the fine points is biased upwards (the best of hundreds of hypotheses on those
+            # very points), so the polish is also taken when it fits the dense clouds (an independent sample) better
+            # by geometry and free space only, what ICP optimises
+            dp0, dq0 = dp[0][dpv[0]], dq[0][dqv[0]]
+            one_p, one_q = dp0.new_ones(len(dp0)), dq0.new_ones(len(dq0))
+            g = score_hypotheses(torch.stack([best_R, res.R[j]]), torch.stack([best_t, res.t[j]]), dp0, dq0,
+                                 one_p, one_q, None, None, tau, vis)  # fmt: skip
+            take = bool(g[1] > g[0])
+        if not take:
+            return None
+        return res.R[j], res.t[j], float(s3[j]), j

@@ -1,0 +1,107 @@
+"""The result of one pose estimate: :class:`PoseResult`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = ["PoseResult", "results_from_outputs"]
+
+
+@dataclass
+class PoseResult:
+    """Relative pose of the reference camera in the query camera, plus per-point evidence.
+
+    Attributes:
+        R: ``float64 [3, 3]`` and t: ``float64 [3]`` (mm): ``x_query = R @ x_reference + t``.
+        score: pose confidence in [0, 1] (see :mod:`cogpose.estimator`).
+        conf_query: ``[N]`` per-point confidences of the query points (overlap where > 0.5).
+        conf_reference: ``[M]`` per-point confidences of the reference points.
+        points_query: ``[N, 3]`` query points (mm, query camera frame).
+        points_reference: ``[M, 3]`` reference points (mm, reference camera frame).
+        timings: seconds per stage (``preprocess``, ``features``, ``coarse``, ``fine``, ``total``).
+        extra: method-specific details. COG: ``R_coarse, t_coarse`` (coarse pose, same direction; the initial
+            pose for :meth:`PoseEstimator.refine`, where ``start`` is ``"init"`` instead of ``"coarse"``), ``uv_query``,
+            ``uv_reference`` (pixel (u, v) of the points), ``ent``, ``delta_marginal``, ``mean_conf`` (fine
+            stage diagnostics), ``matches [K, 2]`` (query index, reference index: the argmax of each row of
+            ``M_pq``) with ``match_scores`` (``M_pq`` maximum x query confidence), ``semantic_query`` /
+            ``semantic_reference`` (semantic head features S, when the model has them).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    score: float
+    conf_query: np.ndarray
+    conf_reference: np.ndarray
+    points_query: np.ndarray
+    points_reference: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def T(self) -> np.ndarray:
+        """``float64 [4, 4]`` reference camera -> query camera."""
+        T = np.eye(4)
+        T[:3, :3] = self.R
+        T[:3, 3] = self.t
+        return T
+
+
+def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: Any, post_info: list[dict],
+                         timings: dict[str, float], **common: Any) -> list[PoseResult]:
+    """One :class:`PoseResult` per pair of a batch from the network's outputs ``out`` and the chosen poses
+    ``R_rq [B, 3, 3]``, ``t_rq [B, 3]`` (query -> reference, mm; returned inverted, reference -> query) with their
+    ``scores [B]``; ``post_info``: per-pair details of the post-processing, ``common``: entries of every ``extra``."""
+    from cogpose.geometry.transforms import invert_rt
+    from cogpose.matching.correspondence import delta_marginal
+
+    R_qr, t_qr = invert_rt(R_rq, t_rq)
+    start = out["coarse"] if out["coarse"] is not None else out["start"]
+    Rc_qr, tc_qr = invert_rt(start["R_mm"].double(), start["t_mm"].double())
+    last = out["fine"][-1] if out["fine"] else out["coarse"]
+    dm = delta_marginal(last["log_plan"].float(), last["ot_w_p"], last["ot_w_q"], last["valid_p"], last["valid_q"])
+    # hard matches for visualisation: each valid query point -> its most likely reference point
+    best_p, best_j = last["M_pq"].float().max(-1)  # [B, N]
+    S_q, S_r = last.get("S_p"), last.get("S_q")
+    results = []
+    for b in range(len(R_qr)):
+        vq = batch["q_valid"][b].cpu().numpy()
+        vr = batch["r_valid"][b].cpu().numpy()
+        c_p = last["c_p"][b].float().cpu().numpy()
+        c_q = last["c_q"][b].float().cpu().numpy()
+        # indices into the valid-only arrays returned in the result
+        j = best_j[b].cpu().numpy()
+        ok = vq & vr[j]
+        matches = np.stack([(np.cumsum(vq) - 1)[ok], (np.cumsum(vr) - 1)[j[ok]]], -1)
+        extra = {
+            "R_coarse": Rc_qr[b].cpu().numpy(),
+            "t_coarse": tc_qr[b].cpu().numpy(),
+            "refine_iters": len(out["fine"]),
+            "start": "coarse" if out["coarse"] is not None else "init",
+            "uv_query": batch["q_pix"][b].cpu().numpy()[vq] if "q_pix" in batch else None,
+            "uv_reference": batch["r_pix"][b].cpu().numpy()[vr] if "r_pix" in batch else None,
+            "ent": float(last["ent"][b]),
+            "delta_marginal": float(dm[b]),
+            "mean_conf": float(0.5 * (c_p[vq].mean() + c_q[vr].mean())),
+            "matches": matches.astype(np.int64),
+            "match_scores": (best_p[b].float().cpu().numpy() * c_p)[ok].astype(np.float64),
+            "semantic_query": None if S_q is None else S_q[b].float().cpu().numpy()[vq],
+            "semantic_reference": None if S_r is None else S_r[b].float().cpu().numpy()[vr],
+            "batch_size": len(R_qr),
+            **common,
+            **post_info[b],
+        }
+        results.append(PoseResult(
+            R=R_qr[b].cpu().numpy(),
+            t=t_qr[b].cpu().numpy(),
+            score=float(scores[b]),
+            conf_query=c_p[vq].astype(np.float64),
+            conf_reference=c_q[vr].astype(np.float64),
+            points_query=batch["q_points"][b].cpu().numpy()[vq].astype(np.float64),
+            points_reference=batch["r_points"][b].cpu().numpy()[vr].astype(np.float64),
+            timings=dict(timings),
+            extra=extra,
+        ))  # fmt: skip
+    return results

@@ -15,7 +15,7 @@ import argparse
 import numpy as np
 import torch
 
-from cogpose.commands.estimate import pose_errors
+from cogpose.geometry.transforms import pose_errors
 from cogpose.estimator import PoseEstimator
 from cogpose.multiref import estimate_multi
 from cogpose.synth.multiview import orbit_camera, render_view, table_scene
@@ -40,8 +40,8 @@ def main() -> None:
             az = 25 + 60 * k
             q = render_view(sc, orbit_camera(sc, az, 30 + 5 * (k % 3)), f"q{az}", k)
             m = estimate_multi(est, q, refs, fuse=True)
-            ew = pose_errors(m.winner_reference.T_query_model, q.pose)
-            ef = pose_errors(m.T_query_model, q.pose)
+            ew = tuple(map(float, pose_errors(m.winner_reference.T_query_model, q.pose)))
+            ef = tuple(map(float, pose_errors(m.T_query_model, q.pose)))
             win.append(ew)
             fused.append(ef)
             n_fused.append(m.n_fused)

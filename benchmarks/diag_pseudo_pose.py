@@ -41,9 +41,8 @@ def main() -> None:
 
     from cogpose.data.view_cache import CachedPairDataset, load_view_cache
     from cogpose.estimator import PoseEstimator
-    from cogpose.geometry.transforms import rotation_error_deg
+    from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors, rotation_error_deg
     from cogpose.train.trainer import TRAIN_DEFAULTS, cached_post_batch
-    from cogpose.train.validate import pose_errors, rq_to_qr
 
     pp = TRAIN_DEFAULTS["train"]["pseudo_pose"]
     base = PoseEstimator.from_pretrained(args.checkpoint, device="cpu")
@@ -64,8 +63,8 @@ def main() -> None:
         with torch.no_grad():
             out = est.model(batch)
             R_rq, t_rq, score, _ = est.postprocessor.from_network(out, cached_post_batch(batch))
-        R_qr, t_qr = rq_to_qr(R_rq, t_rq)
-        err, _ = pose_errors(R_qr.float(), t_qr.float(), batch["T_q_r"])
+        R_qr, t_qr = invert_rt(R_rq, t_rq)
+        err, _ = pose_errors(make_transform(R_qr.float(), t_qr.float()), batch["T_q_r"])
         eye = torch.eye(3, dtype=torch.float64).expand_as(R_qr)
         est_ang = rotation_error_deg(eye, R_qr.double())
         gt_ang = rotation_error_deg(eye, batch["T_q_r"][:, :3, :3].double())

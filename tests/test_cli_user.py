@@ -249,7 +249,7 @@ def test_cuda_requested_but_absent(capsys, pair):
     q, r = pair
     _err(capsys, _est(q, r)[:-2] + ["--device", "cuda"], "cuda is not available", "--device cpu")
     with pytest.raises(DeviceError):
-        from cogpose.checks import resolve_device
+        from cogpose.device import resolve_device
 
         resolve_device("cuda:0")
 
@@ -526,19 +526,19 @@ def test_demo_procedural_object_writes_the_picture_in_the_working_folder(capsys,
 
 
 def test_demo_without_shipped_checkpoint_fails_clearly(capsys, monkeypatch, tmp_path):
-    estimator = pytest.importorskip("cogpose.estimator")
+    checkpoint_module = pytest.importorskip("cogpose.inference.checkpoint")
     pytest.importorskip("open3d")
-    monkeypatch.setattr(estimator, "DEFAULT_CHECKPOINT", tmp_path / "cog_default.pt")
+    monkeypatch.setattr(checkpoint_module, "DEFAULT_CHECKPOINT", tmp_path / "cog_default.pt")
     monkeypatch.chdir(tmp_path)
     _err(capsys, ["demo", "--device", "cpu"], "checkpoint", "--checkpoint")
     assert not (tmp_path / "cogpose_demo.png").exists()
 
 
 def test_info_reports_checkpoint(capsys, monkeypatch, tmp_path, tiny_checkpoint):
-    estimator = pytest.importorskip("cogpose.estimator")
+    checkpoint_module = pytest.importorskip("cogpose.inference.checkpoint")
     import cogpose
 
-    monkeypatch.setattr(estimator, "DEFAULT_CHECKPOINT", Path(tiny_checkpoint))
+    monkeypatch.setattr(checkpoint_module, "DEFAULT_CHECKPOINT", Path(tiny_checkpoint))
     assert main(["info"]) == 0
     out = capsys.readouterr().out
     line = next(l for l in out.splitlines() if l.startswith("checkpoint:"))
@@ -556,7 +556,7 @@ def test_info_reports_checkpoint(capsys, monkeypatch, tmp_path, tiny_checkpoint)
     assert _sampling_text({"n_fine": 512, "n_coarse": 128}) == "512 / 128" and _sampling_text({}) is None
     bad = tmp_path / "cog_default.pt"
     bad.write_bytes(Path(tiny_checkpoint).read_bytes()[:1000])
-    monkeypatch.setattr(estimator, "DEFAULT_CHECKPOINT", bad)
+    monkeypatch.setattr(checkpoint_module, "DEFAULT_CHECKPOINT", bad)
     assert main(["info", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["checkpoint"]["found"] and "truncated" in info["checkpoint"]["error"]

@@ -25,9 +25,9 @@ from cogpose.synth.multiview import camera_path, orbit_camera, render_view, tabl
 
 
 def _errors(T_est, T_true):
-    from cogpose.commands.estimate import pose_errors
+    from cogpose.geometry.transforms import pose_errors
 
-    return pose_errors(T_est, T_true)
+    return tuple(map(float, pose_errors(T_est, T_true)))
 
 
 # --------------------------------------------------------------------------------------------- fixtures

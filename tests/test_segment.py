@@ -135,7 +135,7 @@ def test_malformed_box_text():
     from cogpose.data.segment import parse_box, parse_point
 
     for text in ("1,2,3", "a,b,c,d", "1,2,3,nan"):
-        with pytest.raises(InputError, match="--box"):
+        with pytest.raises(InputError, match="^box "):
             parse_box(text)
     with pytest.raises(InputError, match="expected 2 numbers"):
         parse_point("1,2,3")

@@ -289,7 +289,8 @@ def test_validate_reusable_with_identity_baseline(tiny_shards):
 
 def test_pose_errors_and_summary():
     from cogpose.geometry.transforms import make_transform, random_rotation
-    from cogpose.train.validate import pose_errors, rq_to_qr, summarize_errors
+    from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
+    from cogpose.train.validate import summarize_errors
 
     g = torch.Generator().manual_seed(0)
     R = random_rotation(4, generator=g, dtype=torch.float64)
@@ -298,7 +299,7 @@ def test_pose_errors_and_summary():
     # predicted query->reference = exact inverse of T_q_r
     R_rq = R.transpose(-1, -2)
     t_rq = -(R_rq @ t.unsqueeze(-1)).squeeze(-1)
-    rot, trans = pose_errors(*rq_to_qr(R_rq, t_rq), T)
+    rot, trans = pose_errors(make_transform(*invert_rt(R_rq, t_rq)), T)
     assert float(rot.max()) < 1e-5 and float(trans.max()) < 1e-8
     s = summarize_errors([1.0, 7.0, 12.0, 30.0, float("nan")], [1, 2, 3, 4, 5])
     assert s["acc_5deg"] == 0.2 and s["acc_10deg"] == 0.4 and s["acc_15deg"] == 0.6 and s["median_rot_deg"] == 12.0

@@ -4,7 +4,7 @@
 intrinsics, at least 32 valid depth points). Estimating a pose from a query / reference *pair* also needs the
 object to be inside the documented sensor range, its cloud not to be degenerate, and both clouds to be of a
 similar size. :func:`check_pair` runs all of this and raises :class:`~cogpose.errors.InputError` with one line
-naming the offending input; :func:`resolve_device` turns ``--device`` into a :class:`torch.device`.
+naming the offending input (``--device`` is resolved by :func:`cogpose.device.resolve_device`).
 
 Documented limits (docs/USAGE.md):
 
@@ -26,12 +26,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import json
-from pathlib import Path
 
 import numpy as np
 
-from cogpose.errors import DeviceError, InputError
+from cogpose.data.validation import load_pose_file, parse_pose  # noqa: F401  (re-exported)
+from cogpose.errors import InputError
 
 __all__ = [
     "SENSOR_RANGE_MM",
@@ -43,7 +42,6 @@ __all__ = [
     "view_stats",
     "check_view",
     "check_pair",
-    "resolve_device",
     "parse_pose",
     "load_pose_file",
     "inlier_mask",
@@ -210,74 +208,5 @@ def check_pair(query: Any, reference: Any, allow_scale_mismatch: bool = False, m
     return PairReport(query=qs, reference=rs, scale_ratio=float(ratio), warnings=warnings)
 
 
-def resolve_device(name: str | None = None):
-    """``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``None``/``"auto"`` (CUDA when available) -> :class:`torch.device`.
-
-    Raises :class:`DeviceError` when CUDA is asked for but absent (or the index does not exist).
-    """
-    import torch
-
-    if name is None or str(name).lower() in ("", "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(str(name))
-    except RuntimeError as exc:
-        raise DeviceError(f"--device: unknown device {name!r} (use cpu, cuda or cuda:N)") from exc
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise DeviceError(
-                f"--device {name}: CUDA is not available (torch {torch.__version__} "
-                f"{'is a CPU-only build' if torch.version.cuda is None else 'sees no GPU'}); use --device cpu or "
-                "install a CUDA build of torch (docs/USAGE.md)"
-            )
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise DeviceError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s) present")
-    elif dev.type != "cpu":
-        raise DeviceError(f"--device {name}: unsupported device type {dev.type!r} (use cpu or cuda)")
-    return dev
 
 
-def parse_pose(obj: Any, name: str = "pose") -> np.ndarray:
-    """A 4x4 rigid transform (mm) from one of the JSON forms cogpose accepts -> ``float64 [4, 4]``.
-
-    Accepted: a 4x4 nested list or 16 numbers (row-major); ``{"T_cam_model": 4x4}`` (the view folder's
-    ``reference_pose.json``); ``{"T": 4x4}``, ``{"matrix": 4x4}``; ``{"R": 3x3 | 9, "t": 3}``; BOP
-    ``{"cam_R_m2c": 9, "cam_t_m2c": 3}``. The rotation must be orthonormal within 3e-2 (LM-O's GT is off by ~1e-2).
-    """
-    if isinstance(obj, dict):
-        for key in ("T_cam_model", "T", "matrix", "T_q_model"):
-            if key in obj:
-                return parse_pose(obj[key], f"{name}: {key}")
-        for rk, tk in (("R", "t"), ("cam_R_m2c", "cam_t_m2c")):
-            if rk in obj and tk in obj:
-                try:
-                    R = np.asarray(obj[rk], dtype=np.float64).reshape(3, 3)
-                    t = np.asarray(obj[tk], dtype=np.float64).reshape(3)
-                except (TypeError, ValueError) as exc:
-                    raise InputError(f"{name}: {rk}/{tk} must be 3x3 (or 9) and 3 numbers ({exc})") from exc
-                T = np.eye(4)
-                T[:3, :3], T[:3, 3] = R, t
-                return parse_pose(T.tolist(), name)
-        raise InputError(f"{name}: expected T_cam_model (4x4), R + t, or cam_R_m2c + cam_t_m2c; got keys {sorted(obj)}")
-    from cogpose.data.views import _check_pose
-
-    try:
-        T = np.asarray(obj, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name}: pose is not numeric ({exc})") from exc
-    if T.size == 16:
-        T = T.reshape(4, 4)
-    return _check_pose(T, name)
-
-
-def load_pose_file(path: str | Path) -> np.ndarray:
-    """Read a pose JSON (forms of :func:`parse_pose`) -> ``float64 [4, 4]``; errors name the file."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: file not found")
-    try:
-        with open(path, encoding="utf-8") as f:
-            obj = json.load(f)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: invalid JSON ({exc})") from exc
-    return parse_pose(obj, str(path))

@@ -18,7 +18,7 @@ def resolve_device(device: Any = None, *, local_rank: int | None = None, name: s
         device: the requested device.
         local_rank: with ``"cuda"`` / ``"auto"``, pick GPU ``local_rank`` (modulo the GPU count; distributed
             training) instead of the current one.
-        name: the parameter named in error messages (e.g. ``"train.device"``).
+        name: the parameter named in error messages (e.g. ``"train.device"``; the CLI passes its flag).
 
     Raises:
         DeviceError: CUDA asked for but absent, a CUDA index that does not exist, or another device type.
@@ -32,19 +32,19 @@ def resolve_device(device: Any = None, *, local_rank: int | None = None, name: s
     try:
         dev = torch.device(text)
     except RuntimeError as exc:
-        raise DeviceError(f"{name}: unknown device {device!r} (use cpu, cuda or cuda:N)") from exc
+        raise DeviceError(f"{name} {device}: unknown device (use cpu, cuda or cuda:N)") from exc
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             build = "is a CPU-only build" if torch.version.cuda is None else "sees no GPU"
             raise DeviceError(
-                f"{name}: {device!r} asks for CUDA, which is not available (torch {torch.__version__} {build}); "
-                "use cpu or install a CUDA build of torch (docs/USAGE.md)"
+                f"{name} {device}: CUDA is not available (torch {torch.__version__} {build}); use {name} cpu or "
+                "install a CUDA build of torch (docs/USAGE.md)"
             )
         count = torch.cuda.device_count()
         if dev.index is None and local_rank is not None:
             dev = torch.device("cuda", int(local_rank) % max(count, 1))
         elif dev.index is not None and dev.index >= count:
-            raise DeviceError(f"{name}: {device!r}, but only {count} CUDA device(s) are present")
+            raise DeviceError(f"{name} {device}: only {count} CUDA device(s) present")
     elif dev.type != "cpu":
-        raise DeviceError(f"{name}: unsupported device type {dev.type!r} (use cpu or cuda)")
+        raise DeviceError(f"{name} {device}: unsupported device type {dev.type!r} (use cpu or cuda)")
     return dev

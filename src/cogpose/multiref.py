@@ -139,7 +139,7 @@ def fuse_poses(Ts: Sequence[np.ndarray], weights: Sequence[float]) -> np.ndarray
 
 
 def _reference_poses(references: Sequence[Any]) -> list[np.ndarray]:
-    from cogpose.data.views import _check_pose
+    from cogpose.data.validation import check_pose
 
     poses = []
     for i, ref in enumerate(references):
@@ -151,7 +151,7 @@ def _reference_poses(references: Sequence[Any]) -> list[np.ndarray]:
                 "each one needs the object pose in its camera so that all share the object frame"
             )
         src = (getattr(ref, "sources", None) or {}).get("pose", f"reference '{name}': pose")
-        T = _check_pose(pose, src)
+        T = check_pose(pose, src)
         # the model origin lies at about the depth the object is seen at: a translation 20x smaller or larger than
         # the median depth is a pose in metres (or cm), not mm
         valid = np.asarray(ref.mask) & (np.asarray(ref.depth) > 0)

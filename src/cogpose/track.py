@@ -9,8 +9,8 @@ scored of the two results is kept (``mode = "reinit"``); the next frame starts f
 
 Frames come from :func:`frames_from_folder` (a folder of view folders, sorted by name) or
 :func:`frames_from_bop_scene` (one object in one BOP scene), both lazy (one frame in memory at a time). Outputs:
-:func:`write_jsonl` (one JSON line per frame), :func:`to_bop_estimates` + :func:`cogpose.eval.results_io.write_results`
-(BOP19 CSV) and :func:`write_gif` (pose overlays, :func:`cogpose.vis.overlay.draw_pose_overlay`).
+:func:`write_jsonl` (one JSON line per frame), :func:`cogpose.eval.results_io.to_bop_estimates` +
+:func:`~cogpose.eval.results_io.write_results` (BOP19 CSV) and :func:`write_gif` (pose overlays, :func:`cogpose.vis.overlay.draw_pose_overlay`).
 
 The pose convention is :mod:`cogpose.geometry.transforms`': ``T_query_reference`` maps the reference camera to
 the frame's camera; with the reference's object pose ``T_r_model`` the object pose in the frame's camera is
@@ -36,7 +36,6 @@ __all__ = [
     "frames_from_folder",
     "frames_from_bop_scene",
     "write_jsonl",
-    "to_bop_estimates",
     "write_gif",
     "DEFAULT_REINIT_SCORE",
 ]
@@ -162,7 +161,7 @@ def track_sequence(
     Returns:
         :class:`TrackResult`.
     """
-    from cogpose.commands.estimate import pose_errors
+    from cogpose.geometry.transforms import pose_errors
 
     T_r_m = None if getattr(reference, "pose", None) is None else np.asarray(reference.pose, dtype=np.float64)
     total = len(frames) if hasattr(frames, "__len__") else None
@@ -194,7 +193,7 @@ def track_sequence(
                                scene_id=getattr(view, "scene_id", None), im_id=getattr(view, "im_id", None),
                                obj_id=getattr(view, "obj_id", None), result=res)
             if fe.T_query_model is not None and getattr(view, "pose", None) is not None:
-                fe.rotation_error_deg, fe.translation_error_mm = pose_errors(fe.T_query_model, view.pose)
+                fe.rotation_error_deg, fe.translation_error_mm = map(float, pose_errors(fe.T_query_model, view.pose))
             out.append(fe)
             if on_frame is not None:
                 on_frame(view, fe)
@@ -283,22 +282,6 @@ def write_jsonl(result: TrackResult, path: str | Path) -> Path:
     path = Path(path)
     atomic_write_bytes(text.encode("utf-8"), path)
     return path
-
-
-def to_bop_estimates(result: TrackResult, scene_id: int | None = None, obj_id: int | None = None) -> list:
-    """BOP19 :class:`~cogpose.eval.results_io.Estimate` rows (object pose, score, the frame's time); needs the
-    object poses (a reference with ``pose``). ``scene_id`` / ``obj_id`` fill frames that lack them (default 0 / 1)."""
-    from cogpose.eval.results_io import Estimate
-
-    rows = []
-    for f in result.frames:
-        if f.T_query_model is None:
-            raise InputError("BOP results need the object pose: the reference has no pose (reference_pose.json)")
-        sid = f.scene_id if f.scene_id is not None else (0 if scene_id is None else scene_id)
-        oid = obj_id if obj_id is not None else (f.obj_id if f.obj_id is not None else 1)
-        rows.append(Estimate(scene_id=sid, im_id=f.im_id if f.im_id is not None else f.index, obj_id=oid,
-                             score=f.score, R=f.T_query_model[:3, :3], t=f.T_query_model[:3, 3], time=f.time_s))
-    return rows
 
 
 def overlay_frame(view: Any, fe: FrameEstimate, reference: Any = None, width: int | None = None) -> np.ndarray:

@@ -250,7 +250,7 @@ def make_result(
 
     Baselines have no per-point confidences: ``conf_query`` / ``conf_reference`` are all ones.
     """
-    from cogpose.estimator import PoseResult
+    from cogpose.inference.result import PoseResult
 
     T = np.asarray(T_q_r, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):

@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cogpose.estimator import DEFAULT_CHECKPOINT, load_checkpoint, resolve_checkpoint
+    from cogpose.inference.checkpoint import DEFAULT_CHECKPOINT, load_checkpoint, resolve_checkpoint
     from cogpose.train.adapt import adapt, adapt_config, prepare_sources
 
     if args.steps < 1:

@@ -45,14 +45,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cogpose.checks import check_pair, resolve_device
-    from cogpose.commands.estimate import dumps, overlap_fraction, pose_errors
+    from cogpose.checks import check_pair
+    from cogpose.device import resolve_device
+    from cogpose.commands.pose_io import dumps, overlap_fraction
+    from cogpose.geometry.transforms import pose_errors
     from cogpose.demo_scene import make_demo_pair
     from cogpose.vis.common import atomic_write_bytes, encode_png
     from cogpose.vis.panel import make_panel
     from cogpose.vis.report import PICTURE_FILES, make_pictures
 
-    device = resolve_device(args.device)
+    device = resolve_device(args.device, name="--device")
     from cogpose.estimator import PoseEstimator
 
     # load the model first: a missing / bad checkpoint fails before any rendering
@@ -69,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
           f"{estimator.checkpoint}")
     result = estimator.estimate(pair.query, pair.reference)
     T = np.asarray(result.T, dtype=np.float64)
-    rot_err, trans_err = pose_errors(T, pair.T_q_r)
+    rot_err, trans_err = map(float, pose_errors(T, pair.T_q_r))
     timings = {"render": t_render, "load_model": t_load}
     timings.update({str(k): float(v) for k, v in (getattr(result, "timings", None) or {}).items()})
 

@@ -22,7 +22,7 @@ from cogpose.errors import InputError
 
 
 def _load_references(paths: list[str]) -> list[Any]:
-    from cogpose.commands.estimate import load_view
+    from cogpose.commands.pose_io import load_view
 
     refs = []
     for p in paths:
@@ -37,9 +37,11 @@ def _load_references(paths: list[str]) -> list[Any]:
 
 
 def run_multi(args: argparse.Namespace) -> int:
-    from cogpose.checks import check_pair, resolve_device
-    from cogpose.commands.estimate import (_check_output_paths, _estimator_info, load_view, overlap_fraction,
-                                           pose_errors, write_and_report)
+    from cogpose.checks import check_pair
+    from cogpose.device import resolve_device
+    from cogpose.commands.pose_io import (_check_output_paths, _estimator_info, load_view, overlap_fraction,
+                                          write_and_report)
+    from cogpose.geometry.transforms import pose_errors
     from cogpose.multiref import estimate_multi
 
     for opt, val in (("--reference-pose", args.reference_pose), ("--reference-mask", args.reference_mask)):
@@ -47,7 +49,7 @@ def run_multi(args: argparse.Namespace) -> int:
             raise InputError(f"{opt}: only with one --reference; with several, each folder holds its own "
                              "reference_pose.json and mask.png")
     _check_output_paths(args)
-    device = resolve_device(args.device)
+    device = resolve_device(args.device, name="--device")
     query = load_view(args.query, args.mask, "query")
     refs = _load_references(args.reference)
     used, used_paths, skipped, warnings = [], [], [], []
@@ -83,7 +85,7 @@ def run_multi(args: argparse.Namespace) -> int:
     for r, path in zip(multi.references, used_paths):
         d = {"reference": path, **r.to_json(), "overlap": overlap_fraction(r.result.conf_query)}
         if query.pose is not None:
-            d["rotation_error_deg"], d["translation_error_mm"] = pose_errors(r.T_query_model, query.pose)
+            d["rotation_error_deg"], d["translation_error_mm"] = map(float, pose_errors(r.T_query_model, query.pose))
         per_ref.append(d)
     T = multi.T_query_model
     doc: dict[str, Any] = {
@@ -111,7 +113,7 @@ def run_multi(args: argparse.Namespace) -> int:
         "warnings": warnings + [f"{s['reference']} skipped: {s['reason']}" for s in skipped],
     }
     if query.pose is not None:
-        re, te = pose_errors(T, query.pose)
+        re, te = map(float, pose_errors(T, query.pose))
         doc["ground_truth"] = {"T_cam_model": np.asarray(query.pose).tolist(), "rotation_error_deg": re,
                                "translation_error_mm": te}
 

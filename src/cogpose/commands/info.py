@@ -76,7 +76,7 @@ def backbone_info() -> dict[str, Any]:
 def default_checkpoint_path() -> Path:
     """Where the shipped checkpoint lives: ``cogpose/assets/cog_default.pt``."""
     try:
-        from cogpose.estimator import DEFAULT_CHECKPOINT  # the estimator's own notion, when it defines one
+        from cogpose.inference.checkpoint import DEFAULT_CHECKPOINT  # the estimator's own notion, when it defines one
 
         return Path(DEFAULT_CHECKPOINT)
     except ImportError:

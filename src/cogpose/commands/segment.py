@@ -51,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     for opt, val in (("--out", args.out), ("--vis", args.vis)):
         if val and Path(val).is_dir():
             raise InputError(f"{opt} {val}: is a folder; give a file name")
-    seg = segment_folder(args.view, box=args.box, point=args.point, camera=args.camera)
+    seg = segment_folder(args.view, box=args.box, point=args.point, camera=args.camera, box_name="--box",
+                         point_name="--point")
     files = {Path(args.out): mask_png(seg.mask)}
     if args.vis:
         from cogpose.data.views import read_rgb

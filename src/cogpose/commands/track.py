@@ -48,10 +48,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cogpose.checks import check_view, resolve_device
-    from cogpose.commands.estimate import _estimator_info, dumps, load_view
+    from cogpose.checks import check_view
+    from cogpose.device import resolve_device
+    from cogpose.commands.pose_io import _estimator_info, dumps, load_view
     from cogpose.track import (DEFAULT_REINIT_SCORE, frames_from_bop_scene, frames_from_folder, overlay_frame,
-                               to_bop_estimates, track_sequence, write_gif, write_jsonl)
+                               track_sequence, write_gif, write_jsonl)
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -59,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if args.gif_fps <= 0 or args.gif_width < 16:
         raise InputError(f"--gif-fps {args.gif_fps} / --gif-width {args.gif_width}: need fps > 0 and width >= 16")
     reinit = DEFAULT_REINIT_SCORE if args.reinit_score is None else float(args.reinit_score)
-    device = resolve_device(args.device)
+    device = resolve_device(args.device, name="--device")
     reference = load_view(args.reference, None, "reference")
     check_view(reference, "reference")
     skipped: list[int] = []
@@ -93,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
 
     files = {"poses": str(write_jsonl(result, out / "poses.jsonl"))}
     if reference.pose is not None:
-        from cogpose.eval.results_io import write_results
+        from cogpose.eval.results_io import to_bop_estimates, write_results
 
         files["bop_csv"] = str(write_results(out / csv_name, to_bop_estimates(result, obj_id=args.obj_id)))
     if pics:

@@ -27,7 +27,8 @@ from typing import Any
 import numpy as np
 
 from cogpose.data import bop_io
-from cogpose.data.views import RGBDView, check_intrinsics, read_depth, read_mask, read_rgb
+from cogpose.data.validation import check_intrinsics
+from cogpose.data.views import RGBDView, read_depth, read_mask, read_rgb
 from cogpose.errors import InputError
 
 __all__ = ["BopDataset", "InstanceRef", "TARGETS_FILE"]

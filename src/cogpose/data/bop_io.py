@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from cogpose.errors import InputError
+from cogpose.io import atomic_write_json
 
 __all__ = [
     "PlyMesh",
@@ -70,26 +71,9 @@ def load_json(path: str | Path, keys_to_int: bool = False) -> Any:
         raise InputError(f"{path}: not valid JSON ({exc})") from exc
 
 
-def _to_jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_to_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
 def save_json(path: str | Path, content: Any, indent: int | None = 2) -> None:
-    """Write ``content`` (dicts / lists / numpy arrays) as JSON, atomically (temp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(_to_jsonable(content), f, indent=indent)
-    tmp.replace(path)
+    """Write ``content`` (dicts / lists / numpy arrays) as JSON, atomically (:func:`cogpose.io.atomic_write_json`)."""
+    atomic_write_json(content, path, indent=indent)
 
 
 def _as_matrix(values: Any, shape: tuple[int, ...], what: str) -> np.ndarray:

@@ -57,7 +57,7 @@ class CameraFile:
     """Intrinsics read from a file.
 
     Attributes:
-        K: ``float64 [3, 3]`` pinhole intrinsics (checked by :func:`~cogpose.data.views.check_intrinsics`).
+        K: ``float64 [3, 3]`` pinhole intrinsics (checked by :func:`~cogpose.data.validation.check_intrinsics`).
         depth_scale: mm per depth PNG unit.
         width, height: image size the file states, or ``None``.
         format: ``"camera.json"``, ``"BOP camera.json"``, ``"ROS CameraInfo"`` or ``"OpenCV calibration"``.
@@ -165,7 +165,7 @@ def _depth_scale(doc: dict, path: Path, required: bool) -> float:
 
 def read_camera_file(path: str | Path) -> CameraFile:
     """Read intrinsics from any accepted file (module docstring); raises :class:`InputError` naming the file."""
-    from cogpose.data.views import check_intrinsics
+    from cogpose.data.validation import check_intrinsics
 
     path = Path(path)
     doc = _load(path)

@@ -162,7 +162,7 @@ def _parse_numbers(text: str | Sequence[float], count: int, name: str, form: str
     return vals
 
 
-def parse_box(text: str | Sequence[float], name: str = "--box") -> tuple[int, int, int, int]:
+def parse_box(text: str | Sequence[float], name: str = "box") -> tuple[int, int, int, int]:
     """``"x0,y0,x1,y1"`` (or 4 numbers) -> integer pixel box, corners inclusive; checks only its form."""
     x0, y0, x1, y1 = (int(round(v)) for v in _parse_numbers(text, 4, name, "x0,y0,x1,y1 (pixels)"))
     if x1 <= x0 or y1 <= y0:
@@ -170,13 +170,13 @@ def parse_box(text: str | Sequence[float], name: str = "--box") -> tuple[int, in
     return x0, y0, x1, y1
 
 
-def parse_point(text: str | Sequence[float], name: str = "--point") -> tuple[int, int]:
+def parse_point(text: str | Sequence[float], name: str = "point") -> tuple[int, int]:
     """``"u,v"`` (or 2 numbers) -> integer pixel (column, row)."""
     u, v = (int(round(x)) for x in _parse_numbers(text, 2, name, "u,v (pixel column, row)"))
     return u, v
 
 
-def check_box(box: Sequence[float], shape: tuple[int, int], name: str = "--box") -> tuple[int, int, int, int]:
+def check_box(box: Sequence[float], shape: tuple[int, int], name: str = "box") -> tuple[int, int, int, int]:
     """Validate a box against an image of ``shape (H, W)`` and clip it; raises :class:`InputError`."""
     x0, y0, x1, y1 = parse_box(box, name)
     H, W = shape
@@ -387,7 +387,7 @@ def _check_inputs(depth_mm: np.ndarray, K: np.ndarray, name: str) -> tuple[np.nd
     if depth.ndim != 2 or depth.dtype.kind not in "fiu":
         raise InputError(f"{name}: depth must be a [H, W] map in mm, got {depth.dtype} {tuple(depth.shape)}")
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float64)
-    from cogpose.data.views import check_intrinsics
+    from cogpose.data.validation import check_intrinsics
 
     return depth, check_intrinsics(K, f"{name}: K")
 
@@ -408,7 +408,7 @@ def _finish(obj: np.ndarray, valid: np.ndarray, region: np.ndarray, offset: tupl
 
 
 def segment_box(depth_mm: np.ndarray, K: np.ndarray, box: Sequence[float], params: SegmentParams | None = None,
-                name: str = "--box") -> Segmentation:
+                name: str = "box") -> Segmentation:
     """Mask of the object inside ``box = (x0, y0, x1, y1)`` (pixels, inclusive) from depth alone.
 
     Args:
@@ -462,7 +462,7 @@ def segment_box(depth_mm: np.ndarray, K: np.ndarray, box: Sequence[float], param
 
 
 def segment_point(depth_mm: np.ndarray, K: np.ndarray, point: Sequence[float], params: SegmentParams | None = None,
-                  name: str = "--point") -> Segmentation:
+                  name: str = "point") -> Segmentation:
     """Mask of the object under pixel ``point = (u, v)`` from depth alone.
 
     The window searched is ``2 * point_window_mm`` wide at the point's depth; the supporting plane is the dominant
@@ -518,7 +518,7 @@ def segment_point(depth_mm: np.ndarray, K: np.ndarray, point: Sequence[float], p
 
 def segment_depth(depth_mm: np.ndarray, K: np.ndarray, box: Sequence[float] | str | None = None,
                   point: Sequence[float] | str | None = None, params: SegmentParams | None = None,
-                  box_name: str = "--box", point_name: str = "--point") -> Segmentation:
+                  box_name: str = "box", point_name: str = "point") -> Segmentation:
     """Exactly one of ``box`` / ``point`` (numbers or ``"x0,y0,x1,y1"`` / ``"u,v"`` text) -> :class:`Segmentation`."""
     if (box is None) == (point is None):
         raise InputError(f"give exactly one prompt: {box_name} x0,y0,x1,y1 or {point_name} u,v")
@@ -529,8 +529,8 @@ def segment_depth(depth_mm: np.ndarray, K: np.ndarray, box: Sequence[float] | st
 
 def segment_folder(folder: str | Path, box: Sequence[float] | str | None = None,
                    point: Sequence[float] | str | None = None, camera: str | Path | None = None,
-                   params: SegmentParams | None = None, box_name: str = "--box",
-                   point_name: str = "--point") -> Segmentation:
+                   params: SegmentParams | None = None, box_name: str = "box",
+                   point_name: str = "point") -> Segmentation:
     """Segment a view folder (``depth.png`` + a camera file, see :mod:`cogpose.data.camera`; no mask needed).
 
     ``camera`` overrides the folder's camera file. Exactly one of ``box`` / ``point``.

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from cogpose.data.validation import check_intrinsics, check_pose, parse_pose
 from cogpose.errors import InputError, require
 
 __all__ = [
@@ -149,48 +150,6 @@ def write_depth_png(path: str | Path, depth_mm: np.ndarray, depth_scale: float |
     return scale
 
 
-def check_intrinsics(K: Any, name: str = "K") -> np.ndarray:
-    """Return ``K`` as ``float64 [3, 3]`` or raise :class:`InputError` naming ``name``.
-
-    K must be finite with fx, fy > 0, a positive principal point and last row ``[0, 0, 1]``.
-    """
-    try:
-        K = np.asarray(K, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name}: intrinsics are not numbers ({exc})") from exc
-    if K.size != 9:
-        raise InputError(f"{name}: intrinsics need 9 numbers (3x3), got {K.size}")
-    K = K.reshape(3, 3)
-    if not np.all(np.isfinite(K)):
-        raise InputError(f"{name}: intrinsics contain NaN or inf: {K.reshape(-1).tolist()}")
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if fx <= 0 or fy <= 0:
-        raise InputError(f"{name}: focal lengths must be positive, got fx={fx}, fy={fy}")
-    if cx <= 0 or cy <= 0:
-        raise InputError(f"{name}: principal point must be positive, got cx={cx}, cy={cy}")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
-        raise InputError(f"{name}: not a pinhole intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: {K.tolist()}")
-    return K
-
-
-def _check_pose(pose: Any, name: str) -> np.ndarray:
-    try:
-        T = np.asarray(pose, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name}: pose is not numeric ({exc})") from exc
-    if T.shape != (4, 4):
-        raise InputError(f"{name}: pose must be 4x4, got shape {T.shape}")
-    if not np.all(np.isfinite(T)):
-        raise InputError(f"{name}: pose contains NaN or inf")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
-        raise InputError(f"{name}: last row of the pose must be [0, 0, 0, 1], got {T[3].tolist()}")
-    R = T[:3, :3]
-    # tolerant: LM-O's official GT deviates from orthonormal by up to ~1e-2 (shared/data/README.md)
-    if np.abs(R.T @ R - np.eye(3)).max() > 3e-2 or np.linalg.det(R) < 0:
-        raise InputError(f"{name}: rotation part of the pose is not a rotation matrix")
-    return T
-
-
 def _read_json(path: Path) -> Any:
     if not path.is_file():
         raise InputError(f"{path}: file not found")
@@ -307,7 +266,7 @@ class RGBDView:
             )
         self.K = check_intrinsics(self.K, self._src("K"))
         if self.pose is not None:
-            self.pose = _check_pose(self.pose, self._src("pose"))
+            self.pose = check_pose(self.pose, self._src("pose"))
         if not mask.any():
             raise InputError(f"{self._src('mask')}: mask is empty")
         n = self.num_valid_points()
@@ -389,7 +348,6 @@ class RGBDView:
         pose = None
         pose_path = root / "reference_pose.json"
         if pose_path.is_file():
-            from cogpose.checks import parse_pose  # every accepted form: T_cam_model 4x4, R + t, BOP cam_R_m2c...
 
             pose = parse_pose(_read_json(pose_path), str(pose_path))
             sources["pose"] = str(pose_path)

@@ -20,13 +20,14 @@ import os
 import re as _re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
 from cogpose.errors import InputError
 
 __all__ = [
+    "to_bop_estimates",
     "HEADER",
     "Estimate",
     "read_results",
@@ -227,3 +228,17 @@ def bop_dataset_name(root: str | Path) -> str:
     (``.../ycbv_real`` -> ``ycbv``, ``.../lmo`` -> ``lmo``)."""
     name = Path(root).resolve().name
     return _re.split(r"[_\-]", name)[0] or name
+
+
+def to_bop_estimates(result: Any, scene_id: int | None = None, obj_id: int | None = None) -> list:
+    """BOP19 :class:`Estimate` rows of a :class:`cogpose.track.TrackResult` (object pose, score, the frame's time);
+    needs the object poses (a reference with ``pose``). ``scene_id`` / ``obj_id`` fill frames that lack them (default 0 / 1)."""
+    rows = []
+    for f in result.frames:
+        if f.T_query_model is None:
+            raise InputError("BOP results need the object pose: the reference has no pose (reference_pose.json)")
+        sid = f.scene_id if f.scene_id is not None else (0 if scene_id is None else scene_id)
+        oid = obj_id if obj_id is not None else (f.obj_id if f.obj_id is not None else 1)
+        rows.append(Estimate(scene_id=sid, im_id=f.im_id if f.im_id is not None else f.index, obj_id=oid,
+                             score=f.score, R=f.T_query_model[:3, :3], t=f.T_query_model[:3, 3], time=f.time_s))
+    return rows

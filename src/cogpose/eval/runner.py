@@ -39,6 +39,7 @@ the run (it would fail every pair; ``cogpose bench`` reports the method as skipp
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import os
@@ -47,11 +48,12 @@ import traceback
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from cogpose.errors import CheckpointError, DependencyError, InputError
+from cogpose.io import atomic_write_bytes, atomic_write_json, atomic_write_jsonl, atomic_write_text, to_jsonable
 
 __all__ = [
     "JOURNAL",
@@ -122,27 +124,9 @@ def read_journal(out_dir: str | Path) -> dict[str, dict]:
 
 
 def _append_jsonl(f, record: dict) -> None:
-    f.write(json.dumps(record, default=_json_default) + "\n")
+    f.write(json.dumps(to_jsonable(record)) + "\n")
     f.flush()
     os.fsync(f.fileno())
-
-
-def _json_default(x: Any) -> Any:
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    if hasattr(x, "detach"):  # torch tensor
-        return x.detach().cpu().numpy().tolist()
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
-
-
-def _write_jsonl_atomic(path: Path, records: Iterable[dict]) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        for r in records:
-            f.write(json.dumps(r, default=_json_default) + "\n")
-    tmp.replace(path)
 
 
 def _scalar(v: Any) -> float | None:
@@ -354,9 +338,9 @@ def _estimate_pair(ctx: _Context, method: Any, pair: Any, predicts_conf: bool, p
                             break
                 points_dir.mkdir(parents=True, exist_ok=True)
                 fn = points_dir / (pair_key(q).replace("/", "_") + ".npz")
-                tmp = fn.with_name(fn.stem + ".tmp.npz")
-                np.savez_compressed(tmp, **arrays)
-                tmp.replace(fn)
+                buf = io.BytesIO()
+                np.savez_compressed(buf, **arrays)
+                atomic_write_bytes(buf.getvalue(), fn)
                 rec["points_file"] = str(fn.relative_to(points_dir.parent))
     return rec
 
@@ -409,9 +393,7 @@ def _check_run_info(out_dir: Path, info: dict, restart: bool) -> None:
                     f"--out {out_dir}: holds a run with {k} = {old.get(k)!r}, this run has {info.get(k)!r}; "
                     "use another --out (or --restart to discard it)"
                 )
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(info, indent=2, default=_json_default) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    atomic_write_json(info, path, trailing_newline=True)
 
 
 def _image_rows(pairs_of_image: Sequence[Any], journal: dict, det_times: dict):
@@ -466,17 +448,14 @@ def evaluate(
         on_record: called with each new journal record (tests, progress hooks).
     """
     from cogpose.data.bop import BopDataset
-    from cogpose.eval.results_io import ResultsWriter, bop_dataset_name, result_filename, write_results
+    from cogpose.data.pairs import write_pairs
+    from cogpose.eval.results_io import bop_dataset_name, result_filename
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     ds = BopDataset(dataset, split=split)
-    if isinstance(method, str):
-        name = method_name or method
-        method_obj = None
-    else:
-        name = method_name or str(getattr(method, "name", type(method).__name__))
-        method_obj = method
+    name = method_name or (method if isinstance(method, str) else str(getattr(method, "name", type(method).__name__)))
+    method_obj = None if isinstance(method, str) else method
     masks_s = str(masks)
     detections = None
     if masks_s != "gt":
@@ -492,98 +471,124 @@ def evaluate(
             "pairs_fingerprint": _fingerprint(ps.pairs), "method_options": dict(method_options or {}),
             "checkpoint": None if checkpoint is None else str(checkpoint)}  # fmt: skip
     _check_run_info(out_dir, info, restart)  # before pairs.json is (re)written: a refused run changes nothing
-    from cogpose.data.pairs import write_pairs
-
     write_pairs(out_dir / PAIRS_USED, ps)
     selected = select_pairs(ps.pairs, limit)
     csv_path = out_dir / result_filename(name, bop_dataset_name(ds.root), ds.split.split("_")[0])
     if restart:
         csv_path.unlink(missing_ok=True)
 
-    journal = read_journal(out_dir)
-    by_image: dict[tuple[int, int], list[Any]] = defaultdict(list)
-    for p in selected:
-        by_image[(p.query.scene_id, p.query.im_id)].append(p)
-    pending = [p for p in selected if pair_key(p.query) not in journal]
-    ctx = _Context(ds, detections)
-    det_times: dict[tuple[int, int], float] = {}
-    if detections is not None:
-        det_times = {k: detections.image_time(*k) for k in by_image}
-
-    n_new = 0
+    run = _PairRun(out_dir, read_journal(out_dir), selected, detections, on_record, progress)
+    pending = [p for p in selected if pair_key(p.query) not in run.journal]
     if pending and method_obj is None:  # before any file is written: a method that cannot be built leaves no CSV
         method_obj = build_method(name if method_name is None else method, checkpoint, method_options)
-    writer = ResultsWriter(csv_path, resume=True)
-    try:
-        # images finished in the journal but not yet in the CSV (killed between the two writes)
-        for key, plist in by_image.items():
-            if key not in writer.done_images and all(pair_key(p.query) in journal for p in plist):
-                ests, tt = _image_rows(plist, journal, det_times)
-                writer.write_image(key[0], key[1], ests, tt)
-        if pending:
+    run.estimate(csv_path, _Context(ds, detections), method_obj, name, pending, save_points)
+    records, scores = _write_run_results(run, ds, ps, csv_path, name, masks_s, metrics, limit is not None, progress)
+    return EvalRun(out_dir, csv_path, scores, len(selected), run.n_new, records)
+
+
+class _PairRun:
+    """The pairs of one :func:`evaluate` call: the journal of finished pairs, the pairs by query image, the
+    detection times, and the estimation of the pending pairs (journal + results CSV written pair by pair)."""
+
+    def __init__(self, out_dir: Path, journal: dict, selected: Sequence[Any], detections: Any,
+                 on_record: Callable[[dict], None] | None, progress: bool):
+        self.out_dir, self.journal, self.selected = out_dir, journal, selected
+        self.on_record, self.progress, self.n_new = on_record, progress, 0
+        self.by_image: dict[tuple[int, int], list[Any]] = defaultdict(list)
+        for p in selected:
+            self.by_image[(p.query.scene_id, p.query.im_id)].append(p)
+        self.det_times: dict[tuple[int, int], float] = {}
+        if detections is not None:
+            self.det_times = {k: detections.image_time(*k) for k in self.by_image}
+
+    def image_rows(self, plist: Sequence[Any]):
+        return _image_rows(plist, self.journal, self.det_times)
+
+    def _write_image_if_done(self, writer: Any, key: tuple[int, int]) -> None:
+        plist = self.by_image[key]
+        if key not in writer.done_images and all(pair_key(pp.query) in self.journal for pp in plist):
+            ests, tt = self.image_rows(plist)
+            writer.write_image(key[0], key[1], ests, tt)
+
+    def estimate(self, csv_path: Path, ctx: Any, method_obj: Any, name: str, pending: Sequence[Any],
+                 save_points: bool | None) -> None:
+        """Estimate the ``pending`` pairs, appending each record to the journal and each finished image to the CSV."""
+        from cogpose.eval.results_io import ResultsWriter
+
+        writer = ResultsWriter(csv_path, resume=True)
+        try:
+            # images finished in the journal but not yet in the CSV (killed between the two writes)
+            for key in self.by_image:
+                self._write_image_if_done(writer, key)
+            if not pending:
+                return
             predicts_conf = bool(getattr(method_obj, "predicts_confidence", name.startswith("cog")))
-            if save_points is None:
-                save_points = predicts_conf
-            points_dir = out_dir / "points" if save_points else None
+            points_dir = self.out_dir / "points" if (predicts_conf if save_points is None else save_points) else None
             bar = None
-            if progress:
+            if self.progress:
                 from tqdm import tqdm
 
-                bar = tqdm(total=len(selected), initial=len(selected) - len(pending), desc=f"eval {name}", unit="pair")
-            with open(out_dir / JOURNAL, "a", encoding="utf-8") as jf:
+                bar = tqdm(total=len(self.selected), initial=len(self.selected) - len(pending), desc=f"eval {name}",
+                           unit="pair")  # fmt: skip
+            with open(self.out_dir / JOURNAL, "a", encoding="utf-8") as jf:
                 for p in pending:
-                    key = pair_key(p.query)
-                    try:
-                        rec = _estimate_pair(ctx, method_obj, p, predicts_conf, points_dir)
-                    except (DependencyError, CheckpointError, ImportError, KeyboardInterrupt):
-                        raise  # would fail every pair: abort (bench reports the method as skipped)
-                    except Exception as exc:  # noqa: BLE001 - any failure of one pair is recorded, the run goes on
-                        rec = {"key": key, "status": "failed", "query": p.query.to_json(), "reference": p.reference.to_json(),
-                               "obj_id": p.reference.obj_id, "time": 0.0, "error": f"{type(exc).__name__}: {exc}",
-                               "traceback": traceback.format_exc(limit=4)[-2000:],
-                               "gt_rotation_deg": p.rotation_deg, "overlap": p.overlap}  # fmt: skip
-                        with open(out_dir / FAILURES, "a", encoding="utf-8") as ff:
-                            _append_jsonl(ff, {k: rec[k] for k in ("key", "query", "reference", "obj_id", "error", "traceback")})
+                    rec = self._estimate_one(ctx, method_obj, p, predicts_conf, points_dir)
                     _append_jsonl(jf, rec)
-                    journal[key] = json.loads(json.dumps(rec, default=_json_default))
-                    n_new += 1
-                    if on_record is not None:
-                        on_record(rec)
+                    self.journal[rec["key"]] = json.loads(json.dumps(to_jsonable(rec)))
+                    self.n_new += 1
+                    if self.on_record is not None:
+                        self.on_record(rec)
                     if bar is not None:
                         bar.update(1)
                         if rec["status"] == "failed":
-                            bar.set_postfix(failed=sum(1 for pp in selected if journal.get(pair_key(pp.query), {}).get("status") == "failed"))
-                    ikey = (p.query.scene_id, p.query.im_id)
-                    plist = by_image[ikey]
-                    if ikey not in writer.done_images and all(pair_key(pp.query) in journal for pp in plist):
-                        ests, tt = _image_rows(plist, journal, det_times)
-                        writer.write_image(ikey[0], ikey[1], ests, tt)
+                            bar.set_postfix(failed=sum(1 for pp in self.selected
+                                                       if self.journal.get(pair_key(pp.query), {}).get("status") == "failed"))  # fmt: skip
+                    self._write_image_if_done(writer, (p.query.scene_id, p.query.im_id))
             if bar is not None:
                 bar.close()
-    finally:
-        writer.close()
+        finally:
+            writer.close()
 
-    # canonical CSV of exactly this run's pairs (also fixes an image written by an earlier run with a smaller --limit)
+    def _estimate_one(self, ctx: Any, method_obj: Any, p: Any, predicts_conf: bool, points_dir: Path | None) -> dict:
+        """One pair's journal record; a failure of the pair is recorded (and logged to the failures file)."""
+        key = pair_key(p.query)
+        try:
+            return _estimate_pair(ctx, method_obj, p, predicts_conf, points_dir)
+        except (DependencyError, CheckpointError, ImportError, KeyboardInterrupt):
+            raise  # would fail every pair: abort (bench reports the method as skipped)
+        except Exception as exc:  # noqa: BLE001 - any failure of one pair is recorded, the run goes on
+            rec = {"key": key, "status": "failed", "query": p.query.to_json(), "reference": p.reference.to_json(),
+                   "obj_id": p.reference.obj_id, "time": 0.0, "error": f"{type(exc).__name__}: {exc}",
+                   "traceback": traceback.format_exc(limit=4)[-2000:],
+                   "gt_rotation_deg": p.rotation_deg, "overlap": p.overlap}  # fmt: skip
+            with open(self.out_dir / FAILURES, "a", encoding="utf-8") as ff:
+                _append_jsonl(ff, {k: rec[k] for k in ("key", "query", "reference", "obj_id", "error", "traceback")})
+            return rec
+
+
+def _write_run_results(run: _PairRun, ds: Any, ps: Any, csv_path: Path, name: str, masks_s: str, metrics: Any,
+                       limited: bool, progress: bool) -> tuple[list[dict], dict]:
+    """The canonical CSV of exactly this run's pairs (also fixes an image written by an earlier run with a smaller
+    ``limit``), the scores, the per-pair records and the per-object table -> ``(records, scores)``."""
+    from cogpose.eval.results_io import write_results
+
     all_ests = []
-    for key, plist in sorted(by_image.items()):
-        ests, tt = _image_rows(plist, journal, det_times)
+    for key, plist in sorted(run.by_image.items()):
+        ests, tt = run.image_rows(plist)
         for e in ests:
             e.time = tt
         all_ests.extend(ests)
     write_results(csv_path, all_ests)
-
-    records = [journal[pair_key(p.query)] for p in selected]
-    scores, per_pair = _score(ds, ps, selected, records, all_ests, out_dir, metrics, limit is not None, progress)
+    records = [run.journal[pair_key(p.query)] for p in run.selected]
+    scores, per_pair = _score(ds, ps, run.selected, records, all_ests, run.out_dir, metrics, limited, progress)
     for rec, pp in zip(records, per_pair):
         rec.update(pp)
-    _write_jsonl_atomic(out_dir / PAIRS_RESULTS, records)
+    atomic_write_jsonl(records, run.out_dir / PAIRS_RESULTS)
     scores = {"method": name, "dataset": str(ds.root), "split": ds.split, "masks": masks_s,
               "results_csv": str(csv_path), **scores}  # fmt: skip
-    from cogpose.data.bop_io import save_json
-
-    save_json(out_dir / SCORES, scores)
-    (out_dir / PER_OBJECT).write_text(per_object_table(scores), encoding="utf-8")
-    return EvalRun(out_dir, csv_path, scores, len(selected), n_new, records)
+    atomic_write_json(scores, run.out_dir / SCORES)
+    atomic_write_text(per_object_table(scores), run.out_dir / PER_OBJECT)
+    return records, scores
 
 
 # ------------------------------------------------------------------------------------------- scoring

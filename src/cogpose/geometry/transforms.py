@@ -39,6 +39,7 @@ __all__ = [
     "random_rotation",
     "rotation_grid",
     "rotation_error_deg",
+    "pose_errors",
     "translation_error",
     "orthonormalize",
     "axis_angle_to_matrix",
@@ -179,6 +180,18 @@ def rotation_error_deg(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     skew = torch.stack([Rr[..., 2, 1] - Rr[..., 1, 2], Rr[..., 0, 2] - Rr[..., 2, 0], Rr[..., 1, 0] - Rr[..., 0, 1]], -1)
     sin = skew.norm(dim=-1) / 2
     return torch.rad2deg(torch.atan2(sin, cos.clamp(-1.0, 1.0)))
+
+
+@numpy_compatible
+def pose_errors(T_est: torch.Tensor, T_gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation error (deg, :func:`rotation_error_deg`) and translation error (the input's unit) of the rigid
+    transforms ``T_est [..., 4, 4]`` against ``T_gt [..., 4, 4]`` -> ``([...], [...])``, float64."""
+    _check_T(T_est)
+    _check_T(T_gt)
+    T_est = T_est.detach().to(torch.float64)
+    T_gt = T_gt.detach().to(device=T_est.device, dtype=torch.float64)
+    return (rotation_error_deg(T_est[..., :3, :3], T_gt[..., :3, :3]),
+            translation_error(T_est[..., :3, 3], T_gt[..., :3, 3]))  # fmt: skip
 
 
 @numpy_compatible

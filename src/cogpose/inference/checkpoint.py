@@ -217,7 +217,7 @@ def load_model(path: str | Path | None = None, model_overrides: Mapping[str, Any
         if not DEFAULT_CHECKPOINT.is_file():
             raise CheckpointError(
                 f"no shipped checkpoint was found at '{DEFAULT_CHECKPOINT}'; train one "
-                "(`cogpose train`, see docs) and pass its path as the checkpoint, or install a release that ships it"
+                "(`cogpose train`, see docs) and pass --checkpoint PATH, or install a release that ships it"
             )
         path = DEFAULT_CHECKPOINT
     ckpt = load_checkpoint(path)

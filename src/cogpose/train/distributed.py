@@ -16,7 +16,7 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
-from cogpose.errors import DeviceError, InputError
+from cogpose.device import resolve_device
 
 
 @dataclass
@@ -46,29 +46,13 @@ def env_world() -> tuple[int, int, int]:
     return rank, local, world
 
 
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    """``"auto"`` -> ``cuda:<local_rank>`` when CUDA is available, else CPU; ``"cuda"`` picks the local GPU."""
-    name = str(name).lower()
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise DeviceError("train.device: CUDA was requested but torch.cuda.is_available() is False")
-        if name == "cuda":
-            return torch.device("cuda", local_rank % max(torch.cuda.device_count(), 1))
-        return torch.device(name)
-    if name != "cpu":
-        raise InputError(f"train.device: '{name}' is not one of auto, cpu, cuda, cuda:N")
-    return torch.device("cpu")
-
-
 def setup(device: str = "auto", backend: str = "auto", timeout_s: float = 1800.0) -> DistInfo:
     """Join the process group when launched by torchrun, choose this rank's device.
 
     ``backend="auto"`` picks ``nccl`` for CUDA devices and ``gloo`` otherwise.
     """
     rank, local, world = env_world()
-    dev = resolve_device(device, local)
+    dev = resolve_device(device, local_rank=local, name="train.device")
     if world <= 1:
         return DistInfo(0, 0, 1, dev, None)
     if backend == "auto":

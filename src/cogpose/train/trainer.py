@@ -33,6 +33,7 @@ from typing import Any, Mapping
 import torch
 
 from cogpose.errors import CheckpointError, InputError
+from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 from cogpose.train.checkpoint import (
     capture_rng_state,
@@ -50,8 +51,6 @@ from cogpose.train.validate import (
     final_pose,
     format_summary,
     match_inlier_ratio,
-    pose_errors,
-    rq_to_qr,
     validate_model,
 )
 
@@ -572,11 +571,11 @@ class Trainer:
         """``train.pseudo_pose``: the batch for the losses, with the estimator's pose (no GT) as ``T_q_r`` on the
         pairs it verifies with a score >= ``min_score``; monitoring terms (GT used only there)."""
         post_batch = cached_post_batch(batch)
-        from cogpose.geometry.transforms import make_transform, rotation_error_deg
+        from cogpose.geometry.transforms import rotation_error_deg
 
         with torch.no_grad():
             R_rq, t_rq, score, _ = self._pseudo.postprocessor.from_network(out, post_batch)
-            R_qr, t_qr = rq_to_qr(R_rq, t_rq)
+            R_qr, t_qr = invert_rt(R_rq, t_rq)
         accept = score >= self._pseudo_min
         if self._pseudo_max_angle < 180.0:
             eye = torch.eye(3, dtype=R_qr.dtype, device=R_qr.device).expand_as(R_qr)
@@ -586,7 +585,7 @@ class Trainer:
         loss_batch["has_gt"] = accept
         terms = {"pseudo_score": float(score.mean()), "pseudo_accept": float(accept.float().mean())}
         if "T_q_r" in batch:
-            rot, _ = pose_errors(R_qr.float(), t_qr.float(), batch["T_q_r"])
+            rot, _ = pose_errors(make_transform(R_qr.float(), t_qr.float()), batch["T_q_r"])
             terms["pseudo_err_deg"] = float(rot.mean())
             if bool(accept.any()):
                 terms["pseudo_err_accepted_deg"] = float(rot[accept].mean())
@@ -766,8 +765,8 @@ class Trainer:
             return torch.zeros(3, dtype=torch.float64)
         with torch.no_grad():
             R_rq, t_rq = final_pose(out)
-            R_qr, t_qr = rq_to_qr(R_rq.detach().float(), t_rq.detach().float())
-            rot, trans = pose_errors(R_qr, t_qr, batch["T_q_r"])
+            R_qr, t_qr = invert_rt(R_rq.detach().float(), t_rq.detach().float())
+            rot, trans = pose_errors(make_transform(R_qr, t_qr), batch["T_q_r"])
         rot, trans = rot[has].cpu(), trans[has].cpu()
         ok = torch.isfinite(rot) & torch.isfinite(trans)
         return torch.tensor([float(rot[ok].sum()), float(trans[ok].sum()), float(ok.sum())], dtype=torch.float64)

@@ -2,7 +2,8 @@
 
 Errors are those of the user-facing pose ``T_q_r`` (reference camera -> query camera, mm):
 
-* rotation error ``arccos((trace(R_pred^T R_gt) - 1) / 2)`` in degrees,
+* rotation error in degrees (the geodesic angle of ``R_pred^T R_gt``,
+  :func:`cogpose.geometry.transforms.pose_errors`),
 * translation error ``||t_pred - t_gt||`` in mm,
 
 summarised as the median rotation / translation error, the mean rotation error and the fraction of pairs under
@@ -20,6 +21,7 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 import torch
 
+from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 
 THRESHOLDS_DEG = (5.0, 10.0, 15.0)
@@ -44,27 +46,6 @@ def final_pose(out: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
     if "R_mm" in stage and "t_mm" in stage:
         return stage["R_mm"], stage["t_mm"]
     return stage["R"], stage["t"]
-
-
-def rq_to_qr(R_rq: torch.Tensor, t_rq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Invert query->reference ``(R_r_q, t_r_q)`` into reference->query ``(R_q_r, t_q_r)``; shapes [B,3,3], [B,3]."""
-    R_qr = R_rq.transpose(-1, -2)
-    t_qr = -(R_qr @ t_rq.unsqueeze(-1)).squeeze(-1)
-    return R_qr, t_qr
-
-
-def pose_errors(
-    R_qr: torch.Tensor, t_qr: torch.Tensor, T_q_r_gt: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rotation error [B] (deg) and translation error [B] (mm) of predicted ``T_q_r`` against the GT [B,4,4]."""
-    R_gt = T_q_r_gt[..., :3, :3].to(torch.float64)
-    t_gt = T_q_r_gt[..., :3, 3].to(torch.float64)
-    R = R_qr.detach().to(torch.float64)
-    t = t_qr.detach().to(torch.float64)
-    cos = ((R.transpose(-1, -2) @ R_gt).diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
-    rot = torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
-    trans = torch.linalg.norm(t - t_gt, dim=-1)
-    return rot, trans
 
 
 @torch.no_grad()
@@ -180,7 +161,7 @@ def evaluate_pose_fn(
         batch = batch_to_device(batch, device)
         has_gt = batch.get("has_gt")
         R_qr, t_qr = pose_fn(batch)
-        rot, trans = pose_errors(R_qr, t_qr, batch["T_q_r"])
+        rot, trans = pose_errors(make_transform(R_qr, t_qr), batch["T_q_r"])
         keep = torch.ones_like(rot, dtype=torch.bool) if has_gt is None else has_gt.to(torch.bool).reshape(-1)
         rot_all += rot[keep].cpu().tolist()
         trans_all += trans[keep].cpu().tolist()
@@ -211,7 +192,7 @@ def model_pose_fn(
             add_features(batch, backbone)
             out = model(batch)
         R_rq, t_rq = final_pose(out)
-        return rq_to_qr(R_rq.float(), t_rq.float())
+        return invert_rt(R_rq.float(), t_rq.float())
 
     return fn
 

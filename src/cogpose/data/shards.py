@@ -422,6 +422,21 @@ class ShardPairDataset(IterableDataset):
     def _candidates(self, meta: dict) -> list[int]:
         return candidate_instances(meta, self.min_visib_fract, self.min_px_visib)
 
+    def _partners(self, by_obj: dict, uses: collections.Counter, images: dict, uid: str, meta: dict,
+                  inst: int) -> list[tuple[str, int]]:
+        """The buffered instances ``(uid, inst)`` that may pair with instance ``inst`` of image ``uid``: the same
+        object in another image, used fewer than ``max_uses`` times, within ``max_rotation_deg`` when set."""
+        obj = meta["gt"][inst]["obj_id"]
+        partners = [p for p in by_obj.get(obj, []) if p[0] != uid and uses[p] < self.max_uses]
+        if self.max_rotation_deg is not None and partners:
+            R_a = np.asarray(meta["gt"][inst]["T"])[:3, :3]
+            partners = [
+                p for p in partners
+                if _rotation_angle_deg(R_a, np.asarray(images[p[0]]["meta"]["gt"][p[1]]["T"])[:3, :3])
+                <= self.max_rotation_deg
+            ]
+        return partners
+
     def _epoch(self, epoch: int, wid: int, nw: int) -> Iterator[dict]:
         from cogpose.data.sampling import make_pair_sample
 
@@ -496,15 +511,7 @@ class ShardPairDataset(IterableDataset):
             order = rng.permutation(len(cands)) if self.shuffle else range(len(cands))
             for j in order:
                 inst = cands[int(j)]
-                obj = meta["gt"][inst]["obj_id"]
-                partners = [p for p in by_obj.get(obj, []) if p[0] != uid and uses[p] < self.max_uses]
-                if self.max_rotation_deg is not None and partners:
-                    R_a = np.asarray(meta["gt"][inst]["T"])[:3, :3]
-                    partners = [
-                        p for p in partners
-                        if _rotation_angle_deg(R_a, np.asarray(images[p[0]]["meta"]["gt"][p[1]]["T"])[:3, :3])
-                        <= self.max_rotation_deg
-                    ]
+                partners = self._partners(by_obj, uses, images, uid, meta, inst)
                 if not partners:
                     continue
                 a, b = (uid, inst), partners[int(rng.integers(len(partners)))]

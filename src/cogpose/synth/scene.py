@@ -148,6 +148,42 @@ def _low_freq_image(rng: np.random.Generator, width: int, height: int, cells: in
     return cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC).clip(0, 1)
 
 
+def _occluders(rng: np.random.Generator, pick_other: Callable[[np.random.Generator], SynthObject | None],
+               conf: SceneConfig, T_cam_world: np.ndarray, pos: np.ndarray, c_t: np.ndarray, d_t: float,
+               dist: float) -> list[tuple[SynthObject, np.ndarray]]:
+    """Occluders placed between the camera (at ``pos``, ``dist`` from the target's centre ``c_t``) and the target
+    (diameter ``d_t``), each looking 0.3-1.0x the target's size, above the table: ``[(object, T_world_object)]``."""
+    out: list[tuple[SynthObject, np.ndarray]] = []
+    cam_right = T_cam_world[0, :3]
+    cam_down = T_cam_world[1, :3]
+    for _ in range(int(rng.integers(1, conf.max_occluders + 1))):
+        obj = pick_other(rng)
+        if obj is None:
+            break
+        # distance fraction s so the occluder looks 0.3..1.0x the target's size (d_o / s ~ ratio * d_t)
+        s = obj.diameter / (rng.uniform(0.3, 1.0) * d_t)
+        if s > 0.85:  # much larger than the target: it would have to stand behind it
+            continue
+        s = max(s, 0.3)
+        ang = rng.uniform(0, 2 * np.pi)
+        off = rng.uniform(0.25, 0.75) * (d_t / 2 + obj.diameter / 2) * (1 - s)
+        centre = pos + s * (c_t - pos) + off * (np.cos(ang) * cam_right + np.sin(ang) * cam_down)
+        R = random_rotation_np(rng)
+        v = obj.vertices.astype(np.float64) @ R.T
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = centre - 0.5 * (v.max(0) + v.min(0))
+        vw = v + T[:3, 3]
+        if vw[:, 2].min() < 0:  # keep it above the table
+            T[2, 3] -= vw[:, 2].min()
+            vw[:, 2] -= vw[:, 2].min()
+        z_cam = vw @ T_cam_world[2, :3] + T_cam_world[2, 3]
+        if z_cam.min() < max(0.15 * dist, 50.0):
+            continue
+        out.append((obj, T))
+    return out
+
+
 def sample_scene(
     rng: np.random.Generator,
     target: SynthObject,
@@ -215,33 +251,7 @@ def sample_scene(
     T_cam_world = _look_at(pos, look, roll)
     # occluders between camera and target
     if rng.random() < conf.occluder_prob:
-        cam_right = T_cam_world[0, :3]
-        cam_down = T_cam_world[1, :3]
-        for _ in range(int(rng.integers(1, conf.max_occluders + 1))):
-            obj = pick_other(rng)
-            if obj is None:
-                break
-            # distance fraction s so the occluder looks 0.3..1.0x the target's size (d_o / s ~ ratio * d_t)
-            s = obj.diameter / (rng.uniform(0.3, 1.0) * d_t)
-            if s > 0.85:  # much larger than the target: it would have to stand behind it
-                continue
-            s = max(s, 0.3)
-            ang = rng.uniform(0, 2 * np.pi)
-            off = rng.uniform(0.25, 0.75) * (d_t / 2 + obj.diameter / 2) * (1 - s)
-            centre = pos + s * (c_t - pos) + off * (np.cos(ang) * cam_right + np.sin(ang) * cam_down)
-            R = random_rotation_np(rng)
-            v = obj.vertices.astype(np.float64) @ R.T
-            T = np.eye(4)
-            T[:3, :3] = R
-            T[:3, 3] = centre - 0.5 * (v.max(0) + v.min(0))
-            vw = v + T[:3, 3]
-            if vw[:, 2].min() < 0:  # keep it above the table
-                T[2, 3] -= vw[:, 2].min()
-                vw[:, 2] -= vw[:, 2].min()
-            z_cam = vw @ T_cam_world[2, :3] + T_cam_world[2, 3]
-            if z_cam.min() < max(0.15 * dist, 50.0):
-                continue
-            placed.append((obj, T))
+        placed += _occluders(rng, pick_other, conf, T_cam_world, pos, c_t, d_t, dist)
     scene = Scene(K=K, width=W, height=H, T_cam_world=T_cam_world)
     scene.objects = [(o, T_cam_world @ T) for o, T in placed]
     # supporting plane with a procedural texture in world coordinates

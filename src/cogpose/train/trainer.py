@@ -28,7 +28,7 @@ import signal
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import torch
 
@@ -622,7 +622,7 @@ class Trainer:
         self.model.train()
         batches = self._batches()
         last_terms: dict[str, float] = {}
-        consecutive_bad = 0
+        self._consecutive_bad = 0
         val_summary: dict[str, float] | None = None
         t_run = time.time()
         interrupted = False
@@ -631,92 +631,13 @@ class Trainer:
             planned = lambda: 0 < stop_at <= self.step < self.max_steps  # noqa: E731
             while self.step < self.max_steps and not planned():
                 t0 = time.perf_counter()
-                sums: dict[str, float] = {}
-                gt_stats = torch.zeros(3, dtype=torch.float64)
-                t_data = 0.0
-                self.optimizer.zero_grad(set_to_none=True)
-                n_pairs = 0
-                for micro in range(self.accum):
-                    td = time.perf_counter()
-                    batch = next(batches)
-                    batch = batch_to_device(batch, self.device)
-                    t_data += time.perf_counter() - td
-                    n_pairs += int(batch["q_points"].shape[0])
-                    sync = micro == self.accum - 1 or not self.dist.distributed
-                    ctx = self.ddp.no_sync() if not sync else contextlib.nullcontext()
-                    with ctx:
-                        loss, terms, out = self._forward_loss(batch)
-                        self.scaler.scale(loss / self.accum).backward()
-                    terms.setdefault("loss", float(loss.detach().float().item()))
-                    for k, v in terms.items():
-                        sums[k] = sums.get(k, 0.0) + v / self.accum
-                    gt_stats += self._gt_errors(out, batch)
-                # ---- optimiser step
-                self.scaler.unscale_(self.optimizer)
-                params = [p for p in self.model.parameters() if p.grad is not None]
-                if grad_clip > 0:
-                    gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip, error_if_nonfinite=False)
-                else:
-                    gnorm = torch.linalg.vector_norm(torch.stack([p.grad.detach().norm() for p in params])) if params else torch.zeros(())
-                gnorm_f = float(gnorm)
-                finite = math.isfinite(gnorm_f)
-                if self.scaler.is_enabled():
-                    self.scaler.step(self.optimizer)  # skips by itself on inf/nan
-                    self.scaler.update()
-                elif finite:
-                    self.optimizer.step()
-                if not finite:
-                    self.nonfinite_total += 1
-                    consecutive_bad += 1
-                    if consecutive_bad > int(t["max_nonfinite"]):
-                        raise FloatingPointError(
-                            f"{consecutive_bad} consecutive steps with a non-finite gradient (step {self.step}); "
-                            "lower train.lr or use train.precision=fp32"
-                        )
-                else:
-                    consecutive_bad = 0
+                sums, gt_stats, t_data, n_pairs = self._accumulate(batches)
+                gnorm_f = self._optimizer_step(grad_clip)
                 self.scheduler.step()
                 self.step += 1
-                # ---- metrics (mean over ranks)
-                # terms that only some ranks have (e.g. GT monitoring) are averaged over the ranks that have them
-                keys = sorted(sums)
-                if self.dist.distributed:
-                    keys = sorted({k for ks in D.all_gather_object(keys) for k in ks})
-                present = [1.0 if k in sums else 0.0 for k in keys]
-                vec = torch.tensor(
-                    [sums.get(k, 0.0) for k in keys] + present + gt_stats.tolist() + [float(n_pairs)],
-                    dtype=torch.float64,
-                )
-                nk = len(keys)
-                vec = D.all_reduce_mean(vec.to(self.device if self.dist.backend == "nccl" else "cpu")).cpu()
-                vals = {
-                    k: (vec[i] / vec[nk + i]).item() if vec[nk + i] > 0 else float("nan") for i, k in enumerate(keys)
-                }
-                rs, ts, ng = vec[2 * nk: 2 * nk + 3].tolist()
-                vals["rot_err_deg"] = rs / ng if ng > 0 else float("nan")
-                vals["trans_err_mm"] = ts / ng if ng > 0 else float("nan")
-                dt = time.perf_counter() - t0
-                vals.update(
-                    lr=self.scheduler.get_last_lr()[0],
-                    grad_norm=gnorm_f,
-                    epoch=float(self.data_state["epoch"]),
-                    pairs_per_s=n_pairs * self.dist.world_size / max(dt, 1e-9),
-                    time_data_s=t_data,
-                    time_step_s=dt,
-                    nonfinite_steps=float(self.nonfinite_total),
-                )
-                if self.scaler.is_enabled():
-                    vals["grad_scale"] = float(self.scaler.get_scale())
+                vals = self._step_metrics(sums, gt_stats, n_pairs, gnorm_f, t0, t_data)
                 last_terms = vals
-                if main and (self.step % log_every == 0 or self.step == self.max_steps):
-                    self.logger.log_train(self.step, vals)
-                if bar is not None:
-                    bar.update(1)
-                    post = {"loss": f"{vals.get('loss', float('nan')):.4f}"}
-                    if math.isfinite(vals["rot_err_deg"]):
-                        post["rot"] = f"{vals['rot_err_deg']:.1f}"
-                    post["ep"] = int(vals["epoch"])
-                    bar.set_postfix(post)
+                self._report(vals, bar, main, log_every)
                 # ---- validation, checkpoint, stop request
                 if self.val_stream is not None and val_every > 0 and self.step % val_every == 0 and self.step < self.max_steps:
                     val_summary = self.validate()
@@ -754,6 +675,105 @@ class Trainer:
             "wall_s": time.time() - t_run,
             "run_dir": str(self.run_dir),
         }
+
+    def _accumulate(self, batches: Iterator[dict]) -> tuple[dict[str, float], torch.Tensor, float, int]:
+        """Forward + backward of ``accum`` micro-batches -> (mean loss terms, GT error sums ``[3]``, data time, pairs)."""
+        sums: dict[str, float] = {}
+        gt_stats = torch.zeros(3, dtype=torch.float64)
+        t_data = 0.0
+        self.optimizer.zero_grad(set_to_none=True)
+        n_pairs = 0
+        for micro in range(self.accum):
+            td = time.perf_counter()
+            batch = next(batches)
+            batch = batch_to_device(batch, self.device)
+            t_data += time.perf_counter() - td
+            n_pairs += int(batch["q_points"].shape[0])
+            sync = micro == self.accum - 1 or not self.dist.distributed
+            ctx = self.ddp.no_sync() if not sync else contextlib.nullcontext()
+            with ctx:
+                loss, terms, out = self._forward_loss(batch)
+                self.scaler.scale(loss / self.accum).backward()
+            terms.setdefault("loss", float(loss.detach().float().item()))
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v / self.accum
+            gt_stats += self._gt_errors(out, batch)
+        return sums, gt_stats, t_data, n_pairs
+
+    def _optimizer_step(self, grad_clip: float) -> float:
+        """Unscale, clip and apply the gradients (a non-finite gradient skips the step) -> the gradient norm.
+
+        Raises FloatingPointError after more than ``train.max_nonfinite`` consecutive non-finite steps."""
+        self.scaler.unscale_(self.optimizer)
+        params = [p for p in self.model.parameters() if p.grad is not None]
+        if grad_clip > 0:
+            gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip, error_if_nonfinite=False)
+        else:
+            gnorm = torch.linalg.vector_norm(torch.stack([p.grad.detach().norm() for p in params])) if params else torch.zeros(())
+        gnorm_f = float(gnorm)
+        finite = math.isfinite(gnorm_f)
+        if self.scaler.is_enabled():
+            self.scaler.step(self.optimizer)  # skips by itself on inf/nan
+            self.scaler.update()
+        elif finite:
+            self.optimizer.step()
+        if not finite:
+            self.nonfinite_total += 1
+            self._consecutive_bad += 1
+            if self._consecutive_bad > int(self.tcfg["max_nonfinite"]):
+                raise FloatingPointError(
+                    f"{self._consecutive_bad} consecutive steps with a non-finite gradient (step {self.step}); "
+                    "lower train.lr or use train.precision=fp32"
+                )
+        else:
+            self._consecutive_bad = 0
+        return gnorm_f
+
+    def _step_metrics(self, sums: dict[str, float], gt_stats: torch.Tensor, n_pairs: int, gnorm_f: float, t0: float,
+                      t_data: float) -> dict[str, float]:
+        """The step's logged values, averaged over the ranks (terms that only some ranks have, e.g. GT monitoring,
+        over the ranks that have them); ``t0``: the step's start (``time.perf_counter``)."""
+        keys = sorted(sums)
+        if self.dist.distributed:
+            keys = sorted({k for ks in D.all_gather_object(keys) for k in ks})
+        present = [1.0 if k in sums else 0.0 for k in keys]
+        vec = torch.tensor(
+            [sums.get(k, 0.0) for k in keys] + present + gt_stats.tolist() + [float(n_pairs)],
+            dtype=torch.float64,
+        )
+        nk = len(keys)
+        vec = D.all_reduce_mean(vec.to(self.device if self.dist.backend == "nccl" else "cpu")).cpu()
+        vals = {
+            k: (vec[i] / vec[nk + i]).item() if vec[nk + i] > 0 else float("nan") for i, k in enumerate(keys)
+        }
+        rs, ts, ng = vec[2 * nk: 2 * nk + 3].tolist()
+        vals["rot_err_deg"] = rs / ng if ng > 0 else float("nan")
+        vals["trans_err_mm"] = ts / ng if ng > 0 else float("nan")
+        dt = time.perf_counter() - t0
+        vals.update(
+            lr=self.scheduler.get_last_lr()[0],
+            grad_norm=gnorm_f,
+            epoch=float(self.data_state["epoch"]),
+            pairs_per_s=n_pairs * self.dist.world_size / max(dt, 1e-9),
+            time_data_s=t_data,
+            time_step_s=dt,
+            nonfinite_steps=float(self.nonfinite_total),
+        )
+        if self.scaler.is_enabled():
+            vals["grad_scale"] = float(self.scaler.get_scale())
+        return vals
+
+    def _report(self, vals: dict[str, float], bar: Any, main: bool, log_every: int) -> None:
+        """Log the step's values (every ``log_every`` steps and at the last) and update the progress bar."""
+        if main and (self.step % log_every == 0 or self.step == self.max_steps):
+            self.logger.log_train(self.step, vals)
+        if bar is not None:
+            bar.update(1)
+            post = {"loss": f"{vals.get('loss', float('nan')):.4f}"}
+            if math.isfinite(vals["rot_err_deg"]):
+                post["rot"] = f"{vals['rot_err_deg']:.1f}"
+            post["ep"] = int(vals["epoch"])
+            bar.set_postfix(post)
 
     def _gt_errors(self, out: Mapping[str, Any], batch: Mapping[str, Any]) -> torch.Tensor:
         """``[sum rot err deg, sum trans err mm, n]`` over the pairs of ``batch`` with GT (monitoring only)."""

@@ -59,6 +59,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from cogpose.data.view_cache import ROTATION_BINS, CachedPairDataset
     from cogpose.geometry.pointcloud import pairwise_sq_dist
+    from cogpose.geometry.transforms import rotation_angle_deg
     from cogpose.losses import default_loss_conf, gt_pose_normalized, stage_losses
     from torch.utils.data import default_collate as collate_pairs
 
@@ -77,7 +78,7 @@ def main() -> None:
             with torch.no_grad():
                 out = model(batch)
             T = batch["T_q_r"]
-            ang = torch.rad2deg(torch.arccos(((T[:, :3, :3].diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+            ang = rotation_angle_deg(T[:, :3, :3].double())
             binid = np.digitize(ang.numpy(), [hi for _, hi in ROTATION_BINS[:-1]])
             gt = gt_pose_normalized(batch, out["norm"])
             for sname, stage in (("coarse", out["coarse"]), ("fine", out["fine"][-1])):

@@ -403,3 +403,62 @@ def test_grid_hypotheses_reach_a_far_rotation():
     assert float(err.min()) < 3.0, float(err.min())
     one, _ = grid_hypotheses(P.float(), batch["q_dense_valid"][0], dq, dqv, normals, size, 1)  # a local method
     assert float(rotation_error_deg(R_gt, one[0].double())) > 30.0
+
+
+def test_post_config_is_frozen_typed_and_has_the_paper_preset():
+    import dataclasses
+
+    from cogpose.estimator import DEFAULT_POST
+    from cogpose.inference.post import PostConfig
+
+    c = PostConfig()
+    assert dict(DEFAULT_POST) == c.to_dict() and c.active and c.needs_dense
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.tau = 0.1  # type: ignore[misc]
+    p = PostConfig.paper()
+    assert not p.active and not p.needs_dense and p.n_hypotheses == c.n_hypotheses
+    o = PostConfig.from_overrides({"n_hypotheses": 64.0, "polish": 0, "tau": 1})
+    assert o.n_hypotheses == 64 and type(o.n_hypotheses) is int and o.polish is False and type(o.tau) is float
+    with pytest.raises(InputError, match="post.verify"):
+        PostConfig(verify="no")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="unknown option"):
+        PostConfig.from_overrides({"polsh": False})
+    # the paper pipeline runs none of the steps whatever the overrides say
+    model = COG({**TINY, "feat_dim": 0})
+    assert not PoseEstimator(model, pipeline="paper", post={"polish": True}).post.active
+
+
+def test_post_processor_entry_points_check_their_pass(views):
+    """from_network needs a pass with a coarse phase, from_pose a pass from a given pose; the refine() path
+    (from_pose) scores the two candidates it names."""
+    q, r = views
+    torch.manual_seed(0)
+    est = PoseEstimator(COG({**TINY, "feat_dim": 0}), n_fine=256, n_coarse=64)
+    batch = {k: v[None] for k, v in est.prepare(q, r).items() if torch.is_tensor(v)}
+    with torch.no_grad():
+        out = est.model(batch)
+    with pytest.raises(InputError, match="from_pose"):
+        est.postprocessor.from_network({**out, "coarse": None}, batch)
+    with pytest.raises(InputError, match="given pose"):
+        est.postprocessor.from_pose(out, batch)
+    chosen = est.postprocessor.from_network(out, batch)
+    assert chosen.R.shape == (1, 3, 3) and chosen.info[0]["n_hypotheses"] > 2 and 0 <= float(chosen.score[0]) <= 1
+    res = est.refine(q, r, est.estimate(q, r).T)
+    assert res.extra["start"] == "init" and res.extra["n_hypotheses"] == 2
+    assert res.extra["hypothesis"].split("+")[0] in ("network", "init")
+
+
+def test_historical_checkpoints_load_by_name_from_a_checkout():
+    """The wheel ships cog_default and cog_unsupervised only; a checkout keeps the warm starts of the training
+    recipes in checkpoints/, loadable by name."""
+    from cogpose.inference.checkpoint import CHECKOUT_CHECKPOINTS, resolve_checkpoint
+
+    shipped = sorted(p.name for p in DEFAULT_CHECKPOINT.parent.glob("*.pt"))
+    if shipped:
+        assert shipped == ["cog_default.pt", "cog_unsupervised.pt"]
+    if not CHECKOUT_CHECKPOINTS.is_dir():
+        pytest.skip("not a source checkout")
+    for name in ("cog_ship45", "cog_wide5060", "cog_cont3047"):
+        path = resolve_checkpoint(name)
+        assert path == CHECKOUT_CHECKPOINTS / f"{name}.pt"
+        assert load_checkpoint(path)["backbone"] == "xfeat_mnv2"

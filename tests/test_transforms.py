@@ -128,3 +128,27 @@ def test_shape_errors():
         make_transform(torch.zeros(2, 3), torch.zeros(3))
     with pytest.raises(ValueError, match="4, 4"):
         invert(torch.zeros(3, 3))
+
+
+def test_rotation_angle_one_formula_matches_arccos_to_rounding():
+    """rotation_angle_deg (atan2 of sine and cosine) equals the textbook arccos formula to rounding away from 0
+    and 180 deg, and stays accurate at them; pose_errors / invert_rt are its batched users."""
+    from cogpose.geometry.transforms import (invert, invert_rt, make_transform, pose_errors, random_rotation,
+                                             rotation_angle_deg)  # fmt: skip
+
+    g = torch.Generator().manual_seed(0)
+    R = random_rotation(64, generator=g, dtype=torch.float64)
+    arccos = torch.rad2deg(torch.arccos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+    ang = rotation_angle_deg(R)
+    mid = (arccos > 1.0) & (arccos < 179.0)
+    assert torch.allclose(ang[mid], arccos[mid], atol=1e-9)
+    small = torch.tensor([[1.0, -1e-7, 0.0], [1e-7, 1.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    assert abs(float(rotation_angle_deg(small)) - float(np.degrees(1e-7))) < 1e-12  # arccos gives 0 here
+    t = torch.randn(64, 3, generator=g, dtype=torch.float64) * 100
+    T = make_transform(R, t)
+    rot, trans = pose_errors(T, T)
+    assert float(rot.max()) < 1e-5 and float(trans.max()) < 1e-9 and rot.shape == (64,)
+    Ri, ti = invert_rt(R, t)
+    assert torch.allclose(make_transform(Ri, ti), invert(T)) and torch.allclose(T @ invert(T), torch.eye(4, dtype=T.dtype))
+    rot_np, _ = pose_errors(T[0].numpy(), invert(T[0]).numpy())
+    assert isinstance(rot_np, np.ndarray) and np.isclose(rot_np, float(rotation_angle_deg(R[0] @ R[0])))

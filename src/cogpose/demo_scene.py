@@ -216,7 +216,9 @@ def make_demo_pair(seed: int = 0, which: str = DEFAULT_OBJECT, noise: bool = Tru
             )
         )
     reference, query = views
+    from cogpose.geometry.transforms import rotation_angle_deg
+
     T_q_r = query.pose @ np.linalg.inv(reference.pose)
-    cos = np.clip((np.trace(T_q_r[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    return DemoPair(query=query, reference=reference, T_q_r=T_q_r, rotation_deg=float(np.degrees(np.arccos(cos))),
-                    object_name=obj.name, licence=licence, attribution=attribution, held_out=held_out)
+    return DemoPair(query=query, reference=reference, T_q_r=T_q_r,
+                    rotation_deg=float(rotation_angle_deg(T_q_r[:3, :3])), object_name=obj.name, licence=licence,
+                    attribution=attribution, held_out=held_out)

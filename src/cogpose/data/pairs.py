@@ -73,6 +73,7 @@ import numpy as np
 
 from cogpose.data.bop import BopDataset, InstanceRef
 from cogpose.errors import InputError
+from cogpose.io import atomic_write_text
 
 __all__ = [
     "PAIRS_FORMAT",
@@ -197,7 +198,7 @@ class PairSet:
 
 
 def write_pairs(path: str | Path, pairs: PairSet) -> Path:
-    """Write a :class:`PairSet` as pairs JSON (atomically: temp file + rename)."""
+    """Write a :class:`PairSet` as pairs JSON (atomically, :func:`cogpose.io.atomic_write_text`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = pairs.to_json()
@@ -212,10 +213,7 @@ def write_pairs(path: str | Path, pairs: PairSet) -> Path:
         body = ",\n".join(items)
         lines.append(f" {json.dumps(key)}: [" + (f"\n{body}\n ]" if items else "]") + ("," if key == "pairs" else ""))
     lines.append("}")
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write("\n".join(lines) + "\n")
-    tmp.replace(path)
+    atomic_write_text("\n".join(lines) + "\n", path)
     return path
 
 

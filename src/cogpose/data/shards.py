@@ -245,8 +245,9 @@ class _Counting:
 
 def _rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """Geodesic angle (degrees) of the relative rotation ``R_a R_b^T`` of two model -> camera rotations."""
-    c = (np.trace(R_a @ R_b.T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    from cogpose.geometry.transforms import rotation_angle_deg
+
+    return float(rotation_angle_deg(np.asarray(R_a, dtype=np.float64) @ np.asarray(R_b, dtype=np.float64).T))
 
 
 def iter_shard_samples(urls: Iterable[str], counters: collections.Counter | None = None) -> Iterator[dict]:

@@ -33,6 +33,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from cogpose.errors import InputError
+from cogpose.geometry.transforms import rotation_angle_deg
 
 __all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "CachedPairDataset", "cache_dir_for"]
 
@@ -365,8 +366,7 @@ class CachedPairDataset(IterableDataset):
                 self.by_obj_bin[int(o)] = [pairs] + [pairs[:0]] * (len(ROTATION_BINS) - 1)
                 continue
             Ro = R[idx]
-            tr = np.einsum("aij,bij->ab", Ro, Ro)  # trace(R_a R_b^T)
-            ang = np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
+            ang = rotation_angle_deg(np.einsum("aik,bjk->abij", Ro, Ro))  # angle of R_a R_b^T
             lists = []
             for lo, hi in ROTATION_BINS:
                 sel = (ang[a, b] >= lo) & (ang[a, b] < hi)

@@ -24,6 +24,7 @@ Columns (all from the same run on the same machine):
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from cogpose.errors import CheckpointError, DependencyError, InputError
+from cogpose.io import atomic_write_text
 
 __all__ = [
     "ROTATION_BINS",
@@ -143,18 +145,17 @@ def bench_markdown(result: BenchResult, title: str = "cogpose bench", command: s
 def _write_csv(path: Path, result: BenchResult) -> None:
     cols = ["section", "method", "bin", "n_pairs", "n_failed", *_COLS, "rot_err_median", "under_10", "under_30",
             "time_per_pair", "overlap_iou", "ent", "delta_marginal"]  # fmt: skip
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
-        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
-        w.writeheader()
-        for r in result.rows:
-            w.writerow({"section": "all", "bin": "all", **{k: ("" if v is None else v) for k, v in r.items()}})
-        for sec, rows in result.binned.items():
-            for r in rows:
-                w.writerow({"section": sec, **{k: ("" if v is None else v) for k, v in r.items()}})
-        for name, reason in result.skipped.items():
-            w.writerow({"section": "skipped", "method": name, "bin": reason})
-    tmp.replace(path)
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
+    w.writeheader()
+    for r in result.rows:
+        w.writerow({"section": "all", "bin": "all", **{k: ("" if v is None else v) for k, v in r.items()}})
+    for sec, rows in result.binned.items():
+        for r in rows:
+            w.writerow({"section": sec, **{k: ("" if v is None else v) for k, v in r.items()}})
+    for name, reason in result.skipped.items():
+        w.writerow({"section": "skipped", "method": name, "bin": reason})
+    atomic_write_text(buf.getvalue(), path)
 
 
 def plot_runtime_vs_ar(rows: Sequence[dict], path: str | Path, title: str = "runtime vs AR") -> Path:

@@ -151,7 +151,10 @@ def adi(R_est, t_est, R_gt, t_gt, pts: np.ndarray, chunk: int = 2048) -> float:
 
 
 def re(R_est, R_gt) -> float:
-    """Rotation error in degrees, ``arccos((tr(R_est R_gt^T) - 1) / 2)`` (clipped), as the toolkit."""
+    """Rotation error in degrees, ``arccos((tr(R_est R_gt^-1) - 1) / 2)`` (clipped): the BOP toolkit's ``re``
+    written as the toolkit does (inverse, not transpose, of the not quite orthonormal GT), so that scores agree
+    with the toolkit's digit for digit (tests/test_bop_agreement.py). Every other rotation angle in the package is
+    :func:`cogpose.geometry.transforms.rotation_angle_deg`."""
     R_est = np.asarray(R_est, dtype=np.float64).reshape(3, 3)
     R_gt = np.asarray(R_gt, dtype=np.float64).reshape(3, 3)
     c = (np.trace(R_est @ np.linalg.inv(R_gt)) - 1.0) / 2.0

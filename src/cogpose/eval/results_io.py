@@ -25,6 +25,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from cogpose.errors import InputError
+from cogpose.io import atomic_write_text
 
 __all__ = [
     "to_bop_estimates",
@@ -123,15 +124,9 @@ def times_per_image(estimates: Iterable[Estimate], tol: float = 1e-3) -> dict[tu
 
 
 def write_results(path: str | Path, estimates: Iterable[Estimate]) -> Path:
-    """Write a complete results CSV (atomically: temp file + rename)."""
+    """Write a complete results CSV (atomically, :func:`cogpose.io.atomic_write_text`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(HEADER + "\n")
-        for e in estimates:
-            f.write(e.to_row() + "\n")
-    tmp.replace(path)
+    atomic_write_text("".join([HEADER + "\n"] + [e.to_row() + "\n" for e in estimates]), path)
     return path
 
 

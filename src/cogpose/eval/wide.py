@@ -34,6 +34,7 @@ import numpy as np
 
 from cogpose.data.view_cache import ROTATION_BINS
 from cogpose.errors import InputError
+from cogpose.geometry.transforms import rotation_angle_deg
 
 __all__ = [
     "WIDE_BINS",
@@ -251,8 +252,7 @@ def symmetric_rotation_error(R_est: np.ndarray, R_gt: np.ndarray, sym_R: np.ndar
     R_gt = np.asarray(R_gt, dtype=np.float64)
     Rs = np.eye(3)[None] if sym_R is None else np.asarray(sym_R, dtype=np.float64)
     cand = R_gt[None] @ Rs  # [S, 3, 3]
-    tr = np.einsum("ij,sij->s", R_est, cand)
-    return float(np.degrees(np.arccos(np.clip((tr.max() - 1.0) / 2.0, -1.0, 1.0))))
+    return float(rotation_angle_deg(R_est.T[None] @ cand).min())
 
 
 # --------------------------------------------------------------------------------------------- tables

@@ -38,6 +38,7 @@ __all__ = [
     "transform_points",
     "random_rotation",
     "rotation_grid",
+    "rotation_angle_deg",
     "rotation_error_deg",
     "pose_errors",
     "translation_error",
@@ -165,21 +166,27 @@ def rotation_grid(
 
 
 @numpy_compatible
+def rotation_angle_deg(R: torch.Tensor) -> torch.Tensor:
+    r"""Angle in degrees of rotations ``R [..., 3, 3]`` -> ``[...]``: :math:`\arccos((\mathrm{tr}(R) - 1) / 2)`,
+    computed as ``atan2`` of its sine (half the norm of the skew part) and cosine, accurate at 0 and 180 degrees
+    (where ``arccos`` alone loses half the digits). The one formula of the package for a rotation's angle."""
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"rotations must be [..., 3, 3], got {tuple(R.shape)}")
+    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    skew = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = skew.norm(dim=-1) / 2
+    return torch.rad2deg(torch.atan2(sin, cos.clamp(-1.0, 1.0)))
+
+
+@numpy_compatible
 def rotation_error_deg(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
-    r"""Geodesic angle between rotations in degrees: :math:`\arccos((\mathrm{tr}(R_1^\top R_2) - 1) / 2)`,
-    computed as ``atan2`` of the sine and cosine of the relative rotation for accuracy at 0 and 180 degrees.
+    """Geodesic angle between rotations in degrees: :func:`rotation_angle_deg` of ``R1^T R2``.
 
     ``R1, R2 [..., 3, 3]`` -> ``[...]``. Robust to slightly non-orthonormal inputs (BOP GT rotations).
     """
     if R1.shape[-2:] != (3, 3) or R2.shape[-2:] != (3, 3):
         raise ValueError(f"rotations must be [..., 3, 3], got {tuple(R1.shape)} and {tuple(R2.shape)}")
-    R2 = R2.to(R1.dtype)
-    Rr = R1.transpose(-1, -2) @ R2
-    cos = (Rr.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    # atan2(sin, cos) is accurate near 0 and 180 degrees, unlike arccos alone.
-    skew = torch.stack([Rr[..., 2, 1] - Rr[..., 1, 2], Rr[..., 0, 2] - Rr[..., 2, 0], Rr[..., 1, 0] - Rr[..., 0, 1]], -1)
-    sin = skew.norm(dim=-1) / 2
-    return torch.rad2deg(torch.atan2(sin, cos.clamp(-1.0, 1.0)))
+    return rotation_angle_deg(R1.transpose(-1, -2) @ R2.to(R1.dtype))
 
 
 @numpy_compatible

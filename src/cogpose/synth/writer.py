@@ -18,8 +18,8 @@ Each shard member group ``KEY`` = ``{shard:06d}_{image:06d}`` holds ``KEY.rgb.jp
 masks as compressed COCO RLE keyed by the instance index.
 
 Determinism and resuming: image ``i`` is a pure function of ``(seed, i)`` and the parameters; shard ``s`` holds
-images ``[s * K, (s + 1) * K)`` and is written to ``shard-s.tar.tmp`` then renamed, so finished shards are kept
-and a rerun only produces the missing ones - byte-identical to a fresh run (fixed tar metadata).
+images ``[s * K, (s + 1) * K)`` and is written atomically (a temporary file, then renamed), so finished shards
+are kept and a rerun only produces the missing ones - byte-identical to a fresh run (fixed tar metadata).
 
 Object pool and hold-out: with ``split="train"`` / ``"val"`` only objects whose name hash falls in that split
 (:func:`cogpose.synth.objects.split_of`, ``val_percent`` of the names go to val) are used, as targets and as
@@ -38,16 +38,16 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 import tarfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Iterable
+from typing import BinaryIO, Iterable
 
 import numpy as np
 
 from cogpose.errors import InputError
+from cogpose.io import atomic_write_bytes
 
 __all__ = ["SynthConfig", "ObjectLibrary", "render_image", "encode_sample", "write_tar", "generate", "shard_name"]
 
@@ -297,9 +297,12 @@ def encode_sample(key: str, img: dict, conf: SynthConfig) -> list[tuple[str, byt
     ]
 
 
-def write_tar(path: Path, members: Iterable[tuple[str, bytes]]) -> None:
-    """Write a tar with fixed metadata (mtime 0, uid/gid 0, mode 644) so equal content gives equal bytes."""
-    with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tf:
+def write_tar(path: Path | BinaryIO, members: Iterable[tuple[str, bytes]]) -> None:
+    """Write a tar (to a file or a binary stream) with fixed metadata (mtime 0, uid/gid 0, mode 644) so equal
+    content gives equal bytes."""
+    opened = tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) if isinstance(path, (str, Path)) else \
+        tarfile.open(fileobj=path, mode="w", format=tarfile.USTAR_FORMAT)
+    with opened as tf:
         for name, data in members:
             ti = tarfile.TarInfo(name)
             ti.size = len(data)
@@ -349,7 +352,7 @@ def _write_objects(out: Path, lib: ObjectLibrary) -> None:
 
 
 def _render_shard(lib: ObjectLibrary, out: Path, s: int, on_image=None) -> None:
-    """Render shard ``s`` into ``shard-s.tar.tmp`` and rename it to ``shard-s.tar`` when complete."""
+    """Render shard ``s`` and write it to ``shard-s.tar`` atomically when complete."""
     conf = lib.conf
     K = conf.images_per_shard
     members = []
@@ -358,9 +361,9 @@ def _render_shard(lib: ObjectLibrary, out: Path, s: int, on_image=None) -> None:
         members.extend(encode_sample(f"{s:06d}_{i:06d}", img, conf))
         if on_image is not None:
             on_image()
-    tmp = out / (shard_name(s) + ".tmp")
-    write_tar(tmp, members)
-    os.replace(tmp, out / shard_name(s))
+    buf = io.BytesIO()
+    write_tar(buf, members)
+    atomic_write_bytes(buf.getvalue(), out / shard_name(s))
 
 
 def _shard_job(conf_dict: dict, out: str, s: int) -> None:  # process-pool entry point

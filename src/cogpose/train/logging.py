@@ -9,10 +9,12 @@ free of duplicated or missing steps; TensorBoard gets ``purge_step = s + 1`` for
 from __future__ import annotations
 
 import csv
+import io
 import math
-import os
 from pathlib import Path
 from typing import Any, Mapping
+
+from cogpose.io import atomic_write_text
 
 METRICS_CSV = "metrics.csv"
 VAL_CSV = "val_metrics.csv"
@@ -50,15 +52,12 @@ class CsvLog:
 
     def _rewrite(self, fields: list[str], rows: list[Mapping[str, Any]]) -> None:
         self.close()
-        tmp = self.path.with_suffix(self.path.suffix + ".tmp")
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-            w.writeheader()
-            for r in rows:
-                w.writerow(r)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        buf = io.StringIO(newline="")
+        w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+        atomic_write_text(buf.getvalue(), self.path)
         self.fields = list(fields)
 
     def write(self, row: Mapping[str, Any]) -> None:

@@ -56,7 +56,9 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path):
     _run([sys.executable, "-m", "build", "--wheel", "--outdir", dist, src], cwd=tmp_path, env=env, timeout=600)
     (wheel,) = dist.glob("cogpose-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    assert "cogpose/assets/cog_default.pt" in names
+    assert "cogpose/assets/cog_default.pt" in names and "cogpose/assets/cog_unsupervised.pt" in names
+    assert sorted(n for n in names if n.endswith(".pt")) == ["cogpose/assets/cog_default.pt",
+                                                             "cogpose/assets/cog_unsupervised.pt"]
     demo_files = ("model.obj", "model.mtl", "texture.png", "object.json", "ATTRIBUTION.md")
     demo_object = {f"cogpose/assets/demo_object/{f}" for f in demo_files}
     assert demo_object <= names, sorted(demo_object - names)

@@ -51,3 +51,17 @@ def test_resolve_device_names_the_parameter():
     if not torch.cuda.is_available():
         with pytest.raises(DeviceError, match=r"^train.device cuda: CUDA is not available"):
             resolve_device("cuda", name="train.device")
+
+
+def test_cli_maps_parameter_names_to_flags():
+    """Library errors name the parameter; the command line's message names the command's flag for it."""
+    import argparse
+
+    from cogpose.cli import flag_message
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--models-dir")
+    p.add_argument("--dataset")
+    assert flag_message("dataset /x: not a directory", p) == "--dataset /x: not a directory"
+    assert flag_message("models_dir /m: no models_info.json there", p) == "--models-dir /m: no models_info.json there"
+    assert flag_message("limit: must be >= 1", p) == "limit: must be >= 1"  # the command has no such flag

@@ -209,7 +209,7 @@ def test_split_and_exclude_list(tmp_path: Path):
     excl.write_text(f"# eval objects\n{first}\n")
     lib = ObjectLibrary(SynthConfig(num_images=40, views_per_object=1, split="train", exclude_list=str(excl)))
     assert first not in {e[1] for e in lib.entries}
-    with pytest.raises(InputError, match="exclude-list"):
+    with pytest.raises(InputError, match="exclude_list"):
         ObjectLibrary(SynthConfig(exclude_list=str(tmp_path / "missing.txt")))
     with pytest.raises(InputError, match="num-images"):
         SynthConfig(num_images=0).validate()

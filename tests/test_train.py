@@ -333,9 +333,9 @@ def test_compare_training_overlays_runs(tmp_path):
     assert png2.is_file()
     with pytest.raises(InputError, match="at least two runs"):
         compare_training([a], tmp_path / "x.png")
-    with pytest.raises(InputError, match="--labels: 1 labels for 2 runs"):
+    with pytest.raises(InputError, match="^labels: 1 labels for 2 runs"):
         compare_training([a, b], tmp_path / "x.png", labels=["one"])
-    with pytest.raises(InputError, match="--keys: nope logged by none"):
+    with pytest.raises(InputError, match="^keys: nope logged by none"):
         compare_training([a, b], tmp_path / "x.png", keys=["loss", "nope"])
     with pytest.raises(InputError, match="no metrics.csv"):
         compare_training([a, tmp_path], tmp_path / "x.png")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from typing import Sequence
 
@@ -60,6 +61,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     parser.add_argument("--version", action="version", version=f"cogpose {__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.command_parsers = {}  # command name -> its parser (flag_message)
     modules = {}
     for name, modname in COMMANDS.items():
         mod = _load(modname)
@@ -69,7 +71,19 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show full tracebacks")
         mod.add_arguments(p)
         modules[name] = mod
+        parser.command_parsers[name] = p
     return parser, modules
+
+
+def flag_message(message: str, parser: argparse.ArgumentParser) -> str:
+    """A library error names its parameter first (``dataset /x: not a directory``); on the command line the same
+    message names the command's flag for it (``--dataset /x: ...``) when the command has that flag."""
+    head = re.match(r"([a-z][a-z0-9_]*)(?=[ :])", message)
+    if head:
+        flag = "--" + head.group(1).replace("_", "-")
+        if flag in parser._option_string_actions:
+            return flag + message[head.end():]
+    return message
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -83,7 +97,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CogposeError as exc:
         if getattr(args, "debug", False):
             raise
-        print(f"cogpose {args.command}: error: {exc}", file=sys.stderr)
+        print(f"cogpose {args.command}: error: {flag_message(str(exc), parser.command_parsers[args.command])}",
+              file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print(f"cogpose {args.command}: interrupted", file=sys.stderr)

@@ -40,7 +40,7 @@ def available_methods() -> list[str]:
 def get_method(name: str, **options: Any):
     """Instantiate a method by name (see :data:`REGISTRY`)."""
     if name not in REGISTRY:
-        raise InputError(f"--method '{name}' is unknown; choose one of {', '.join(REGISTRY)}")
+        raise InputError(f"method '{name}' is unknown; choose one of {', '.join(REGISTRY)}")
     modname, _, attr = REGISTRY[name].partition(":")
     obj: Any = importlib.import_module(modname)
     for part in attr.split("."):

@@ -81,7 +81,7 @@ def refinement_sweep(
 
     its = [int(t) for t in iters]
     if not its or any(t < 0 for t in its):
-        raise InputError(f"--iters: expected non-negative integers, got {list(iters)}")
+        raise InputError(f"iters: expected non-negative integers, got {list(iters)}")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     ds = BopDataset(dataset)
@@ -173,7 +173,7 @@ def confidence_statistics(pairs: Sequence[dict], n_bins: int = 10) -> dict:
     from cogpose.eval.overlap import nn_distances
 
     if n_bins < 1:
-        raise InputError(f"--bins: must be >= 1, got {n_bins}")
+        raise InputError(f"bins: must be >= 1, got {n_bins}")
     confs, geos, sems, sem_conf = [], [], [], []
     for p in pairs:
         T = np.asarray(p["T_q_r_gt"], dtype=np.float64)

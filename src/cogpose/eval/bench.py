@@ -217,10 +217,10 @@ def run_bench(
     from cogpose.eval.runner import PAIRS_RESULTS, evaluate, read_jsonl
 
     if not methods:
-        raise InputError("--methods: give at least one method")
+        raise InputError("methods: give at least one method")
     names = [_method_name(m) for m in methods]
     if len(set(names)) != len(names):
-        raise InputError(f"--methods: a method is listed twice ({', '.join(names)})")
+        raise InputError(f"methods: a method is listed twice ({', '.join(names)})")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     ds = BopDataset(dataset, split=split)

@@ -174,7 +174,7 @@ def build_method(name: str, checkpoint: str | Path | None = None, options: dict 
     opts = dict(options or {})
     if checkpoint is not None:
         if not name.startswith("cog"):
-            raise InputError(f"--checkpoint: method {name!r} takes no checkpoint (only cog does)")
+            raise InputError(f"checkpoint: method {name!r} takes no checkpoint (only cog does)")
         opts["path"] = str(checkpoint)
     return get_method(name, **opts)
 
@@ -187,7 +187,7 @@ def select_pairs(pairs: Sequence[Any], limit: int | None) -> list[Any]:
     if limit is None:
         return ps
     if limit < 1:
-        raise InputError(f"--limit: must be >= 1, got {limit}")
+        raise InputError(f"limit: must be >= 1, got {limit}")
     out: list[Any] = []
     for p in ps:
         tkey = (p.query.scene_id, p.query.im_id, p.query.obj_id)
@@ -390,7 +390,7 @@ def _check_run_info(out_dir: Path, info: dict, restart: bool) -> None:
         for k in ("method", "dataset", "split", "masks", "pairs_fingerprint", "method_options"):
             if old.get(k) != info.get(k):
                 raise InputError(
-                    f"--out {out_dir}: holds a run with {k} = {old.get(k)!r}, this run has {info.get(k)!r}; "
+                    f"out {out_dir}: holds a run with {k} = {old.get(k)!r}, this run has {info.get(k)!r}; "
                     "use another --out (or --restart to discard it)"
                 )
     atomic_write_json(info, path, trailing_newline=True)

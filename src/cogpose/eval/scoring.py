@@ -90,7 +90,7 @@ class BopGroundTruth:
     ) -> "BopGroundTruth":
         root = Path(root)
         if not root.is_dir():
-            raise InputError(f"--dataset {root}: not a directory")
+            raise InputError(f"dataset {root}: not a directory")
         tpath = Path(targets_file) if targets_file is not None else root / "test_targets_bop19.json"
         if not tpath.is_absolute() and not tpath.is_file() and (root / tpath).is_file():
             tpath = root / tpath
@@ -99,24 +99,24 @@ class BopGroundTruth:
         if not mdir.is_absolute() and not mdir.is_dir():
             mdir = root / mdir
         if not (mdir / "models_info.json").is_file():
-            raise InputError(f"--models-dir {mdir}: no models_info.json there")
+            raise InputError(f"models_dir {mdir}: no models_info.json there")
         models_info = bop_io.load_models_info(mdir / "models_info.json")
         scene_gt, scene_gt_info, scene_camera = {}, {}, {}
         for sid in sorted({t["scene_id"] for t in targets}):
             sdir = root / split / f"{sid:06d}"
             if not sdir.is_dir():
-                raise InputError(f"--dataset {root}: scene folder {sdir} of the targets is missing")
+                raise InputError(f"dataset {root}: scene folder {sdir} of the targets is missing")
             scene_gt[sid] = bop_io.load_scene_gt(sdir / "scene_gt.json")
             scene_gt_info[sid] = bop_io.load_scene_gt_info(sdir / "scene_gt_info.json")
             scene_camera[sid] = bop_io.load_scene_camera(sdir / "scene_camera.json")
         for t in targets:
             sid, iid = t["scene_id"], t["im_id"]
             if iid not in scene_gt[sid] or iid not in scene_gt_info[sid] or iid not in scene_camera[sid]:
-                raise InputError(f"--dataset {root}: target scene {sid} image {iid} has no GT / gt_info / camera")
+                raise InputError(f"dataset {root}: target scene {sid} image {iid} has no GT / gt_info / camera")
             if len(scene_gt_info[sid][iid]) != len(scene_gt[sid][iid]):
-                raise InputError(f"--dataset {root}: scene {sid} image {iid}: scene_gt_info and scene_gt differ in length")
+                raise InputError(f"dataset {root}: scene {sid} image {iid}: scene_gt_info and scene_gt differ in length")
             if t["obj_id"] not in models_info:
-                raise InputError(f"--models-dir {mdir}: no models_info entry for target object {t['obj_id']}")
+                raise InputError(f"models_dir {mdir}: no models_info entry for target object {t['obj_id']}")
         width = cls._image_width(root, split, targets)
         return cls(root, split, mdir, targets, scene_gt, scene_gt_info, scene_camera, models_info, width,
                    max_sym_disc_step)  # fmt: skip
@@ -138,7 +138,7 @@ class BopGroundTruth:
                     if p.is_file():
                         with Image.open(p) as im:
                             return int(im.size[0])
-        raise InputError(f"--dataset {root}: image width unknown (no camera.json 'width' and no images)")
+        raise InputError(f"dataset {root}: image width unknown (no camera.json 'width' and no images)")
 
     def model_points(self, obj_id: int) -> np.ndarray:
         """Vertices float64[N, 3] (mm) of ``models_dir/obj_{obj_id:06d}.ply``."""
@@ -149,7 +149,7 @@ class BopGroundTruth:
     def model_path(self, obj_id: int) -> Path:
         p = self.models_dir / f"obj_{obj_id:06d}.ply"
         if not p.is_file():
-            raise InputError(f"--models-dir {self.models_dir}: model {p.name} not found")
+            raise InputError(f"models_dir {self.models_dir}: model {p.name} not found")
         return p
 
     def symmetries(self, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -178,7 +178,7 @@ class BopGroundTruth:
                     1 for k in {(x["scene_id"], x["im_id"]) for x in self.targets} if self.depth_path(*k) is None
                 )
                 raise InputError(
-                    f"--dataset {self.root}: VSD needs the depth of every target image; {missing} are missing, e.g. "
+                    f"dataset {self.root}: VSD needs the depth of every target image; {missing} are missing, e.g. "
                     f"scene {t['scene_id']} image {t['im_id']}; score without VSD: --metrics mssd,mspd"
                 )
 
@@ -187,7 +187,7 @@ class BopGroundTruth:
         p = self.depth_path(scene_id, im_id)
         if p is None:
             raise InputError(
-                f"--dataset {self.root}: VSD needs the depth of scene {scene_id} image {im_id}, which is missing; "
+                f"dataset {self.root}: VSD needs the depth of scene {scene_id} image {im_id}, which is missing; "
                 "score without it: --metrics mssd,mspd"
             )
         from PIL import Image
@@ -238,7 +238,7 @@ def compute_errors(
     """Errors of the top-``inst_count`` estimates of every target (see the module docstring)."""
     metric = metric.lower()
     if metric not in ("vsd", "mssd", "mspd", "add", "adi"):
-        raise InputError(f"--metrics: unknown metric {metric!r} (vsd, mssd, mspd, add, adi)")
+        raise InputError(f"metrics: unknown metric {metric!r} (vsd, mssd, mspd, add, adi)")
     grouped = _group_estimates(estimates)
     # Targets grouped by image, so that the test depth and GT renderings are shared.
     by_image: dict[tuple[int, int], list[dict]] = defaultdict(list)
@@ -410,7 +410,7 @@ def score_estimates(
     metrics = [m.strip().lower() for m in metrics if m.strip()]
     for m in metrics:
         if m not in ("vsd", "mssd", "mspd", "add", "adi"):
-            raise InputError(f"--metrics: unknown metric {m!r} (vsd, mssd, mspd, add, adi)")
+            raise InputError(f"metrics: unknown metric {m!r} (vsd, mssd, mspd, add, adi)")
     if "vsd" in metrics:
         gt.check_depth()
     valid = valid_gt_masks(gt)

@@ -249,7 +249,7 @@ def discover_meshes(root: str | Path) -> list[MeshEntry]:
     """
     root = Path(root)
     if not root.is_dir():
-        raise InputError(f"--meshes: {root} is not a directory (or use 'procedural')")
+        raise InputError(f"meshes: {root} is not a directory (or use 'procedural')")
     manifest = root / "manifest.json"
     if manifest.is_file():
         try:
@@ -274,7 +274,7 @@ def discover_meshes(root: str | Path) -> list[MeshEntry]:
         if name not in best or rank < best[name][0]:
             best[name] = (rank, p)
     if not best:
-        raise InputError(f"--meshes: no mesh files ({', '.join(MESH_SUFFIXES)}) found under {root}")
+        raise InputError(f"meshes: no mesh files ({', '.join(MESH_SUFFIXES)}) found under {root}")
     return [MeshEntry(n, best[n][1]) for n in sorted(best)]
 
 
@@ -284,7 +284,7 @@ def read_exclude_list(path: str | Path | None) -> set[str]:
         return set()
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"--exclude-list: file {p} does not exist")
+        raise InputError(f"exclude_list: file {p} does not exist")
     out = set()
     for line in p.read_text().splitlines():
         line = line.split("#", 1)[0].strip()
@@ -336,7 +336,7 @@ def load_mesh_entry(
     elif units in UNIT_SCALES:
         scale = UNIT_SCALES[units]
     else:
-        raise InputError(f"--mesh-units: expected auto, m, cm or mm, got {units!r}")
+        raise InputError(f"mesh_units: expected auto, m, cm or mm, got {units!r}")
     scale *= float(extra_scale)
     verts = verts * scale
     obj = SynthObject(

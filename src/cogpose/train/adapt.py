@@ -77,7 +77,7 @@ def prepare_sources(
     for k, src in enumerate(sources):
         path = Path(src).expanduser()
         if not path.is_dir():
-            raise InputError(f"--data {src}: folder not found")
+            raise InputError(f"data {src}: folder not found")
         kind = _kind(path)
         if kind == "cache":
             out.append(path)

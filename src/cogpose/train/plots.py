@@ -75,7 +75,7 @@ def plot_training(
     if keys:
         missing = [k for k in keys if k not in tr]
         if missing:
-            raise InputError(f"--keys: {', '.join(missing)} not in {METRICS_CSV} (have: {', '.join(names)})")
+            raise InputError(f"keys: {', '.join(missing)} not in {METRICS_CSV} (have: {', '.join(names)})")
         names = list(keys)
     # the total loss first, then the other terms, then lr
     names.sort(key=lambda k: (k != "loss", k == "lr", k))
@@ -133,14 +133,14 @@ def compare_training(
     if len(dirs) < 2:
         raise InputError(f"RUN_DIR: a comparison needs at least two runs, got {len(dirs)}")
     if labels is not None and len(labels) != len(dirs):
-        raise InputError(f"--labels: {len(labels)} labels for {len(dirs)} runs")
+        raise InputError(f"labels: {len(labels)} labels for {len(dirs)} runs")
     runs = [_training_metrics(d) for d in dirs]
     wanted = list(keys) if keys else list(COMPARE_KEYS)
     present = [k for k in wanted if any(k in tr and np.isfinite(np.asarray(tr[k])).any() for tr in runs)]
     if keys:
         missing = [k for k in keys if k not in present]
         if missing:
-            raise InputError(f"--keys: {', '.join(missing)} logged by none of the runs")
+            raise InputError(f"keys: {', '.join(missing)} logged by none of the runs")
     if not present:
         raise InputError(f"none of {', '.join(wanted)} is logged by these runs; pass --keys")
     window = smooth if smooth > 0 else max(1, max(len(tr["step"]) for tr in runs) // 25)

@@ -418,9 +418,11 @@ class Trainer:
                 pass
 
     def _init_from(self, model: torch.nn.Module, path: str) -> None:
-        from cogpose.estimator import load_checkpoint
+        """``train.init_from``: a checkpoint path or the name of a known one (``cog_ship45``: checkpoints/ of a
+        checkout, :func:`~cogpose.inference.checkpoint.resolve_checkpoint`)."""
+        from cogpose.inference.checkpoint import load_checkpoint, resolve_checkpoint
 
-        ckpt = load_checkpoint(path)
+        ckpt = load_checkpoint(resolve_checkpoint(path))
         try:
             model.load_state_dict(ckpt["model"])
         except RuntimeError as exc:

@@ -8,7 +8,8 @@ A file is JSON lines (one record per line, matched by ``--key``: the first of ``
 by line number) or one JSON document (one record). Two folders are compared file by file (the ``*.jsonl`` and
 ``*.json`` files under both, by relative path). Numbers (also inside lists: matrices, point arrays) count as equal
 within ``--tol`` (absolute); strings, booleans and missing entries must match exactly. Fields whose name matches
-``--ignore`` (default: timings and other wall-clock measures) are left out. Prints one line per field (records
+``--ignore`` (default: timings and other wall-clock measures, and the paths of the run's own output files) are
+left out. Prints one line per field (records
 compared, max absolute difference) and exits 1 when a record or field differs, 0 when all agree.
 """
 
@@ -22,7 +23,8 @@ import sys
 from pathlib import Path
 from typing import Any, Iterator
 
-DEFAULT_IGNORE = r"(^|_|\.)time(s|_s|_ms)?($|\.|_)|timings|wall_s|seconds|^t_load"
+#: wall-clock measures, and the paths of a run's own output files (they name the run's folder)
+DEFAULT_IGNORE = r"(^|_|\.)time(s|_s|_ms)?($|\.|_)|timings|wall_s|seconds|^t_load|^results_csv$|^out(_dir)?$"
 
 
 def read_records(path: Path, key: str | None) -> dict[str, Any]:

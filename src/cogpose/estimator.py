@@ -31,9 +31,10 @@ import torch
 
 from cogpose.device import resolve_device
 from cogpose.errors import InputError
-from cogpose.inference.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION, DEFAULT_CHECKPOINT,  # noqa: F401
-                                         SAMPLING_KEYS, checkpoint_sampling, load_checkpoint, load_model,
-                                         read_checkpoint_info, resolve_checkpoint, save_checkpoint, shipped_checkpoints)
+from cogpose.inference.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION,  # noqa: F401 (re-exported)
+                                         DEFAULT_CHECKPOINT, SAMPLING_KEYS, checkpoint_sampling, load_checkpoint,
+                                         load_model, read_checkpoint_info, resolve_checkpoint, save_checkpoint,
+                                         shipped_checkpoints)
 from cogpose.inference.post import PairCache, PostConfig, PostProcessor, appearance_columns, dense_clouds
 from cogpose.inference.result import PoseResult, results_from_outputs
 

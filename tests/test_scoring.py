@@ -238,7 +238,7 @@ def test_score_command_and_missing_depth(tmp_path, capsys):
 
 def test_bad_inputs_raise_input_errors(tmp_path):
     root = make_dataset(tmp_path / "synth")
-    with pytest.raises(InputError, match="models-dir"):
+    with pytest.raises(InputError, match="models_dir"):
         BopGroundTruth.load(root, models_dir="nope")
     with pytest.raises(InputError, match="not found"):
         BopGroundTruth.load(root, targets_file=tmp_path / "none.json")

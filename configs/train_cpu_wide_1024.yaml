@@ -1,5 +1,5 @@
 # The shipped checkpoint's last stage (0.1.0.dev6): the step-3047 checkpoint of train_cpu_wide_cont.yaml (shipped
-# before, kept as assets/cog_cont3047.pt) fine-tuned at the points it runs at, the paper's 1024 fine / 256 coarse
+# before, kept as checkpoints/cog_cont3047.pt) fine-tuned at the points it runs at, the paper's 1024 fine / 256 coarse
 # (it was trained on 512 / 128). On both cores:
 #   OMP_NUM_THREADS=1 torchrun --standalone --nproc_per_node 2 -m cogpose train --config configs/train_cpu_wide_1024.yaml
 #   cogpose train --config configs/train_cpu_wide_1024.yaml --export src/cogpose/assets/cog_default.pt
@@ -22,8 +22,8 @@ data:
   cache:
     val_pairs: 100
 train:
-  # the checkpoint shipped before this run (step 3047 of train_cpu_wide_cont.yaml), kept as assets/cog_cont3047.pt
-  init_from: src/cogpose/assets/cog_cont3047.pt
+  # the checkpoint shipped before this run (step 3047 of train_cpu_wide_cont.yaml), kept as checkpoints/cog_cont3047.pt
+  init_from: checkpoints/cog_cont3047.pt
   max_steps: 800
   lr: 5.0e-5
   warmup_steps: 20

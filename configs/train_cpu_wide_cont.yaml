@@ -8,7 +8,7 @@
 #    cp state/cpu_wide_cont/last.pt runs/cpu_wide_cont/checkpoints/ && cogpose train --config ... --resume)
 #   OMP_NUM_THREADS=1 torchrun --standalone --nproc_per_node 2 -m cogpose train \
 #       --config configs/train_cpu_wide_cont.yaml
-# Changes against train_cpu_wide.yaml: init_from the checkpoint it produced (assets/cog_wide5060.pt); no
+# Changes against train_cpu_wide.yaml: init_from the checkpoint it produced (checkpoints/cog_wide5060.pt); no
 # curriculum (that run ended at 180 deg); half the peak lr (a continuation, not a new run), cosine over max_steps.
 base: train_cpu_wide.yaml
 run:
@@ -27,7 +27,7 @@ export:
   inference: {n_fine: 1024, n_coarse: 256}
 train:
   # the cog_default.pt shipped before this run (5060 steps of train_cpu_wide.yaml)
-  init_from: src/cogpose/assets/cog_wide5060.pt
+  init_from: checkpoints/cog_wide5060.pt
   max_steps: 6000
   lr: 1.0e-4
   warmup_steps: 50

@@ -116,7 +116,7 @@ def test_input_errors(estimator, views):
 
 def test_checkpoint_roundtrip(tmp_path, estimator, views):
     q, r = views
-    path = save_checkpoint(tmp_path / "c.pt", estimator.model, "none", {"note": "test"})
+    path = save_checkpoint(tmp_path / "c.pt", estimator.model, backbone="none", meta={"note": "test"})
     ck = load_checkpoint(path)
     assert ck["format"] == "cogpose-checkpoint" and ck["backbone"] == "none" and ck["meta"]["note"] == "test"
     info = read_checkpoint_info(path)
@@ -127,13 +127,18 @@ def test_checkpoint_roundtrip(tmp_path, estimator, views):
     # model-conf override through from_pretrained
     est3 = PoseEstimator.from_pretrained(path, device="cpu", n_fine=256, n_coarse=64, refine_iters=2)
     assert est3.estimate(q, r).extra["refine_iters"] == 2
-    # (model, path) argument order and backbone dicts are accepted as well
-    p2 = save_checkpoint(estimator.model, tmp_path / "d.pt", backbone={"name": "none"})
-    assert load_checkpoint(p2)["backbone"] == "none"
+    # one signature: no (model, path) order, no backbone dicts, no positional options
+    with pytest.raises(InputError, match="model"):
+        save_checkpoint(estimator.model, tmp_path / "d.pt")
+    with pytest.raises(InputError, match="backbone"):
+        save_checkpoint(tmp_path / "d.pt", estimator.model, backbone={"name": "none"})
+    with pytest.raises(TypeError):
+        save_checkpoint(tmp_path / "d.pt", estimator.model, "none")
+    assert load_checkpoint(save_checkpoint(tmp_path / "d.pt", estimator.model))["backbone"] == "none"
 
 
 def test_checkpoint_errors(tmp_path, estimator):
-    path = save_checkpoint(tmp_path / "c.pt", estimator.model, "none", {})
+    path = save_checkpoint(tmp_path / "c.pt", estimator.model, backbone="none")
     data = path.read_bytes()
     trunc = tmp_path / "trunc.pt"
     trunc.write_bytes(data[: len(data) // 2])
@@ -230,7 +235,7 @@ def test_pipelines_switches_and_identity_polish(views):
     paper = PoseEstimator(model, n_fine=256, n_coarse=64, pipeline="paper")
     full = PoseEstimator(model, n_fine=256, n_coarse=64)
     a = paper.estimate(q, r)
-    out = model.eval()({k: v[None] for k, v in paper._prepare(q, r).items() if torch.is_tensor(v)})
+    out = model.eval()({k: v[None] for k, v in paper.prepare(q, r).items() if torch.is_tensor(v)})
     R_rq = out["R"][0].detach().double().numpy()
     assert np.allclose(a.R, R_rq.T, atol=1e-3) and a.extra["pipeline"] == "paper" and "hypothesis" not in a.extra
     for est in (full, PoseEstimator(model, n_fine=256, n_coarse=64, post={"hypotheses": False, "verify": False})):
@@ -292,7 +297,7 @@ def test_appearance_term_selects_backbone_parts():
 
     def cols(name):
         est = PoseEstimator(model, backbone=_Parts(), post={"appearance": name})
-        sl = est._appearance_slice()
+        sl = est.postprocessor.appearance
         return None if sl is None else torch.arange(10)[sl].tolist()
 
     assert cols("b") == [4, 5] and cols("all") == list(range(10)) and cols("none") is None
@@ -387,9 +392,73 @@ def test_grid_hypotheses_reach_a_far_rotation():
     batch = {"q_dense": P[None].float(), "q_dense_valid": torch.ones(1, 1024, dtype=torch.bool),
              "r_dense": Q[None].float(), "r_dense_valid": torch.ones(1, 1024, dtype=torch.bool)}  # fmt: skip
     size = torch.tensor(240.0)
-    Rh, th = PoseEstimator._grid_hypotheses(batch, 0, size, 128)
+    from cogpose.inference.post import PairCache
+    from cogpose.matching.hypotheses import grid_hypotheses
+
+    dq, dqv = batch["r_dense"], batch["r_dense_valid"]
+    normals = PairCache(batch, 0).normals("r")
+    Rh, th = grid_hypotheses(P.float(), batch["q_dense_valid"][0], dq, dqv, normals, size, 128)
     assert Rh.shape == (128, 3, 3) and th.shape == (128, 3)
     err = rotation_error_deg(R_gt.expand(128, 3, 3), Rh.double())
     assert float(err.min()) < 3.0, float(err.min())
-    one, _ = PoseEstimator._grid_hypotheses(batch, 0, size, 1)  # a single start: a local method
+    one, _ = grid_hypotheses(P.float(), batch["q_dense_valid"][0], dq, dqv, normals, size, 1)  # a local method
     assert float(rotation_error_deg(R_gt, one[0].double())) > 30.0
+
+
+def test_post_config_is_frozen_typed_and_has_the_paper_preset():
+    import dataclasses
+
+    from cogpose.estimator import DEFAULT_POST
+    from cogpose.inference.post import PostConfig
+
+    c = PostConfig()
+    assert dict(DEFAULT_POST) == c.to_dict() and c.active and c.needs_dense
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.tau = 0.1  # type: ignore[misc]
+    p = PostConfig.paper()
+    assert not p.active and not p.needs_dense and p.n_hypotheses == c.n_hypotheses
+    o = PostConfig.from_overrides({"n_hypotheses": 64.0, "polish": 0, "tau": 1})
+    assert o.n_hypotheses == 64 and type(o.n_hypotheses) is int and o.polish is False and type(o.tau) is float
+    with pytest.raises(InputError, match="post.verify"):
+        PostConfig(verify="no")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="unknown option"):
+        PostConfig.from_overrides({"polsh": False})
+    # the paper pipeline runs none of the steps whatever the overrides say
+    model = COG({**TINY, "feat_dim": 0})
+    assert not PoseEstimator(model, pipeline="paper", post={"polish": True}).post.active
+
+
+def test_post_processor_entry_points_check_their_pass(views):
+    """from_network needs a pass with a coarse phase, from_pose a pass from a given pose; the refine() path
+    (from_pose) scores the two candidates it names."""
+    q, r = views
+    torch.manual_seed(0)
+    est = PoseEstimator(COG({**TINY, "feat_dim": 0}), n_fine=256, n_coarse=64)
+    batch = {k: v[None] for k, v in est.prepare(q, r).items() if torch.is_tensor(v)}
+    with torch.no_grad():
+        out = est.model(batch)
+    with pytest.raises(InputError, match="from_pose"):
+        est.postprocessor.from_network({**out, "coarse": None}, batch)
+    with pytest.raises(InputError, match="given pose"):
+        est.postprocessor.from_pose(out, batch)
+    chosen = est.postprocessor.from_network(out, batch)
+    assert chosen.R.shape == (1, 3, 3) and chosen.info[0]["n_hypotheses"] > 2 and 0 <= float(chosen.score[0]) <= 1
+    res = est.refine(q, r, est.estimate(q, r).T)
+    assert res.extra["start"] == "init" and res.extra["n_hypotheses"] == 2
+    assert res.extra["hypothesis"].split("+")[0] in ("network", "init")
+
+
+def test_historical_checkpoints_load_by_name_from_a_checkout():
+    """The wheel ships cog_default and cog_unsupervised only; a checkout keeps the warm starts of the training
+    recipes in checkpoints/, loadable by name."""
+    from cogpose.inference.checkpoint import CHECKOUT_CHECKPOINTS, resolve_checkpoint
+
+    shipped = sorted(p.name for p in DEFAULT_CHECKPOINT.parent.glob("*.pt"))
+    if shipped:
+        assert shipped == ["cog_default.pt", "cog_unsupervised.pt"]
+    if not CHECKOUT_CHECKPOINTS.is_dir():
+        pytest.skip("not a source checkout")
+    for name in ("cog_ship45", "cog_wide5060", "cog_cont3047"):
+        path = resolve_checkpoint(name)
+        assert path == CHECKOUT_CHECKPOINTS / f"{name}.pt"
+        assert load_checkpoint(path)["backbone"] == "xfeat_mnv2"

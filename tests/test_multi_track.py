@@ -25,9 +25,9 @@ from cogpose.synth.multiview import camera_path, orbit_camera, render_view, tabl
 
 
 def _errors(T_est, T_true):
-    from cogpose.commands.estimate import pose_errors
+    from cogpose.geometry.transforms import pose_errors
 
-    return pose_errors(T_est, T_true)
+    return tuple(map(float, pose_errors(T_est, T_true)))
 
 
 # --------------------------------------------------------------------------------------------- fixtures
@@ -68,7 +68,7 @@ def tiny_checkpoint(tmp_path_factory):
 
     torch.manual_seed(0)
     model = COG(make_conf({"feat_dim": 0}, small_conf))
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone_name="none")
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone="none")
 
 
 # --------------------------------------------------------------------------------------------- several references

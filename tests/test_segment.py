@@ -135,7 +135,7 @@ def test_malformed_box_text():
     from cogpose.data.segment import parse_box, parse_point
 
     for text in ("1,2,3", "a,b,c,d", "1,2,3,nan"):
-        with pytest.raises(InputError, match="--box"):
+        with pytest.raises(InputError, match="^box "):
             parse_box(text)
     with pytest.raises(InputError, match="expected 2 numbers"):
         parse_point("1,2,3")
@@ -223,7 +223,7 @@ def tiny_checkpoint(tmp_path_factory):
     from cogpose.model import COG, make_conf, small_conf
 
     model = COG(make_conf({"feat_dim": 0}, small_conf))
-    return estimator.save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone_name="none")
+    return estimator.save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.pt", model, backbone="none")
 
 
 def test_estimate_with_prompts_and_no_mask_png(capsys, demo, folders, tmp_path, tiny_checkpoint):

@@ -20,13 +20,15 @@ import os
 import re as _re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
 from cogpose.errors import InputError
+from cogpose.io import atomic_write_text
 
 __all__ = [
+    "to_bop_estimates",
     "HEADER",
     "Estimate",
     "read_results",
@@ -122,15 +124,9 @@ def times_per_image(estimates: Iterable[Estimate], tol: float = 1e-3) -> dict[tu
 
 
 def write_results(path: str | Path, estimates: Iterable[Estimate]) -> Path:
-    """Write a complete results CSV (atomically: temp file + rename)."""
+    """Write a complete results CSV (atomically, :func:`cogpose.io.atomic_write_text`)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(HEADER + "\n")
-        for e in estimates:
-            f.write(e.to_row() + "\n")
-    tmp.replace(path)
+    atomic_write_text("".join([HEADER + "\n"] + [e.to_row() + "\n" for e in estimates]), path)
     return path
 
 
@@ -227,3 +223,17 @@ def bop_dataset_name(root: str | Path) -> str:
     (``.../ycbv_real`` -> ``ycbv``, ``.../lmo`` -> ``lmo``)."""
     name = Path(root).resolve().name
     return _re.split(r"[_\-]", name)[0] or name
+
+
+def to_bop_estimates(result: Any, scene_id: int | None = None, obj_id: int | None = None) -> list:
+    """BOP19 :class:`Estimate` rows of a :class:`cogpose.track.TrackResult` (object pose, score, the frame's time);
+    needs the object poses (a reference with ``pose``). ``scene_id`` / ``obj_id`` fill frames that lack them (default 0 / 1)."""
+    rows = []
+    for f in result.frames:
+        if f.T_query_model is None:
+            raise InputError("BOP results need the object pose: the reference has no pose (reference_pose.json)")
+        sid = f.scene_id if f.scene_id is not None else (0 if scene_id is None else scene_id)
+        oid = obj_id if obj_id is not None else (f.obj_id if f.obj_id is not None else 1)
+        rows.append(Estimate(scene_id=sid, im_id=f.im_id if f.im_id is not None else f.index, obj_id=oid,
+                             score=f.score, R=f.T_query_model[:3, :3], t=f.T_query_model[:3, 3], time=f.time_s))
+    return rows

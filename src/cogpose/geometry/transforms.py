@@ -33,11 +33,14 @@ __all__ = [
     "split_transform",
     "compose",
     "invert",
+    "invert_rt",
     "apply_transform",
     "transform_points",
     "random_rotation",
     "rotation_grid",
+    "rotation_angle_deg",
     "rotation_error_deg",
+    "pose_errors",
     "translation_error",
     "orthonormalize",
     "axis_angle_to_matrix",
@@ -87,11 +90,17 @@ def compose(T_a_b: torch.Tensor, T_b_c: torch.Tensor) -> torch.Tensor:
 
 @numpy_compatible
 def invert(T: torch.Tensor) -> torch.Tensor:
-    """Inverse of a rigid transform: ``[[R^T, -R^T t], [0, 1]]`` (exact, no matrix inverse)."""
+    """Inverse of a rigid transform ``T [..., 4, 4]``: ``[[R^T, -R^T t], [0, 1]]`` (exact, no matrix inverse)."""
     _check_T(T)
-    R, t = T[..., :3, :3], T[..., :3, 3]
+    return make_transform(*invert_rt(T[..., :3, :3], T[..., :3, 3]))
+
+
+@numpy_compatible
+def invert_rt(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of the rigid transform ``(R [..., 3, 3], t [..., 3])`` -> ``(R^T, -R^T t)``."""
+    _check_rt(R, t)
     Rt = R.transpose(-1, -2)
-    return make_transform(Rt, -(Rt @ t.unsqueeze(-1)).squeeze(-1))
+    return Rt, -(Rt @ t.unsqueeze(-1)).squeeze(-1)
 
 
 @numpy_compatible
@@ -157,21 +166,39 @@ def rotation_grid(
 
 
 @numpy_compatible
+def rotation_angle_deg(R: torch.Tensor) -> torch.Tensor:
+    r"""Angle in degrees of rotations ``R [..., 3, 3]`` -> ``[...]``: :math:`\arccos((\mathrm{tr}(R) - 1) / 2)`,
+    computed as ``atan2`` of its sine (half the norm of the skew part) and cosine, accurate at 0 and 180 degrees
+    (where ``arccos`` alone loses half the digits). The one formula of the package for a rotation's angle."""
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"rotations must be [..., 3, 3], got {tuple(R.shape)}")
+    cos = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    skew = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    sin = skew.norm(dim=-1) / 2
+    return torch.rad2deg(torch.atan2(sin, cos.clamp(-1.0, 1.0)))
+
+
+@numpy_compatible
 def rotation_error_deg(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
-    r"""Geodesic angle between rotations in degrees: :math:`\arccos((\mathrm{tr}(R_1^\top R_2) - 1) / 2)`,
-    computed as ``atan2`` of the sine and cosine of the relative rotation for accuracy at 0 and 180 degrees.
+    """Geodesic angle between rotations in degrees: :func:`rotation_angle_deg` of ``R1^T R2``.
 
     ``R1, R2 [..., 3, 3]`` -> ``[...]``. Robust to slightly non-orthonormal inputs (BOP GT rotations).
     """
     if R1.shape[-2:] != (3, 3) or R2.shape[-2:] != (3, 3):
         raise ValueError(f"rotations must be [..., 3, 3], got {tuple(R1.shape)} and {tuple(R2.shape)}")
-    R2 = R2.to(R1.dtype)
-    Rr = R1.transpose(-1, -2) @ R2
-    cos = (Rr.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    # atan2(sin, cos) is accurate near 0 and 180 degrees, unlike arccos alone.
-    skew = torch.stack([Rr[..., 2, 1] - Rr[..., 1, 2], Rr[..., 0, 2] - Rr[..., 2, 0], Rr[..., 1, 0] - Rr[..., 0, 1]], -1)
-    sin = skew.norm(dim=-1) / 2
-    return torch.rad2deg(torch.atan2(sin, cos.clamp(-1.0, 1.0)))
+    return rotation_angle_deg(R1.transpose(-1, -2) @ R2.to(R1.dtype))
+
+
+@numpy_compatible
+def pose_errors(T_est: torch.Tensor, T_gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotation error (deg, :func:`rotation_error_deg`) and translation error (the input's unit) of the rigid
+    transforms ``T_est [..., 4, 4]`` against ``T_gt [..., 4, 4]`` -> ``([...], [...])``, float64."""
+    _check_T(T_est)
+    _check_T(T_gt)
+    T_est = T_est.detach().to(torch.float64)
+    T_gt = T_gt.detach().to(device=T_est.device, dtype=torch.float64)
+    return (rotation_error_deg(T_est[..., :3, :3], T_gt[..., :3, :3]),
+            translation_error(T_est[..., :3, 3], T_gt[..., :3, 3]))  # fmt: skip
 
 
 @numpy_compatible

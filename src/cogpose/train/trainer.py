@@ -28,11 +28,12 @@ import signal
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import torch
 
 from cogpose.errors import CheckpointError, InputError
+from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 from cogpose.train.checkpoint import (
     capture_rng_state,
@@ -50,8 +51,6 @@ from cogpose.train.validate import (
     final_pose,
     format_summary,
     match_inlier_ratio,
-    pose_errors,
-    rq_to_qr,
     validate_model,
 )
 
@@ -254,7 +253,7 @@ def build_model(cfg: Mapping[str, Any], device: torch.device) -> torch.nn.Module
 
 
 def cached_post_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
-    """A training batch (no images, no denser clouds) made ready for :meth:`PoseEstimator._post`: the ICP polish
+    """A training batch (no images, no denser clouds) made ready for :meth:`~cogpose.inference.post.PostProcessor.from_network`: the ICP polish
     and the FPFH hypotheses run on the pair's own points when there are no denser ones."""
     post_batch = dict(batch)
     for side in ("q", "r"):
@@ -360,7 +359,7 @@ class Trainer:
         if pp["enabled"]:
             from cogpose.estimator import PoseEstimator
 
-            # the estimator only lends its hypotheses + verification (_post) to the training model's outputs
+            # the estimator only lends its hypotheses + verification (its postprocessor) to the training model's outputs
             self._pseudo = PoseEstimator(
                 model, self.backbone, device=self.device, backbone_name=bname,
                 post={"polish": bool(pp["polish"]), "n_hypotheses": int(pp["n_hypotheses"]),
@@ -419,9 +418,11 @@ class Trainer:
                 pass
 
     def _init_from(self, model: torch.nn.Module, path: str) -> None:
-        from cogpose.estimator import load_checkpoint
+        """``train.init_from``: a checkpoint path or the name of a known one (``cog_ship45``: checkpoints/ of a
+        checkout, :func:`~cogpose.inference.checkpoint.resolve_checkpoint`)."""
+        from cogpose.inference.checkpoint import load_checkpoint, resolve_checkpoint
 
-        ckpt = load_checkpoint(path)
+        ckpt = load_checkpoint(resolve_checkpoint(path))
         try:
             model.load_state_dict(ckpt["model"])
         except RuntimeError as exc:
@@ -572,11 +573,11 @@ class Trainer:
         """``train.pseudo_pose``: the batch for the losses, with the estimator's pose (no GT) as ``T_q_r`` on the
         pairs it verifies with a score >= ``min_score``; monitoring terms (GT used only there)."""
         post_batch = cached_post_batch(batch)
-        from cogpose.geometry.transforms import make_transform, rotation_error_deg
+        from cogpose.geometry.transforms import rotation_error_deg
 
         with torch.no_grad():
-            R_rq, t_rq, score, _ = self._pseudo._post(out, post_batch, None)
-            R_qr, t_qr = rq_to_qr(R_rq, t_rq)
+            R_rq, t_rq, score, _ = self._pseudo.postprocessor.from_network(out, post_batch)
+            R_qr, t_qr = invert_rt(R_rq, t_rq)
         accept = score >= self._pseudo_min
         if self._pseudo_max_angle < 180.0:
             eye = torch.eye(3, dtype=R_qr.dtype, device=R_qr.device).expand_as(R_qr)
@@ -586,7 +587,7 @@ class Trainer:
         loss_batch["has_gt"] = accept
         terms = {"pseudo_score": float(score.mean()), "pseudo_accept": float(accept.float().mean())}
         if "T_q_r" in batch:
-            rot, _ = pose_errors(R_qr.float(), t_qr.float(), batch["T_q_r"])
+            rot, _ = pose_errors(make_transform(R_qr.float(), t_qr.float()), batch["T_q_r"])
             terms["pseudo_err_deg"] = float(rot.mean())
             if bool(accept.any()):
                 terms["pseudo_err_accepted_deg"] = float(rot[accept].mean())
@@ -623,7 +624,7 @@ class Trainer:
         self.model.train()
         batches = self._batches()
         last_terms: dict[str, float] = {}
-        consecutive_bad = 0
+        self._consecutive_bad = 0
         val_summary: dict[str, float] | None = None
         t_run = time.time()
         interrupted = False
@@ -632,92 +633,13 @@ class Trainer:
             planned = lambda: 0 < stop_at <= self.step < self.max_steps  # noqa: E731
             while self.step < self.max_steps and not planned():
                 t0 = time.perf_counter()
-                sums: dict[str, float] = {}
-                gt_stats = torch.zeros(3, dtype=torch.float64)
-                t_data = 0.0
-                self.optimizer.zero_grad(set_to_none=True)
-                n_pairs = 0
-                for micro in range(self.accum):
-                    td = time.perf_counter()
-                    batch = next(batches)
-                    batch = batch_to_device(batch, self.device)
-                    t_data += time.perf_counter() - td
-                    n_pairs += int(batch["q_points"].shape[0])
-                    sync = micro == self.accum - 1 or not self.dist.distributed
-                    ctx = self.ddp.no_sync() if not sync else contextlib.nullcontext()
-                    with ctx:
-                        loss, terms, out = self._forward_loss(batch)
-                        self.scaler.scale(loss / self.accum).backward()
-                    terms.setdefault("loss", float(loss.detach().float().item()))
-                    for k, v in terms.items():
-                        sums[k] = sums.get(k, 0.0) + v / self.accum
-                    gt_stats += self._gt_errors(out, batch)
-                # ---- optimiser step
-                self.scaler.unscale_(self.optimizer)
-                params = [p for p in self.model.parameters() if p.grad is not None]
-                if grad_clip > 0:
-                    gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip, error_if_nonfinite=False)
-                else:
-                    gnorm = torch.linalg.vector_norm(torch.stack([p.grad.detach().norm() for p in params])) if params else torch.zeros(())
-                gnorm_f = float(gnorm)
-                finite = math.isfinite(gnorm_f)
-                if self.scaler.is_enabled():
-                    self.scaler.step(self.optimizer)  # skips by itself on inf/nan
-                    self.scaler.update()
-                elif finite:
-                    self.optimizer.step()
-                if not finite:
-                    self.nonfinite_total += 1
-                    consecutive_bad += 1
-                    if consecutive_bad > int(t["max_nonfinite"]):
-                        raise FloatingPointError(
-                            f"{consecutive_bad} consecutive steps with a non-finite gradient (step {self.step}); "
-                            "lower train.lr or use train.precision=fp32"
-                        )
-                else:
-                    consecutive_bad = 0
+                sums, gt_stats, t_data, n_pairs = self._accumulate(batches)
+                gnorm_f = self._optimizer_step(grad_clip)
                 self.scheduler.step()
                 self.step += 1
-                # ---- metrics (mean over ranks)
-                # terms that only some ranks have (e.g. GT monitoring) are averaged over the ranks that have them
-                keys = sorted(sums)
-                if self.dist.distributed:
-                    keys = sorted({k for ks in D.all_gather_object(keys) for k in ks})
-                present = [1.0 if k in sums else 0.0 for k in keys]
-                vec = torch.tensor(
-                    [sums.get(k, 0.0) for k in keys] + present + gt_stats.tolist() + [float(n_pairs)],
-                    dtype=torch.float64,
-                )
-                nk = len(keys)
-                vec = D.all_reduce_mean(vec.to(self.device if self.dist.backend == "nccl" else "cpu")).cpu()
-                vals = {
-                    k: (vec[i] / vec[nk + i]).item() if vec[nk + i] > 0 else float("nan") for i, k in enumerate(keys)
-                }
-                rs, ts, ng = vec[2 * nk: 2 * nk + 3].tolist()
-                vals["rot_err_deg"] = rs / ng if ng > 0 else float("nan")
-                vals["trans_err_mm"] = ts / ng if ng > 0 else float("nan")
-                dt = time.perf_counter() - t0
-                vals.update(
-                    lr=self.scheduler.get_last_lr()[0],
-                    grad_norm=gnorm_f,
-                    epoch=float(self.data_state["epoch"]),
-                    pairs_per_s=n_pairs * self.dist.world_size / max(dt, 1e-9),
-                    time_data_s=t_data,
-                    time_step_s=dt,
-                    nonfinite_steps=float(self.nonfinite_total),
-                )
-                if self.scaler.is_enabled():
-                    vals["grad_scale"] = float(self.scaler.get_scale())
+                vals = self._step_metrics(sums, gt_stats, n_pairs, gnorm_f, t0, t_data)
                 last_terms = vals
-                if main and (self.step % log_every == 0 or self.step == self.max_steps):
-                    self.logger.log_train(self.step, vals)
-                if bar is not None:
-                    bar.update(1)
-                    post = {"loss": f"{vals.get('loss', float('nan')):.4f}"}
-                    if math.isfinite(vals["rot_err_deg"]):
-                        post["rot"] = f"{vals['rot_err_deg']:.1f}"
-                    post["ep"] = int(vals["epoch"])
-                    bar.set_postfix(post)
+                self._report(vals, bar, main, log_every)
                 # ---- validation, checkpoint, stop request
                 if self.val_stream is not None and val_every > 0 and self.step % val_every == 0 and self.step < self.max_steps:
                     val_summary = self.validate()
@@ -756,6 +678,105 @@ class Trainer:
             "run_dir": str(self.run_dir),
         }
 
+    def _accumulate(self, batches: Iterator[dict]) -> tuple[dict[str, float], torch.Tensor, float, int]:
+        """Forward + backward of ``accum`` micro-batches -> (mean loss terms, GT error sums ``[3]``, data time, pairs)."""
+        sums: dict[str, float] = {}
+        gt_stats = torch.zeros(3, dtype=torch.float64)
+        t_data = 0.0
+        self.optimizer.zero_grad(set_to_none=True)
+        n_pairs = 0
+        for micro in range(self.accum):
+            td = time.perf_counter()
+            batch = next(batches)
+            batch = batch_to_device(batch, self.device)
+            t_data += time.perf_counter() - td
+            n_pairs += int(batch["q_points"].shape[0])
+            sync = micro == self.accum - 1 or not self.dist.distributed
+            ctx = self.ddp.no_sync() if not sync else contextlib.nullcontext()
+            with ctx:
+                loss, terms, out = self._forward_loss(batch)
+                self.scaler.scale(loss / self.accum).backward()
+            terms.setdefault("loss", float(loss.detach().float().item()))
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v / self.accum
+            gt_stats += self._gt_errors(out, batch)
+        return sums, gt_stats, t_data, n_pairs
+
+    def _optimizer_step(self, grad_clip: float) -> float:
+        """Unscale, clip and apply the gradients (a non-finite gradient skips the step) -> the gradient norm.
+
+        Raises FloatingPointError after more than ``train.max_nonfinite`` consecutive non-finite steps."""
+        self.scaler.unscale_(self.optimizer)
+        params = [p for p in self.model.parameters() if p.grad is not None]
+        if grad_clip > 0:
+            gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip, error_if_nonfinite=False)
+        else:
+            gnorm = torch.linalg.vector_norm(torch.stack([p.grad.detach().norm() for p in params])) if params else torch.zeros(())
+        gnorm_f = float(gnorm)
+        finite = math.isfinite(gnorm_f)
+        if self.scaler.is_enabled():
+            self.scaler.step(self.optimizer)  # skips by itself on inf/nan
+            self.scaler.update()
+        elif finite:
+            self.optimizer.step()
+        if not finite:
+            self.nonfinite_total += 1
+            self._consecutive_bad += 1
+            if self._consecutive_bad > int(self.tcfg["max_nonfinite"]):
+                raise FloatingPointError(
+                    f"{self._consecutive_bad} consecutive steps with a non-finite gradient (step {self.step}); "
+                    "lower train.lr or use train.precision=fp32"
+                )
+        else:
+            self._consecutive_bad = 0
+        return gnorm_f
+
+    def _step_metrics(self, sums: dict[str, float], gt_stats: torch.Tensor, n_pairs: int, gnorm_f: float, t0: float,
+                      t_data: float) -> dict[str, float]:
+        """The step's logged values, averaged over the ranks (terms that only some ranks have, e.g. GT monitoring,
+        over the ranks that have them); ``t0``: the step's start (``time.perf_counter``)."""
+        keys = sorted(sums)
+        if self.dist.distributed:
+            keys = sorted({k for ks in D.all_gather_object(keys) for k in ks})
+        present = [1.0 if k in sums else 0.0 for k in keys]
+        vec = torch.tensor(
+            [sums.get(k, 0.0) for k in keys] + present + gt_stats.tolist() + [float(n_pairs)],
+            dtype=torch.float64,
+        )
+        nk = len(keys)
+        vec = D.all_reduce_mean(vec.to(self.device if self.dist.backend == "nccl" else "cpu")).cpu()
+        vals = {
+            k: (vec[i] / vec[nk + i]).item() if vec[nk + i] > 0 else float("nan") for i, k in enumerate(keys)
+        }
+        rs, ts, ng = vec[2 * nk: 2 * nk + 3].tolist()
+        vals["rot_err_deg"] = rs / ng if ng > 0 else float("nan")
+        vals["trans_err_mm"] = ts / ng if ng > 0 else float("nan")
+        dt = time.perf_counter() - t0
+        vals.update(
+            lr=self.scheduler.get_last_lr()[0],
+            grad_norm=gnorm_f,
+            epoch=float(self.data_state["epoch"]),
+            pairs_per_s=n_pairs * self.dist.world_size / max(dt, 1e-9),
+            time_data_s=t_data,
+            time_step_s=dt,
+            nonfinite_steps=float(self.nonfinite_total),
+        )
+        if self.scaler.is_enabled():
+            vals["grad_scale"] = float(self.scaler.get_scale())
+        return vals
+
+    def _report(self, vals: dict[str, float], bar: Any, main: bool, log_every: int) -> None:
+        """Log the step's values (every ``log_every`` steps and at the last) and update the progress bar."""
+        if main and (self.step % log_every == 0 or self.step == self.max_steps):
+            self.logger.log_train(self.step, vals)
+        if bar is not None:
+            bar.update(1)
+            post = {"loss": f"{vals.get('loss', float('nan')):.4f}"}
+            if math.isfinite(vals["rot_err_deg"]):
+                post["rot"] = f"{vals['rot_err_deg']:.1f}"
+            post["ep"] = int(vals["epoch"])
+            bar.set_postfix(post)
+
     def _gt_errors(self, out: Mapping[str, Any], batch: Mapping[str, Any]) -> torch.Tensor:
         """``[sum rot err deg, sum trans err mm, n]`` over the pairs of ``batch`` with GT (monitoring only)."""
         has = batch.get("has_gt")
@@ -766,8 +787,8 @@ class Trainer:
             return torch.zeros(3, dtype=torch.float64)
         with torch.no_grad():
             R_rq, t_rq = final_pose(out)
-            R_qr, t_qr = rq_to_qr(R_rq.detach().float(), t_rq.detach().float())
-            rot, trans = pose_errors(R_qr, t_qr, batch["T_q_r"])
+            R_qr, t_qr = invert_rt(R_rq.detach().float(), t_rq.detach().float())
+            rot, trans = pose_errors(make_transform(R_qr, t_qr), batch["T_q_r"])
         rot, trans = rot[has].cpu(), trans[has].cpu()
         ok = torch.isfinite(rot) & torch.isfinite(trans)
         return torch.tensor([float(rot[ok].sum()), float(trans[ok].sum()), float(ok.sum())], dtype=torch.float64)

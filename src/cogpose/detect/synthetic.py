@@ -42,14 +42,10 @@ def _scaled(obj, size_mm: float, name: str, obj_id: int):
 
 def _pose_on_table(obj, yaw: float, xy: tuple[float, float]) -> np.ndarray:
     from cogpose.demo_scene import _axis_angle
+    from cogpose.synth.scene import _rest_on_plane
 
     R = _axis_angle(np.array([0.0, 0.0, 1.0]), yaw) @ _axis_angle(np.array([0.2, -0.6, 0.75]), np.deg2rad(50.0))
-    v = obj.vertices.astype(np.float64) @ R.T
-    c = 0.5 * (v.max(0) + v.min(0))
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = [xy[0] - c[0], xy[1] - c[1], -v[:, 2].min()]
-    return T
+    return _rest_on_plane(obj, R, np.asarray(xy, dtype=np.float64))
 
 
 def _render(objects, T_cam_world: np.ndarray, K: np.ndarray, width: int, height: int, rng: np.random.Generator,

@@ -1,15 +1,16 @@
-"""``PointDescriptor``: a learned, rigid-motion-invariant per-point descriptor of an RGB-D view's points.
+"""``PointDescriptor``: a learned, rotation-invariant per-point descriptor of an RGB-D view's points.
 
 The frozen image backbones this machine can install (XFeat, MobileNetV2) describe a surface point by how it looks
 from one viewpoint; two views more than ~90 deg apart see the shared surface at grazing angles and from the other
-side, and their descriptors of one surface point disagree (the wide-baseline limit measured in docs/TRAINING.md,
-"Underfitting, not overfitting"). This module learns, on rendered views with exact correspondences, a descriptor
+side, and their descriptors of one surface point disagree (the wide-baseline limit measured in
+docs/tried/training.md, "Underfitting, not overfitting"). This module learns, on rendered views with exact correspondences, a descriptor
 that aggregates a point's neighbourhood in 3D with rotation-invariant edge features, in the spirit of PPFNet /
 PPF-FoldNet (Deng et al., CVPR 2018 / ECCV 2018) and DGCNN's edge convolutions (Wang et al., TOG 2019):
 
 * every edge ``(i, j)`` to one of the ``k`` nearest neighbours is described by its point-pair feature
   ``[|d| / s, |d| / 100 mm, n_i . d^, n_j . d^, n_i . n_j]`` (``d = p_j - p_i``, ``s`` the view's extent, normals
-  from the depth, oriented to the camera), which no rotation or translation of the cloud changes;
+  from the depth, oriented to the camera), which no rotation or translation of the cloud changes as long as each
+  normal keeps facing the camera (the only view-dependent choice: a normal's sign);
 * optionally fused with the frozen backbone's descriptor of each point (``d_in > 0``): the appearance a point
   has, carried into its neighbours' descriptors, so that a point is described by what surrounds it in 3D and
   how that looks rather than by its own pixel alone;
@@ -17,8 +18,9 @@ PPF-FoldNet (Deng et al., CVPR 2018 / ECCV 2018) and DGCNN's edge convolutions (
   taken from the ``k * dilation`` nearest) and max + mean pooling over the edges, then a linear head and an L2
   normalisation.
 
-The output is invariant to any rigid motion of the input cloud (tested), so a pair of views far apart can only
-differ in what each view sees: its visible part of the surface and the appearance of it.
+The output is therefore invariant to rotations of the cloud about the camera centre (tested) and, for real views,
+to the camera moving around the object (the visible surface faces every camera that sees it), so two views far
+apart can only differ in what each sees: its visible part of the surface and the appearance of it.
 
 Trained with :mod:`cogpose.train.descriptor` (multi-positive InfoNCE on GT correspondences of rendered view
 pairs). Shapes: ``points [B, N, 3]`` (mm, camera frame), ``valid [B, N]`` bool, ``feats [B, N, d_in]``,

@@ -110,12 +110,25 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="write the per-target rows as JSON")
     ap.add_argument("--calibrate", action="store_true", help="calibrate the not-found threshold on rendered scenes")
     ap.add_argument("--scenes", type=int, default=12, help="rendered scenes for --calibrate")
+    ap.add_argument("--expect", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="guard of a stated number, e.g. mean_top1_iou=0.781 top1_iou_ge_0.5=0.865: exit 1 when a "
+                         "summary value differs by more than --tol")  # fmt: skip
+    ap.add_argument("--tol", type=float, default=0.01)
     args = ap.parse_args()
     conf = {"descriptors": not args.no_descriptors}
     if args.calibrate:
         calibrate(args.scenes, conf)
     else:
-        bench_dataset(args.dataset, args.limit, conf, args.out)
+        summary = bench_dataset(args.dataset, args.limit, conf, args.out)
+        bad = []
+        for item in args.expect:
+            key, want = item.split("=", 1)
+            if key not in summary:
+                raise SystemExit(f"--expect {item}: no summary key {key!r} (keys: {', '.join(summary)})")
+            if abs(float(summary[key]) - float(want)) > args.tol:
+                bad.append(f"{key} {summary[key]:.3f} (expected {want} +- {args.tol})")
+        if bad:
+            raise SystemExit("drifted from the stated numbers: " + "; ".join(bad))
 
 
 if __name__ == "__main__":

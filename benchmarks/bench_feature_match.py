@@ -136,6 +136,10 @@ def main() -> None:
                     help="BOP folder whose cross-scene pairs are scored too, as column 'ycbv' ('' = skip)")
     ap.add_argument("--network", default="", help="checkpoint whose plan inlier share is added (xfeat_mnv2 row)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--expect", nargs="*", default=[], metavar="ROW@BIN=VALUE",
+                    help="guard of a stated number, e.g. 'xfeat_mnv2 (frozen)@90-120=0.37': exit 1 when it differs by "
+                         "more than --tol")  # fmt: skip
+    ap.add_argument("--tol", type=float, default=0.02)
     ap.add_argument("--out", default="out/feature_match.png", help="plot; the table goes beside it as .json/.md")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -208,6 +212,17 @@ def main() -> None:
     print("\n".join(lines))
     plot(rows, out)
     print(f"wrote {out}, {out.with_suffix('.json')}, {out.with_suffix('.md')}")
+    bad = []
+    for item in args.expect:
+        key, want = item.rsplit("=", 1)
+        row, b = key.rsplit("@", 1)
+        got = rows.get(row, {}).get("bins", {}).get(b)
+        if got is None:
+            raise SystemExit(f"--expect {item}: no row {row!r} with bin {b!r}")
+        if abs(got - float(want)) > args.tol:
+            bad.append(f"{row} {b} {got:.3f} (expected {want} +- {args.tol})")
+    if bad:
+        raise SystemExit("drifted from the stated numbers: " + "; ".join(bad))
 
 
 if __name__ == "__main__":

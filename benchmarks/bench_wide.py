@@ -94,10 +94,11 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
                 continue
             q, r = p["query"], p["reference"]
             t0 = time.perf_counter()
-            status, score = "ok", None
+            status, score, alts = "ok", None, []
             try:
                 res = method.estimate(q, r)
                 T, score = np.asarray(res.T, dtype=np.float64), float(res.score)
+                alts = [np.asarray(a["T"], dtype=np.float64) for a in getattr(res, "alternatives", None) or []]
             except CogposeError as exc:
                 T, status = np.full((4, 4), np.nan), f"failed: {exc}"
             dt = time.perf_counter() - t0
@@ -109,6 +110,9 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
                 rot, pos = 180.0, float("inf")
             rec = {"id": p["id"], "bin": p["bin"], "rotation_deg": p["rotation_deg"], "rot_err_deg": rot,
                    "pos_err_mm": pos, "time_s": dt, "status": status, "obj_id": p["obj_id"], "score": score}  # fmt: skip
+            if alts:  # the rotation error of each reported alternative (the first is the returned pose)
+                rec["alt_rot_err_deg"] = [symmetric_rotation_error((A @ r.pose)[:3, :3], q.pose[:3, :3], p["sym_R"])
+                                          for A in alts]  # fmt: skip
             fh.write(json.dumps(rec) + "\n")
             fh.flush()
             done[p["id"]] = rec
@@ -226,6 +230,14 @@ def main() -> None:
             a = rows[-1]
             print(f"  {label}: all bins median {a['median_rot_deg']:.1f} deg, <10 deg {a['under_10']:.2f}, "
                   + ", ".join(f"{r['bin']} {r['under_10']:.2f}" for r in rows[:-1]), flush=True)  # fmt: skip
+            with_alts = [r for r in recs if r.get("alt_rot_err_deg")]
+            if with_alts:  # the reported alternatives: is the right pose among the top 3?
+                top3 = sum(min(r["alt_rot_err_deg"][:3]) < 10 for r in with_alts)
+                top1 = sum(r["rot_err_deg"] < 10 for r in with_alts)
+                print(f"  {label}: under 10 deg, top 1 {top1} / any of the top 3 alternatives {top3} of {len(with_alts)} "
+                      "pairs; " + ", ".join(f"{b} {sum(r['rot_err_deg'] < 10 for r in with_alts if r['bin'] == b)} / "
+                                            f"{sum(min(r['alt_rot_err_deg'][:3]) < 10 for r in with_alts if r['bin'] == b)}"
+                                            for b in dict.fromkeys(r["bin"] for r in with_alts)), flush=True)  # fmt: skip
         if rc:
             print(f"  {label}: ycbv cross-scene pairs under 15 deg: {sum(r['rot_err_deg'] < 15 for r in rc)} of "
                   f"{len(rc)}" + (f"; over {args.ycbv_seeds} sampling seeds {sum(r['rot_err_deg'] < 15 for r in rc_seeds)} "

@@ -462,3 +462,28 @@ def test_historical_checkpoints_load_by_name_from_a_checkout():
         path = resolve_checkpoint(name)
         assert path == CHECKOUT_CHECKPOINTS / f"{name}.pt"
         assert load_checkpoint(path)["backbone"] == "xfeat_mnv2"
+
+
+def test_alternatives_are_distinct_poses_best_first(views):
+    """``PoseResult.alternatives``: the returned pose first, then verified candidates at least ``alt_min_deg``
+    apart from every pose before them; none with the paper pipeline; the estimate command's JSON carries them."""
+    from cogpose.commands.pose_io import alternatives_json
+    from cogpose.geometry.transforms import rotation_angle_deg
+
+    q, r = views
+    torch.manual_seed(0)
+    model = COG({**TINY, "feat_dim": 0})
+    res = PoseEstimator(model, n_fine=256, n_coarse=64).estimate(q, r)
+    alts = res.alternatives
+    assert 2 <= len(alts) <= 4, len(alts)
+    assert np.allclose(alts[0]["T"], res.T) and alts[0]["score"] == pytest.approx(res.score)
+    Rs = torch.as_tensor(np.stack([a["T"][:3, :3] for a in alts]))
+    gaps = rotation_angle_deg(Rs[:, None].transpose(-1, -2) @ Rs[None])
+    off = ~torch.eye(len(alts), dtype=torch.bool)
+    assert bool((gaps[off] >= 30.0 - 1e-6).all()), gaps
+    assert all(np.isfinite(a["score"]) and a["source"] for a in alts)
+    js = alternatives_json(res)
+    assert js[0]["rotation_from_returned_deg"] == pytest.approx(0.0, abs=1e-6) and len(js) == len(alts)
+    two = PoseEstimator(model, n_fine=256, n_coarse=64, post={"n_alternatives": 2}).estimate(q, r)
+    assert len(two.alternatives) <= 2
+    assert PoseEstimator(model, n_fine=256, n_coarse=64, pipeline="paper").estimate(q, r).alternatives == []

@@ -153,6 +153,11 @@ def run(args: argparse.Namespace) -> int:
              f"t = {np.round(np.asarray(doc['T_query_reference'])[:3, 3], 1).tolist()} mm"]
     if detected:
         lines.insert(0, f"query mask: {query.sources['mask']}")
+    if len(doc["alternatives"]) > 1:
+        alt = doc["alternatives"][1:]
+        lines.append(f"alternatives: {len(alt)} other distinct poses, scores "
+                     + " / ".join(f"{a['score']:.3f}" for a in alt) + ", "
+                     + " / ".join(f"{a['rotation_from_returned_deg']:.0f}" for a in alt) + " deg from this one")
     if "ground_truth" in doc:
         gt = doc["ground_truth"]
         lines.append(f"error vs GT: rotation {gt['rotation_error_deg']:.2f} deg, translation {gt['translation_error_mm']:.1f} mm")

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from cogpose.errors import InputError
-from cogpose.geometry.transforms import pose_errors
+from cogpose.geometry.transforms import pose_errors, rotation_angle_deg
 from cogpose.io import to_jsonable
 
 #: confidence above which a query point counts as overlapping the reference (``overlap`` in the output)
@@ -158,6 +158,23 @@ def overlap_fraction(conf_query: np.ndarray, threshold: float = OVERLAP_CONF) ->
     return float(np.mean(c > threshold)) if c.size else 0.0
 
 
+def alternatives_json(result: Any) -> list[dict[str, Any]]:
+    """``PoseResult.alternatives`` for the JSON: each pose, its score, source and rotation from the returned pose."""
+    alts = getattr(result, "alternatives", None) or []
+    if not alts:
+        return []
+    import torch
+
+    R0 = torch.as_tensor(np.asarray(alts[0]["T"])[:3, :3])
+    out = []
+    for a in alts:
+        T = np.asarray(a["T"], dtype=np.float64)
+        gap = float(rotation_angle_deg(R0.T @ torch.as_tensor(T[:3, :3])))
+        out.append({"T_query_reference": T.tolist(), "score": float(a["score"]), "source": str(a["source"]),
+                    "rotation_from_returned_deg": gap})  # fmt: skip
+    return out
+
+
 def build_result_json(query: Any, reference: Any, result: Any, estimator: Any, device: Any, report: Any,
                       T_r_model: np.ndarray | None, sources: dict[str, Any]) -> dict[str, Any]:
     """The JSON document written by ``--out`` (see docs/USAGE.md for the fields)."""
@@ -173,6 +190,7 @@ def build_result_json(query: Any, reference: Any, result: Any, estimator: Any, d
         "t": T[:3, 3].tolist(),
         "T_query_reference": T.tolist(),
         "score": float(result.score),
+        "alternatives": alternatives_json(result),
         "overlap": overlap_fraction(result.conf_query),
         "num_points": {"query": int(len(result.points_query)), "reference": int(len(result.points_reference))},
         "sampling": {"n_fine": getattr(estimator, "n_fine", None), "n_coarse": getattr(estimator, "n_coarse", None)},

@@ -54,6 +54,8 @@ class PostConfig:
     appearance: str = "mnv2_b6_s8"  #: appearance term: "none", "all", a backbone part or parts joined by "+"
     visibility_window: int = 5  #: the free-space test uses the nearest surface in this many pixels (1: the pixel)
     visibility_power: float = 3.0  #: the free-space factor (share of non-violating points) enters to this power
+    n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
+    alt_min_deg: float = 30.0  #: a runner-up is reported only this far in rotation from every pose before it
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -294,7 +296,8 @@ class PostProcessor:
                     best_R, best_t, best_s, j = polished
                     won = source[int(order[j])] + "+icp"
             R_out[b], t_out[b], s_out[b] = best_R.double(), best_t.double(), best_s
-            infos.append({"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s})
+            alts = self.alternatives(Rc, tc, order, s2, source, (best_R, best_t, best_s, won))
+            infos.append({"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s, "alternatives": alts})
         return PostOutput(R_out, t_out, s_out, infos)
 
     def hypotheses(self, fine: Mapping[str, Any], coarse: Mapping[str, Any], points: tuple[torch.Tensor, ...],
@@ -369,6 +372,30 @@ class PostProcessor:
             top = torch.arange(len(R), device=R.device)
         s2 = score_hypotheses(R[top], t[top], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
         return top[s2.argsort(descending=True)], s2
+
+    def alternatives(self, R: torch.Tensor, t: torch.Tensor, order: torch.Tensor, scores: torch.Tensor,
+                     source: Sequence[str], best: tuple) -> list[dict]:
+        """The winner ``best = (R, t, score, source)`` and the best-verified candidates whose rotation is at least
+        ``alt_min_deg`` from every pose kept before them, up to ``n_alternatives`` poses in all, best first:
+        ``[{"R", "t" (query -> reference, float64 numpy), "score", "source"}]``. ``scores`` are the fine-point scores
+        of :meth:`verify` (aligned with its top candidates, so ``scores.sort(descending=True)`` follows ``order``)."""
+        from cogpose.geometry.transforms import rotation_angle_deg
+
+        o = self.config
+        kept = [best[0].double()]
+        out = [{"R": best[0].double().cpu().numpy(), "t": best[1].double().cpu().numpy(), "score": float(best[2]),
+                "source": best[3]}]  # fmt: skip
+        ranked = scores.sort(descending=True).values
+        for i in range(len(order)):
+            if len(out) >= o.n_alternatives:
+                break
+            Ri = R[order[i]].double()
+            gap = rotation_angle_deg(torch.stack(kept).transpose(-1, -2) @ Ri)
+            if bool((gap >= o.alt_min_deg).all()):
+                kept.append(Ri)
+                out.append({"R": Ri.cpu().numpy(), "t": t[order[i]].double().cpu().numpy(), "score": float(ranked[i]),
+                            "source": source[int(order[i])]})  # fmt: skip
+        return out
 
     def polish(self, R: torch.Tensor, t: torch.Tensor, order: torch.Tensor, best: tuple, pts: _Points,
                tau: torch.Tensor, vis: dict | None, cache: PairCache, size: torch.Tensor):

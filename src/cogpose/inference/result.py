@@ -28,6 +28,10 @@ class PoseResult:
             stage diagnostics), ``matches [K, 2]`` (query index, reference index: the argmax of each row of
             ``M_pq``) with ``match_scores`` (``M_pq`` maximum x query confidence), ``semantic_query`` /
             ``semantic_reference`` (semantic head features S, when the model has them).
+        alternatives: the distinct poses that fit best, best first, each ``{"T" [4, 4] reference camera -> query
+            camera, "score", "source"}``: the returned pose, then verified candidates at least ``alt_min_deg``
+            (30) from every pose before them (:meth:`cogpose.inference.post.PostProcessor.alternatives`; a
+            shape-symmetric flip shows here). Empty with ``pipeline="paper"``.
     """
 
     R: np.ndarray
@@ -39,6 +43,7 @@ class PoseResult:
     points_reference: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    alternatives: list[dict] = field(default_factory=list)
 
     @property
     def T(self) -> np.ndarray:
@@ -67,6 +72,15 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
     S_q, S_r = last.get("S_p"), last.get("S_q")
     results = []
     for b in range(len(R_qr)):
+        info = dict(post_info[b])
+        alts = []
+        for k, a in enumerate(info.pop("alternatives", [])):  # query -> reference; the first is the returned pose
+            T = np.eye(4)
+            if k == 0:  # the winner, as finally returned (a refined winner replaces the post-processing's)
+                T[:3, :3], T[:3, 3], score = R_qr[b].cpu().numpy(), t_qr[b].cpu().numpy(), float(scores[b])
+            else:
+                T[:3, :3], T[:3, 3], score = a["R"].T, -a["R"].T @ a["t"], float(a["score"])
+            alts.append({"T": T, "score": score, "source": a["source"]})
         vq = batch["q_valid"][b].cpu().numpy()
         vr = batch["r_valid"][b].cpu().numpy()
         c_p = last["c_p"][b].float().cpu().numpy()
@@ -91,7 +105,7 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
             "semantic_reference": None if S_r is None else S_r[b].float().cpu().numpy()[vr],
             "batch_size": len(R_qr),
             **common,
-            **post_info[b],
+            **info,
         }
         results.append(PoseResult(
             R=R_qr[b].cpu().numpy(),
@@ -103,5 +117,6 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
             points_reference=batch["r_points"][b].cpu().numpy()[vr].astype(np.float64),
             timings=dict(timings),
             extra=extra,
+            alternatives=alts,
         ))  # fmt: skip
     return results

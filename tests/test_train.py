@@ -1,4 +1,4 @@
-"""The training engine (issue 5): config loading, LR schedule, deterministic data streams, a real single-process
+"""The training engine: config loading, LR schedule, deterministic data streams, a real single-process
 run of a tiny COG on `cogpose synth` shards with validation, metrics, TensorBoard and the curves PNG."""
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ import numpy as np
 
 from cogpose.errors import InputError, require
 
-__all__ = ["CAMERA_FILES", "ACCEPTED_FORMATS", "CameraFile", "read_camera_file", "find_camera_file"]
+__all__ = ["CAMERA_FILES", "ACCEPTED_FORMATS", "CameraFile", "read_camera_file", "find_camera_file", "folder_camera"]
 
 #: file names a view folder may hold its intrinsics in, in the order they are looked for.
 CAMERA_FILES = ("camera.json", "camera_info.yaml", "camera_info.yml", "calibration.yaml", "calibration.yml",
@@ -200,3 +200,13 @@ def find_camera_file(folder: str | Path) -> Path | None:
     """The first of :data:`CAMERA_FILES` present in ``folder``, or ``None``."""
     folder = Path(folder)
     return next((folder / n for n in CAMERA_FILES if (folder / n).is_file()), None)
+
+
+def folder_camera(folder: str | Path, camera: str | Path | None = None) -> CameraFile:
+    """The camera of a view folder: the file ``camera`` if given, else the first of :data:`CAMERA_FILES` in
+    ``folder`` (:class:`~cogpose.errors.InputError` naming them when there is none)."""
+    folder = Path(folder)
+    cam_path = Path(camera) if camera is not None else find_camera_file(folder)
+    if cam_path is None:
+        raise InputError(f"{folder / 'camera.json'}: file not found (nor {', '.join(CAMERA_FILES[1:])})")
+    return read_camera_file(cam_path)

@@ -535,16 +535,13 @@ def segment_folder(folder: str | Path, box: Sequence[float] | str | None = None,
 
     ``camera`` overrides the folder's camera file. Exactly one of ``box`` / ``point``.
     """
-    from cogpose.data.camera import CAMERA_FILES, find_camera_file, read_camera_file
+    from cogpose.data.camera import folder_camera
     from cogpose.data.views import read_depth
 
     root = Path(folder)
     if not root.is_dir():
         raise InputError(f"{root}: view folder not found")
-    cam_path = Path(camera) if camera is not None else find_camera_file(root)
-    if cam_path is None:
-        raise InputError(f"{root / 'camera.json'}: file not found (nor {', '.join(CAMERA_FILES[1:])})")
-    cam = read_camera_file(cam_path)
+    cam = folder_camera(root, camera)
     depth_path = root / "depth.png"
     depth = read_depth(depth_path, cam.depth_scale)
     cam.check_size(depth.shape, str(depth_path))

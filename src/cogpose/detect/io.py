@@ -21,7 +21,7 @@ __all__ = ["load_scene", "detections_picture"]
 def load_scene(folder: str | Path, camera: str | Path | None = None, name: str = "--scene") -> Any:
     """A scene folder -> :class:`~cogpose.data.views.RGBDView` with an empty mask (not validated as an object
     view). Raises :class:`InputError` naming the file: folder, colour image, depth or camera missing."""
-    from cogpose.data.camera import CAMERA_FILES, find_camera_file, read_camera_file
+    from cogpose.data.camera import folder_camera
     from cogpose.data.views import RGBDView, read_depth, read_rgb
 
     root = Path(folder)
@@ -35,10 +35,7 @@ def load_scene(folder: str | Path, camera: str | Path | None = None, name: str =
         rgb_path = root / "rgb.jpg"
     if not rgb_path.is_file():
         raise InputError(f"{rgb_path}: file not found; the scene needs its colour image")
-    cam_path = Path(camera) if camera is not None else find_camera_file(root)
-    if cam_path is None:
-        raise InputError(f"{root / 'camera.json'}: file not found (nor {', '.join(CAMERA_FILES[1:])})")
-    cam = read_camera_file(cam_path)
+    cam = folder_camera(root, camera)
     depth = read_depth(depth_path, cam.depth_scale)
     cam.check_size(depth.shape, str(depth_path))
     rgb = read_rgb(rgb_path)
@@ -55,7 +52,7 @@ def load_scene(folder: str | Path, camera: str | Path | None = None, name: str =
         if isinstance(mj, dict):
             meta = {k: mj[k] for k in ("scene_id", "im_id") if mj.get(k) is not None}
     return RGBDView(rgb=rgb, depth=depth, K=cam.K, mask=np.zeros(depth.shape, bool), name=root.name,
-                    sources={"rgb": str(rgb_path), "depth": str(depth_path), "K": str(cam_path)}, **meta)
+                    sources={"rgb": str(rgb_path), "depth": str(depth_path), "K": str(cam.path)}, **meta)
 
 
 COLOURS = ((40, 220, 60), (255, 170, 30), (40, 140, 255), (230, 60, 200), (250, 250, 60))

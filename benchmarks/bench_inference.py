@@ -61,9 +61,17 @@ def render_view(R_obj, t_obj, H: int = 480, W: int = 640):
     return RGBDView(rgb=rgb, depth=np.where(hit, s, 0).astype(np.float32), K=K, mask=hit, pose=pose, obj_id=1, name="bench")
 
 
-def _views(paths):
+def _views(paths, bop_pair=None):
     import numpy as np
 
+    if bop_pair:  # (root, index): a cross-scene pair of a BOP dataset, views read before timing
+        from cogpose.eval.wide import cross_scene_pairs
+
+        p = cross_scene_pairs(bop_pair[0])[int(bop_pair[1])]
+        q, r = p["query"], p["reference"]
+        for v in (q, r):
+            _ = v.rgb, v.depth, v.mask
+        return q, r
     if paths:
         from cogpose.data.views import RGBDView
 
@@ -79,6 +87,46 @@ def _views(paths):
     return render_view(rot("y", 25) @ rot("x", 10), np.array([10.0, -5.0, 600.0])), render_view(
         rot("z", 40), np.array([-15.0, 8.0, 650.0])
     )
+
+
+#: (label, file name, function) of the profile: seconds per pair inside each (cumulative, cProfile)
+PROFILE_PARTS = (
+    ("preprocess: sampling, FPS, crops", "sampling.py", "make_pair_sample"),
+    ("preprocess: dense clouds", "post.py", "dense_clouds"),
+    ("preprocess: view checks", "validation.py", "check_view"),
+    ("backbone", "features/common.py", "forward"),
+    ("post: hypotheses", "post.py", "hypotheses"),
+    ("post:   from the plans (RANSAC)", "hypotheses.py", "plan_hypotheses"),
+    ("post:   FPFH", "hypotheses.py", "fpfh_hypotheses"),
+    ("post: verification", "post.py", "verify"),
+    ("post: polish (ICP)", "post.py", "polish"),
+    ("post: turned copies", "post.py", "turned_copies"),
+    ("post: second fine pass + its verification", "estimator.py", "_refine_winner"),
+    ("post: normals", "icp.py", "estimate_normals"),
+    ("post: free-space maps", "hypotheses.py", "nearest_surface"),
+    ("all scoring (score_hypotheses)", "hypotheses.py", "score_hypotheses"),
+    ("result (evidence, ambiguity)", "result.py", "results_from_outputs"),
+    ("estimate", "estimator.py", "estimate"),
+)
+
+
+def profile_pair(est, q, r, repeats: int) -> list[tuple[str, float]]:
+    """Seconds per pair spent inside each of :data:`PROFILE_PARTS` over ``repeats`` estimates (cProfile; its
+    overhead inflates call-heavy parts a little)."""
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(repeats):
+        est.estimate(q, r)
+    prof.disable()
+    stats = pstats.Stats(prof).stats  # {(file, line, func): (cc, nc, tt, ct, callers)}
+    rows = []
+    for label, fname, func in PROFILE_PARTS:
+        ct = sum(v[3] for k, v in stats.items() if k[0].endswith(fname) and k[2] == func)
+        rows.append((label, ct / repeats))
+    return rows
 
 
 def _child(config: str, device: str, opts: dict, queue) -> None:
@@ -98,7 +146,7 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
             conf = dict(default_conf if config == "default" else small_conf, feat_dim=bb.dim)
             torch.manual_seed(0)
             est = PoseEstimator(COG(conf), bb, device=device, pipeline=opts["pipeline"])
-        q, r = _views(opts["views"])
+        q, r = _views(opts["views"], opts.get("bop_pair"))
         n_params = sum(p.numel() for p in est.model.parameters())
         base = _rss_mib()
         if device == "cuda":
@@ -131,6 +179,8 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
             out["batched_network_pairs_per_s"] = len(pairs) / sum(
                 x.timings["features"] + x.timings["coarse"] + x.timings["fine"] for x in res
             )
+        if opts.get("profile"):
+            out["profile"] = profile_pair(est, q, r, opts["repeats"])
         queue.put(out)
     except Exception as exc:  # report any failure of this configuration as a table row
         queue.put({"config": config, "device": device, "error": f"{type(exc).__name__}: {exc}"})
@@ -147,13 +197,17 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-size", type=int, default=32, help="batched GPU throughput run")
     ap.add_argument("--views", nargs=2, default=None, metavar=("QUERY_DIR", "REFERENCE_DIR"))
     ap.add_argument("--pipeline", choices=["full", "paper"], default="full", help="estimator pipeline")
+    ap.add_argument("--bop-pair", nargs=2, default=None, metavar=("BOP_ROOT", "INDEX"),
+                    help="time the INDEX-th cross-scene pair of a BOP dataset (e.g. ../shared/data/ycbv_real 0)")
+    ap.add_argument("--profile", action="store_true", help="also print where the time goes, stage by stage")
     args = ap.parse_args(argv)
     import torch
 
     devices = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     opts = {
         "backbone": args.backbone, "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads,
-        "batch_size": args.batch_size, "views": args.views, "pipeline": args.pipeline,
+        "batch_size": args.batch_size, "views": args.views, "pipeline": args.pipeline, "bop_pair": args.bop_pair,
+        "profile": args.profile,
     }  # fmt: skip
     ctx = mp.get_context("spawn")
     results = []
@@ -191,6 +245,11 @@ def main(argv=None) -> int:
             f"{r['config']:8} {r['device']:6} {r['params']:9d} {ms} {1000 * r['min']['total']:8.1f}ms "
             f"{r['base_mib']:7.0f}Mi {r['peak_mib']:7.0f}Mi {gpu} {bat:>10}"
         )
+    for r in results:
+        if r.get("profile"):
+            print(f"\nprofile, {r['config']} on {r['device']} (seconds per pair inside each part; parts nest):")
+            for label, sec in r["profile"]:
+                print(f"  {label:46} {1000 * sec:8.1f} ms")
     print("\ntargets: CPU total <= 1000 ms, RSS peak <= 2048 MiB; GPU total <= 50 ms, batched >= 100 pairs/s")
     return 0
 

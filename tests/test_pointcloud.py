@@ -63,6 +63,22 @@ def test_fps_properties():
     assert idx_r.shape == (3, 32)
 
 
+def test_farthest_point_sample_is_the_greedy_definition():
+    """Each pick is the valid point farthest from the picks before it (first maximum on ties), the first the first
+    valid point: checked against a direct implementation of that definition, with and without invalid points."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 300, 3, generator=g) * 100
+    valid = torch.rand(2, 300, generator=g) > 0.2
+    got = farthest_point_sample(x, 40, valid=valid)
+    for b in range(2):
+        pts, ok = x[b].double(), valid[b]
+        picks = [int(torch.nonzero(ok)[0])]
+        for _ in range(39):
+            d = torch.cdist(pts, pts[picks]).min(1).values.masked_fill(~ok, -1.0)
+            picks.append(int(d.argmax()))
+        assert got[b].tolist() == picks
+
+
 def test_random_subsample_pads_with_validity():
     pts = torch.arange(30, dtype=torch.float32).reshape(10, 3)
     s = random_subsample(pts, 4, generator=torch.Generator().manual_seed(0))

@@ -15,11 +15,12 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from cogpose.geometry.transforms import axis_angle_to_matrix
 
-__all__ = ["estimate_normals", "icp_point_to_plane", "ICPResult"]
+__all__ = ["estimate_normals", "icp_point_to_plane", "ICPResult", "NearestNeighbours"]
 
 
 class ICPResult(NamedTuple):
@@ -29,7 +30,7 @@ class ICPResult(NamedTuple):
     rmse: torch.Tensor  # [B] point-to-plane RMS over those points
 
 
-class _NearestNeighbours:
+class NearestNeighbours:
     """Nearest valid target point of query points, for a fixed batch of targets ``y [B, M, 3]``.
 
     On the CPU with scipy installed a k-d tree per target is built once and queried at every ICP iteration
@@ -52,12 +53,17 @@ class _NearestNeighbours:
                     self.trees.append(cKDTree(y[b, keep].double().numpy()))
                     self.maps.append(keep)
 
-    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x [B, N, 3]`` -> (distance ``[B, N]``, index into y ``[B, N]``)."""
+    def __call__(self, x: torch.Tensor, upper: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x [B, N, 3]`` -> (distance ``[B, N]``, index into y ``[B, N]``). ``upper``: only neighbours closer
+        than this matter (the k-d tree then stops early: the distance of a point without one is ``inf`` and its
+        index arbitrary; the brute-force path returns the true distance, which is larger)."""
         if self.trees is not None:
             ds, ids = [], []
+            bound = float("inf") if upper is None else float(upper)
             for b, tree in enumerate(self.trees):
-                d, i = tree.query(x[b].detach().double().numpy(), k=1)
+                d, i = tree.query(x[b].detach().double().numpy(), k=1, distance_upper_bound=bound,
+                                  workers=torch.get_num_threads() if x.shape[1] > 4096 else 1)
+                i = np.minimum(i, tree.n - 1)  # misses get index n
                 ds.append(torch.from_numpy(d))
                 ids.append(self.maps[b][torch.from_numpy(i).long()])
             return torch.stack(ds).to(x.dtype), torch.stack(ids)
@@ -120,12 +126,12 @@ def icp_point_to_plane(
     gmin = gmax / 4 if min_dist is None else torch.as_tensor(min_dist, dtype=torch.float64, device=dev).expand(B)
     inl = torch.zeros(B, dtype=torch.float64, device=dev)
     rmse = torch.zeros(B, dtype=torch.float64, device=dev)
-    nn = _NearestNeighbours(dst.float(), dst_valid)
+    nn = NearestNeighbours(dst.float(), dst_valid)
     for it in range(int(iters)):
         a = it / max(int(iters) - 1, 1)
         gate = gmax * (gmin / gmax) ** a  # [B]
         x = x0 @ R.transpose(-1, -2) + t[:, None]
-        dist, j = nn(x.float())
+        dist, j = nn(x.float(), upper=float(gate.max()))  # pairs beyond the gate are dropped below anyway
         yj = torch.gather(y, 1, j[..., None].expand(-1, -1, 3))
         nj = torch.gather(ny, 1, j[..., None].expand(-1, -1, 3))
         r = ((x - yj) * nj).sum(-1)  # [B, N]

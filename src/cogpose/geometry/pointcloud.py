@@ -115,6 +115,11 @@ def farthest_point_sample(
         cur = torch.where(valid, r, torch.full_like(r, -1.0)).argmax(-1)
     else:
         cur = valid.to(torch.int8).argmax(-1)  # first valid point
+    if dev.type == "cpu":
+        # the same loop in numpy: k tiny steps, where torch's per-op overhead is most of the time (~10x slower at
+        # 1024 points); the arithmetic (float32, the same order) and the first-maximum argmax are the same
+        idx = torch.from_numpy(_fps_numpy(pts.numpy(), dist.numpy(), valid.numpy(), cur.numpy(), k))
+        return idx[0] if squeeze else idx
     ar = torch.arange(B, device=dev)
     for i in range(k):
         idx[:, i] = cur
@@ -122,6 +127,23 @@ def farthest_point_sample(
         dist = torch.where(valid, torch.minimum(dist, d), dist)
         cur = dist.argmax(-1)
     return idx[0] if squeeze else idx
+
+
+def _fps_numpy(pts: np.ndarray, dist: np.ndarray, valid: np.ndarray, cur: np.ndarray, k: int) -> np.ndarray:
+    """:func:`farthest_point_sample`'s loop for ``pts [B, N, 3]`` float32 from the start indices ``cur [B]``
+    (``dist``: inf on valid points, -1 on invalid ones, which ``minimum`` keeps)."""
+    B = pts.shape[0]
+    idx = np.empty((B, k), dtype=np.int64)
+    for b in range(B):
+        x, y, z = (np.ascontiguousarray(pts[b, :, c]) for c in range(3))
+        db = dist[b].copy()
+        c = int(cur[b])
+        for i in range(k):
+            idx[b, i] = c
+            dx, dy, dz = x - x[c], y - y[c], z - z[c]
+            np.minimum(db, dx * dx + dy * dy + dz * dz, out=db)
+            c = int(db.argmax())
+    return idx
 
 
 class Subsample(NamedTuple):

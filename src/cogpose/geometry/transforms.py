@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 from cogpose.geometry._compat import numpy_compatible
@@ -65,7 +66,8 @@ def _check_T(T: torch.Tensor) -> None:
 def make_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``R [..., 3, 3]``, ``t [..., 3]`` -> ``T [..., 4, 4]``."""
     _check_rt(R, t)
-    batch = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    # numpy's broadcast_shapes: torch's imports torch.fx's symbolic shapes on first use (~1 s at a cold start)
+    batch = np.broadcast_shapes(tuple(R.shape[:-2]), tuple(t.shape[:-1]))
     T = torch.zeros(*batch, 4, 4, dtype=R.dtype, device=R.device)
     T[..., :3, :3] = R
     T[..., :3, 3] = t.to(R.dtype)

@@ -245,9 +245,11 @@ def nearest_surface(depth: Any, window: int, device: torch.device | str) -> torc
     d = torch.as_tensor(np.asarray(depth), dtype=torch.float32, device=device)
     if window <= 1:
         return d
-    big = torch.where(d > 0, d, torch.full_like(d, float("inf")))
-    m = -torch.nn.functional.max_pool2d(-big[None, None], window, stride=1, padding=window // 2)[0, 0]
-    m = m[: d.shape[0], : d.shape[1]]
+    big = torch.where(d > 0, d, torch.full_like(d, float("inf")))[None, None]
+    p = window // 2  # a min filter is separable: rows, then columns (the same values, fewer comparisons)
+    m = -torch.nn.functional.max_pool2d(-big, (1, window), stride=1, padding=(0, p))
+    m = -torch.nn.functional.max_pool2d(-m, (window, 1), stride=1, padding=(p, 0))
+    m = m[0, 0, : d.shape[0], : d.shape[1]]
     return torch.where(torch.isfinite(m), m, torch.zeros_like(m))
 
 
@@ -276,11 +278,16 @@ def score_hypotheses(
     Returns:
         ``[H]`` scores.
     """
+    from cogpose.geometry.icp import NearestNeighbours
+
+    H = R.shape[0]
     Xp = P @ R.transpose(-1, -2) + t[:, None]  # query points in the reference camera [H, N, 3]
-    d_pq, j = torch.cdist(Xp, Q[None].expand(R.shape[0], -1, -1)).min(-1)  # [H, N]
     # reference points in the query camera: x_q = R^T (x_r - t)
     Xq = (Q[None] - t[:, None]) @ R
-    d_qp, i = torch.cdist(Xq, P[None].expand(R.shape[0], -1, -1)).min(-1)  # [H, M]
+    # every hypothesis's points against one fixed cloud: one k-d tree query on the CPU, chunked cdist elsewhere
+    # (only neighbours within tau count: the match's appearance enters the score only for inliers)
+    d_pq, j = (v.view(H, -1) for v in NearestNeighbours(Q[None], None)(Xp.reshape(1, -1, 3), float(tau)))  # [H, N]
+    d_qp, i = (v.view(H, -1) for v in NearestNeighbours(P[None], None)(Xq.reshape(1, -1, 3), float(tau)))  # [H, M]
     in_p = (d_pq < tau).float()
     in_q = (d_qp < tau).float()
     if F_p is not None and F_q is not None:

@@ -45,7 +45,9 @@ from cogpose.eval.wide import (
     cross_scene_pairs,
     paired_comparison,
     load_shard_views,
+    overlap_summary,
     plot_error_vs_rotation,
+    view_overlap,
     select_binned_pairs,
     symmetric_rotation_error,
     synth_symmetries,
@@ -94,7 +96,7 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
                 continue
             q, r = p["query"], p["reference"]
             t0 = time.perf_counter()
-            status, score, alts = "ok", None, []
+            status, score, alts, res = "ok", None, [], None
             try:
                 res = method.estimate(q, r)
                 T, score = np.asarray(res.T, dtype=np.float64), float(res.score)
@@ -110,6 +112,10 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
                 rot, pos = 180.0, float("inf")
             rec = {"id": p["id"], "bin": p["bin"], "rotation_deg": p["rotation_deg"], "rot_err_deg": rot,
                    "pos_err_mm": pos, "time_s": dt, "status": status, "obj_id": p["obj_id"], "score": score}  # fmt: skip
+            if p.get("gt_overlap") is not None:
+                rec["gt_overlap"] = p["gt_overlap"]
+            if hasattr(res, "ambiguous") and status == "ok":  # the flag and its evidence (cogpose.inference.ambiguity)
+                rec["ambiguous"], rec["ambiguity"] = bool(res.ambiguous), res.ambiguity
             if alts:  # the rotation error of each reported alternative (the first is the returned pose)
                 rec["alt_rot_err_deg"] = [symmetric_rotation_error((A @ r.pose)[:3, :3], q.pose[:3, :3], p["sym_R"])
                                           for A in alts]  # fmt: skip
@@ -157,6 +163,23 @@ def paired_table(first: str, first_recs: list[dict], others: dict[str, list[dict
     return lines
 
 
+def overlap_table(records_by_method: dict[str, list[dict]]) -> list[str]:
+    """Markdown rows by GT shared surface (:func:`cogpose.eval.wide.overlap_summary`): per method and bin, pairs
+    under 10 deg with the returned pose / with any of the top 3 alternatives, and the pairs flagged ambiguous."""
+    lines = ["| method | " + " | ".join(f"shared {lab}: <10 top 1 / top 3 / flagged" for lab in
+                                        ["0.0-0.1", "0.1-0.3", "0.3-0.6", "0.6-1.0"]) + " | flagged among pairs under 10 deg |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for name, recs in records_by_method.items():
+        rows = {r["bin"]: r for r in overlap_summary(recs)}
+        if "all" not in rows or not any(r.get("ambiguous") is not None for r in recs):
+            continue
+        cells = [f"{r['top1']} / {r['topk']} / {r['flagged']} of {r['pairs']}" if (r := rows.get(lab)) else "-"
+                 for lab in ["0.0-0.1", "0.1-0.3", "0.3-0.6", "0.6-1.0"]]  # fmt: skip
+        a = rows["all"]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {a['flagged_solved']} of {a['solved']} |")
+    return lines if len(lines) > 2 else []
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--shards", nargs="+", default=["data/wide/val"])
@@ -167,6 +190,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default="out/wide")
     ap.add_argument("--bins", default="", help="only these bins, e.g. 0-30,30-60 (the same pairs as in the full run)")
+    ap.add_argument("--opposite", type=int, default=0, metavar="N",
+                    help="also N pairs per held-out mesh seen from opposite sides and N from 20-60 deg apart "
+                         "(cogpose.eval.opposite: the pairs one reference cannot decide, for the ambiguous flag)")
+    ap.add_argument("--procedural", type=int, default=0, metavar="K",
+                    help="with --opposite: also K held-out procedural objects whose texture has no symmetry")
     ap.add_argument("--fresh", action="store_true", help="discard the per-pair records of an earlier run")
     ap.add_argument("--ycbv-seeds", type=int, default=1,
                     help="run the cross-scene pairs with sampling seeds 0..N-1 (method option seed=s) and report the "
@@ -192,6 +220,23 @@ def main() -> None:
             raise SystemExit(f"--bins: unknown bin(s) {unknown}; the bins are {bins}")
         pairs = [p for p in pairs if p["bin"] in wanted]
         bins = wanted
+    from tqdm import tqdm
+
+    for p in tqdm(pairs, desc="GT shared surface", unit="pair", leave=False, disable=None):
+        p["gt_overlap"] = view_overlap(p["query"], p["reference"])
+    opp: list[dict] = []
+    if args.opposite:  # the pairs one reference cannot decide and their decidable twins (cogpose.eval.opposite)
+        from cogpose.eval.opposite import opposite_view_pairs
+
+        opp = opposite_view_pairs(args.shards[0], per_object=args.opposite, seed=args.seed)
+        if args.procedural:  # objects whose texture has no symmetry (cogpose.eval.opposite.procedural_objects)
+            from cogpose.eval.opposite import procedural_objects
+
+            opp += opposite_view_pairs(objects=procedural_objects(args.procedural), per_object=args.opposite,
+                                       seed=args.seed + 1)  # fmt: skip
+        for p in tqdm(opp, desc="GT shared surface (opposite views)", unit="pair", leave=False, disable=None):
+            p["gt_overlap"] = view_overlap(p["query"], p["reference"])
+        print(f"{len(opp)} opposite / near view pairs ({args.opposite} per mesh)", flush=True)
     counts = {b: sum(1 for p in pairs if p["bin"] == b) for b in bins}
     sym_objs = [names[o] for o, R in syms.items() if len(R) > 1 and o not in degenerate]
     head = (f"{len(pairs)} held-out synthetic pairs of {len({p['obj_id'] for p in pairs})} unseen meshes "
@@ -204,6 +249,7 @@ def main() -> None:
         cross = cross_scene_pairs(args.ycbv)
         for p in cross:
             p["id"] = "ycbv:" + p["label"]
+            p["gt_overlap"] = view_overlap(p["query"], p["reference"])
         print(f"{len(cross)} cross-scene pairs of {args.ycbv}", flush=True)
 
     results: dict[str, dict] = {}
@@ -218,6 +264,7 @@ def main() -> None:
         if args.fresh and rec_file.exists():
             rec_file.unlink()
         recs = run_method(method, pairs, rec_file, f"{label} synthetic")
+        ro = run_method(method, opp, rec_file, f"{label} opposite views") if opp else []
         rc = run_method(method, cross, rec_file, f"{label} ycbv") if cross else []
         rc_seeds = list(rc)
         for seed in range(1, max(int(args.ycbv_seeds), 1)) if cross else []:
@@ -225,7 +272,7 @@ def main() -> None:
             tagged = [{**p, "id": f"{p['id']}#seed{seed}"} for p in cross]
             rc_seeds += run_method(m_s, tagged, rec_file, f"{label} ycbv seed {seed}")
         rows = bin_summary(recs)
-        results[label] = {"rows": rows, "records": recs, "ycbv_cross": rc, "ycbv_seeds": rc_seeds}
+        results[label] = {"rows": rows, "records": recs, "ycbv_cross": rc, "ycbv_seeds": rc_seeds, "opposite": ro}
         if recs:  # (--per-bin 0: only the cross-scene pairs)
             a = rows[-1]
             print(f"  {label}: all bins median {a['median_rot_deg']:.1f} deg, <10 deg {a['under_10']:.2f}, "
@@ -256,18 +303,32 @@ def main() -> None:
                   "`benchmarks/compare_wide.py` pools several draws).", ""]  # fmt: skip
         lines += paired_table(first, results[first]["records"],
                               {k: v["records"] for k, v in results.items() if k != first}, bins)  # fmt: skip
+    amb = overlap_table({k: v["records"] for k, v in results.items()})
+    if opp:
+        extra = overlap_table({f"{k}, opposite / near views": v["opposite"] for k, v in results.items()})
+        amb = amb + extra[2:] if amb else extra
+    if amb:
+        lines += ["", "By GT shared surface (the mean share of each view's points the other view has within 5 % of the "
+                  "extent under the GT pose, no symmetries: the same surface points; `cogpose.eval.wide.view_overlap`): "
+                  "pairs under 10 deg (symmetry-aware) with the returned pose / with any of the top 3 alternatives / "
+                  "flagged ambiguous (`cogpose.inference.ambiguity`), of the bin's pairs"
+                  + ("; with --opposite also the pairs of `cogpose.eval.opposite`" if opp else "") + ".", ""] + amb
+        print("\n".join(amb), flush=True)
     if cross:
-        lines += ["", f"Cross-scene pairs of `{args.ycbv}` (rotation error in deg, symmetry-aware; BOP symmetries):", ""]
-        lines += ["| pair (scene/image/gt query <- reference) | object | GT rotation | overlap | "
-                  + " | ".join(results) + " |", "|---|---|---|---|" + "---|" * len(results)]  # fmt: skip
+        lines += ["", f"Cross-scene pairs of `{args.ycbv}` (rotation error in deg, symmetry-aware; BOP symmetries; "
+                  "\"amb\": flagged ambiguous; overlap: the query's share, shared: `view_overlap`):", ""]
+        lines += ["| pair (scene/image/gt query <- reference) | object | GT rotation | overlap | shared | "
+                  + " | ".join(results) + " |", "|---|---|---|---|---|" + "---|" * len(results)]  # fmt: skip
         for i, p in enumerate(cross):
-            cells = [f"{results[m]['ycbv_cross'][i]['rot_err_deg']:.1f}" for m in results]
+            recs_i = [results[m]["ycbv_cross"][i] for m in results]
+            cells = [f"{r['rot_err_deg']:.1f}" + (" amb" if r.get("ambiguous") else "") for r in recs_i]
             ov = "-" if p["overlap"] is None else f"{p['overlap']:.2f}"
-            lines.append(f"| {p['label']} | {p['obj_id']} | {p['rotation_deg']:.1f} | {ov} | " + " | ".join(cells) + " |")
-        lines.append("| **pairs under 15 deg** | | | | " + " | ".join(
+            lines.append(f"| {p['label']} | {p['obj_id']} | {p['rotation_deg']:.1f} | {ov} | {p['gt_overlap']:.2f} | "
+                         + " | ".join(cells) + " |")  # fmt: skip
+        lines.append("| **pairs under 15 deg** | | | | | " + " | ".join(
             str(sum(r["rot_err_deg"] < 15 for r in results[m]["ycbv_cross"])) for m in results) + " |")
         if int(args.ycbv_seeds) > 1:
-            lines.append(f"| **over sampling seeds 0-{int(args.ycbv_seeds) - 1}** | | | | " + " | ".join(
+            lines.append(f"| **over sampling seeds 0-{int(args.ycbv_seeds) - 1}** | | | | | " + " | ".join(
                 f"{sum(r['rot_err_deg'] < 15 for r in results[m]['ycbv_seeds'])} of {len(results[m]['ycbv_seeds'])}"
                 for m in results) + " |")  # fmt: skip
     lines += ["", f"Command: `{cmd}`", ""]

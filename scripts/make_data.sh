@@ -6,6 +6,9 @@
 #   data/wide/hard   only with HARD=1: the hard split of the yardstick, the same 11 held-out meshes at 0.6 x their
 #                    size among up to 8 distractors, occluders in 90 % of the images (small, occluded masks; the
 #                    can and the boxes are shape-symmetric but textured); 264 images, ~5 CPU minutes + caching
+#   data/wide/side   only with SIDE=1: the same 11 held-out meshes seen from the side (camera elevation 3-20 deg),
+#                    so that views from opposite azimuths share little surface: the pairs one reference cannot
+#                    decide, on which the estimator's ambiguous flag is calibrated; 264 images, ~5 CPU minutes
 #   data/wide/train2 only with TRAIN2=1: 1376 more views of the same meshes, another seed, for the tried recipe
 #                    configs/train_cpu_wide_more.yaml (not part of the shipped checkpoint; 7.5 minutes with
 #                    --workers 2, 3 minutes of caching)
@@ -24,6 +27,10 @@ if [ "${TRAIN2:-0}" = 1 ]; then
     $PY -m cogpose synth --meshes $M --split train --out data/wide/train2 --num-images 1376 --views-per-object 16 \
         --views-per-scene 8 --images-per-shard 96 --seed 22 --workers 2
     $PY -m cogpose cache-views data/wide/train2
+fi
+if [ "${SIDE:-0}" = 1 ]; then
+    $PY -m cogpose synth --meshes $M --split val --out data/wide/side --num-images 264 --views-per-object 24 \
+        --views-per-scene 12 --images-per-shard 48 --seed 13 --elevation 3,20 ${SYNTH_WORKERS:+--workers $SYNTH_WORKERS}
 fi
 if [ "${HARD:-0}" = 1 ]; then
     $PY -m cogpose synth --meshes $M --split val --out data/wide/hard --num-images 264 --views-per-object 24 \

@@ -49,6 +49,11 @@ def test_bin_rows_assign_pairs_to_bins():
     assert rows["30-60"]["under_10"] == 0.0 and rows["30-60"]["under_30"] == 1.0
     orows = {r["bin"]: r for r in bin_rows("m", recs, "overlap", OVERLAP_BINS)}
     assert [orows[b]["n_pairs"] for b in ("<0.3", "0.3-0.6", ">0.6")] == [2, 1, 2]
+    # the flag's rate and "any of the top 3 alternatives under 10 deg" per bin
+    recs[2].update(ambiguous=True, alt_rot_err_sym_deg=[50.0, 4.0, 90.0])
+    orows = {r["bin"]: r for r in bin_rows("m", recs, "overlap", OVERLAP_BINS)}
+    assert orows["<0.3"]["flagged"] == 0.5 and orows["<0.3"]["under_10"] == 0.0 and orows["<0.3"]["top3_under_10"] == 0.5
+    assert orows[">0.6"]["flagged"] == 0.0 and orows[">0.6"]["top3_under_10"] == 1.0
 
 
 def test_runtime_plot_written(tmp_path):

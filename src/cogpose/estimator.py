@@ -26,6 +26,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
+from cogpose.data.validation import check_view
 from cogpose.device import resolve_device
 from cogpose.errors import InputError
 from cogpose.inference.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION,  # noqa: F401 (re-exported)
@@ -47,14 +48,6 @@ PIPELINES = ("full", "paper")
 #: keyword arguments of :meth:`PoseEstimator.from_pretrained` that configure the estimator, not the model
 _ESTIMATOR_KEYS = ("n_fine", "n_coarse", "image_size", "seed", "refine_iters", "autocast", "backbone_opts", "name",
                    "pipeline", "post")
-
-
-def _check_view(view: Any, default_name: str) -> None:
-    name = getattr(view, "name", "") or default_name
-    if not all(hasattr(view, attr) for attr in ("rgb", "depth", "K", "mask")):
-        raise InputError(f"{name}: expected an RGBDView, got {type(view).__name__}")
-    if hasattr(view, "validate"):
-        view.validate()
 
 
 class PoseEstimator:
@@ -161,8 +154,8 @@ class PoseEstimator:
         """One pair's network input (sampled points, crops; the dense clouds when the post-processing uses them)."""
         from cogpose.data.sampling import make_pair_sample
 
-        _check_view(query, "query")
-        _check_view(reference, "reference")
+        check_view(query, "query")
+        check_view(reference, "reference")
         gen = torch.Generator().manual_seed(self.seed)
         sample = make_pair_sample(query, reference, self.n_fine, self.n_coarse, self.image_size, generator=gen)
         if self.post.needs_dense:
@@ -179,7 +172,8 @@ class PoseEstimator:
         for b in range(len(R_rq)):
             if float(s_ref[b]) > float(scores[b]):
                 R_rq[b], t_rq[b], scores[b] = R_ref[b], t_ref[b], s_ref[b]
-                info[b] = {**info_ref[b], "hypothesis": f"{info[b]['hypothesis']}>{info_ref[b]['hypothesis']}"}
+                info[b] = {**info_ref[b], "hypothesis": f"{info[b]['hypothesis']}>{info_ref[b]['hypothesis']}",
+                           "alternatives": info[b]["alternatives"]}  # the first pass's (its winner is replaced)
         return R_rq, t_rq, scores, info
 
     @torch.inference_mode()
@@ -225,8 +219,8 @@ class PoseEstimator:
                    "fine": (t2 - marks.get("coarse", t1)) / B, "post": (marks["post"] - t2) / B}  # fmt: skip
         timings["total"] = sum(timings.values())
         R_rq, t_rq, scores, post_info = chosen
-        return results_from_outputs(out, batch, R_rq, t_rq, scores, post_info, timings, device=str(dev),
-                                    pipeline=self.pipeline)  # fmt: skip
+        return results_from_outputs(out, batch, R_rq, t_rq, scores, post_info, timings, post=self.post,
+                                    appearance=self.postprocessor.appearance, device=str(dev), pipeline=self.pipeline)
 
     # ------------------------------------------------------------------ public calls
     def estimate(self, query: Any, reference: Any) -> PoseResult:

@@ -158,6 +158,10 @@ def run(args: argparse.Namespace) -> int:
         lines.append(f"alternatives: {len(alt)} other distinct poses, scores "
                      + " / ".join(f"{a['score']:.3f}" for a in alt) + ", "
                      + " / ".join(f"{a['rotation_from_returned_deg']:.0f}" for a in alt) + " deg from this one")
+    if doc["ambiguous"]:
+        from cogpose.inference.ambiguity import REMEDY
+
+        lines.append(f"ambiguous: {doc['ambiguity']['reason']}; one reference may not decide this pair: {REMEDY}")
     if "ground_truth" in doc:
         gt = doc["ground_truth"]
         lines.append(f"error vs GT: rotation {gt['rotation_error_deg']:.2f} deg, translation {gt['translation_error_mm']:.1f} mm")

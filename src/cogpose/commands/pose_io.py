@@ -191,6 +191,8 @@ def build_result_json(query: Any, reference: Any, result: Any, estimator: Any, d
         "T_query_reference": T.tolist(),
         "score": float(result.score),
         "alternatives": alternatives_json(result),
+        "ambiguous": bool(getattr(result, "ambiguous", False)),
+        "ambiguity": to_jsonable(getattr(result, "ambiguity", None) or {}),
         "overlap": overlap_fraction(result.conf_query),
         "num_points": {"query": int(len(result.points_query)), "reference": int(len(result.points_reference))},
         "sampling": {"n_fine": getattr(estimator, "n_fine", None), "n_coarse": getattr(estimator, "n_coarse", None)},

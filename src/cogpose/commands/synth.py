@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra scale applied after unit conversion (MegaPose uses 0.1 for ShapeNet)")
     parser.add_argument("--max-distractors", type=int, default=4)
     parser.add_argument("--occluder-prob", type=float, default=0.5)
+    parser.add_argument("--elevation", default="10,80", metavar="LO,HI",
+                        help="camera elevation range over the table in deg (default 10,80); low values, e.g. 5,20, "
+                             "see objects from the side, so that views from opposite azimuths share little surface")
     parser.add_argument("--depth-noise", type=float, default=1.0, help="sensor depth noise strength (0 = exact)")
     parser.add_argument("--mask-noise", type=float, default=0.5,
                         help="probability that a written visible mask is perturbed like a segmenter's output")
@@ -48,6 +51,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1,
                         help="processes rendering shards in parallel (output identical for any value)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _pair(text: str, flag: str) -> tuple[float, float]:
+    from cogpose.errors import InputError
+
+    try:
+        lo, hi = (float(x) for x in str(text).split(","))
+    except ValueError as exc:
+        raise InputError(f"{flag}: expected LO,HI (two numbers), got {text!r}") from exc
+    return lo, hi
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
         mesh_units=args.mesh_units, mesh_scale=args.mesh_scale, max_distractors=args.max_distractors,
         occluder_prob=args.occluder_prob, depth_noise=args.depth_noise, mask_noise=args.mask_noise,
         colour_jitter=args.colour_jitter, image_format=args.image_format,
+        elevation_deg=_pair(args.elevation, "--elevation"),
     )
     report = generate(conf, progress=not args.no_progress, workers=args.workers)
     print(json.dumps({"out": args.out, **{k: (round(v, 2) if isinstance(v, float) else v) for k, v in report.items()}}))

@@ -13,7 +13,17 @@ import numpy as np
 
 from cogpose.errors import InputError
 
-__all__ = ["check_intrinsics", "check_pose", "parse_pose", "load_pose_file"]
+__all__ = ["check_intrinsics", "check_pose", "parse_pose", "load_pose_file", "check_view"]
+
+
+def check_view(view: Any, default_name: str) -> None:
+    """Raise :class:`InputError` unless ``view`` is an :class:`~cogpose.data.views.RGBDView`-like object whose
+    ``validate()`` passes (errors name the view, or ``default_name`` when it has no name)."""
+    name = getattr(view, "name", "") or default_name
+    if not all(hasattr(view, attr) for attr in ("rgb", "depth", "K", "mask")):
+        raise InputError(f"{name}: expected an RGBDView, got {type(view).__name__}")
+    if hasattr(view, "validate"):
+        view.validate()
 
 
 def check_intrinsics(K: Any, name: str = "K") -> np.ndarray:

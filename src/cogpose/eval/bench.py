@@ -12,7 +12,10 @@ Columns (all from the same run on the same machine):
   VSD only when every target image has depth.
 * ``rot. err. median``: median over the pairs of the symmetry-aware rotation error of the query object pose,
   ``min_S angle(R_est, R_gt S)`` over the model's ``models_info`` symmetries (failed pairs count as 180 deg);
-  ``<10 deg`` / ``<30 deg``: fraction of pairs under that error.
+  ``<10 deg`` / ``<30 deg``: fraction of pairs under that error; ``any of top 3 <10 deg``: fraction of pairs
+  where one of the first three ``PoseResult.alternatives`` is under 10 deg (the returned pose for methods without
+  alternatives); ``flagged ambiguous``: fraction of pairs the method flags ``ambiguous``
+  (:mod:`cogpose.inference.ambiguity`).
 * ``time/pair``: mean wall-clock seconds of ``method.estimate`` per pair (views already loaded).
 * Binned tables (by the pair's GT relative rotation 0-30, 30-60, 60-90, >90 deg, and by its GT overlap ratio
   <0.3, 0.3-0.6, >0.6): the same accuracy columns over the pairs of each bin. There the AR columns are per-pair
@@ -72,6 +75,11 @@ def _pair_accuracy(records: Sequence[dict]) -> dict:
     out["rot_err_median"] = float(np.median(errs)) if len(errs) else None
     out["under_10"] = float(np.mean(errs < 10.0)) if len(errs) else None
     out["under_30"] = float(np.mean(errs < 30.0)) if len(errs) else None
+    # the ambiguous flag (cogpose.inference.ambiguity) and whether any of the top 3 alternatives is right
+    out["flagged"] = float(np.mean([bool(r.get("ambiguous")) for r in records])) if len(errs) else None
+    top3 = [min(r["alt_rot_err_sym_deg"][:3]) < 10.0 if r.get("alt_rot_err_sym_deg") else e < 10.0
+            for r, e in zip(records, errs)]  # fmt: skip
+    out["top3_under_10"] = float(np.mean(top3)) if len(errs) else None
     return out
 
 
@@ -115,12 +123,14 @@ def _fmt(x: Any, pct: bool = False, nd: int = 1) -> str:
 
 def _md_rows(rows: Sequence[dict], with_bin: bool) -> list[str]:
     head = ["method"] + (["bin"] if with_bin else []) + ["pairs", "failed", "AR VSD", "AR MSSD", "AR MSPD", "AR",
-                                                          "rot. err. median [deg]", "<10 deg", "<30 deg", "time/pair [s]"]  # fmt: skip
+                                                          "rot. err. median [deg]", "<10 deg", "<30 deg",
+                                                          "any of top 3 <10 deg", "flagged ambiguous", "time/pair [s]"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|---|" + ("---|" if with_bin else "") + "---:|" * (len(head) - 1 - with_bin)]
     for r in rows:
         cells = [r["method"]] + ([r["bin"]] if with_bin else []) + [str(r["n_pairs"]), str(r["n_failed"])]
         cells += [_fmt(r.get(c), pct=True) for c in _COLS]
         cells += [_fmt(r.get("rot_err_median")), _fmt(r.get("under_10"), pct=True), _fmt(r.get("under_30"), pct=True),
+                  _fmt(r.get("top3_under_10"), pct=True), _fmt(r.get("flagged"), pct=True),
                   _fmt(r.get("time_per_pair"), nd=3)]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     return lines

@@ -309,6 +309,8 @@ def _estimate_pair(ctx: _Context, method: Any, pair: Any, predicts_conf: bool, p
         "gt_rotation_deg": pair.rotation_deg, "viewpoint_deg": pair.viewpoint_deg,
         "overlap": pair.overlap, "overlap_reference": pair.overlap_reference, "fallback": bool(pair.fallback),
         "timings": {k: float(v) for k, v in (getattr(res, "timings", None) or {}).items() if _scalar(v) is not None},
+        "ambiguous": bool(getattr(res, "ambiguous", False)),
+        "ambiguity_reason": (getattr(res, "ambiguity", None) or {}).get("reason"),
         **det_info,
     }  # fmt: skip
     extra = getattr(res, "extra", None) or {}
@@ -323,6 +325,11 @@ def _estimate_pair(ctx: _Context, method: Any, pair: Any, predicts_conf: bool, p
         R_sym = qv.pose[:3, :3] @ ctx.sym_rotations(obj_id)
         errs = rotation_error_deg(np.broadcast_to(T_q_model[:3, :3], R_sym.shape).copy(), R_sym)
         rec["rot_err_sym_deg"] = float(np.min(errs))
+        alts = getattr(res, "alternatives", None) or []
+        if alts:  # each alternative's symmetry-aware error (the first is the returned pose): is the truth among them?
+            rec["alt_rot_err_sym_deg"] = [float(np.min(rotation_error_deg(np.broadcast_to(
+                compose_query_pose(np.asarray(a["T"], dtype=np.float64), rv.pose)[:3, :3], R_sym.shape).copy(), R_sym)))
+                for a in alts]  # fmt: skip
         pq, pr = _array(getattr(res, "points_query", None)), _array(getattr(res, "points_reference", None))
         cq, cr = _array(getattr(res, "conf_query", None)), _array(getattr(res, "conf_reference", None))
         diam = ctx.diameter(obj_id)

@@ -13,6 +13,9 @@ from another video brings (typically 60-180 deg). This module holds the pieces o
 * :func:`synth_symmetries` gives those symmetries for every object of a ``cogpose synth`` folder, and
   :func:`cross_scene_pairs` the real pairs of a BOP dataset whose reference is in another scene;
 * :func:`bin_summary` and :func:`plot_error_vs_rotation` give the per-bin table and the picture;
+* :func:`view_overlap` measures the GT shared surface of a pair (symmetry-aware) and :func:`overlap_summary` gives
+  the table by shared surface: how often the right pose is the top one / among the top 3, and how often the
+  estimator flags the pair as ambiguous (:mod:`cogpose.inference.ambiguity`);
 * :func:`pool_records` and :func:`paired_comparison` compare two methods pair by pair (over one draw or several
   pooled), with an exact sign test on the pairs only one of them solves: whether "A beats B in a bin" is more
   than the luck of 40 pairs.
@@ -47,6 +50,10 @@ __all__ = [
     "synth_symmetries",
     "cross_scene_pairs",
     "bin_summary",
+    "OVERLAP_BINS",
+    "view_overlap",
+    "overlap_label",
+    "overlap_summary",
     "pool_records",
     "sign_test_p",
     "paired_comparison",
@@ -318,6 +325,72 @@ def bin_summary(records: Sequence[Mapping[str, Any]], bins: Sequence[tuple[float
             "bin": lab, "pairs": len(rs), "median_rot_deg": float(np.median(e)),
             "under_10": float((e < 10).mean()), "under_30": float((e < 30).mean()),
             "median_pos_mm": float(np.median(p)), "time_s": float(np.mean([r["time_s"] for r in rs])),
+        })  # fmt: skip
+    return rows
+
+
+#: GT shared-surface bins of the yardstick's second table ([lo, hi), the last includes 1)
+OVERLAP_BINS = ((0.0, 0.1), (0.1, 0.3), (0.3, 0.6), (0.6, 1.01))
+
+
+def view_overlap(query: Any, reference: Any, sym_R: np.ndarray | None = None, max_points: int = 2048,
+                 seed: int = 0) -> float:
+    """GT shared surface of two views with GT poses (``pose`` = ``T_cam_model``): the mean of the two views'
+    overlap shares (:func:`cogpose.eval.overlap.gt_overlap_masks`: a point overlaps when the other view, GT-aligned,
+    has a point within ``max(0.05 x extent, 5 mm)``, ``extent`` the larger of the two clouds' extents). With the
+    object's symmetry rotations ``sym_R [S, 3, 3]`` (model frame) the largest over them (the surface a symmetry
+    maps counts as shared); the yardstick passes none: a can seen from two sides shares no surface point, and what
+    its far side looks like is not in the reference. Up to ``max_points`` points per view (seeded)."""
+    from cogpose.eval.overlap import gt_overlap_masks
+
+    if query.pose is None or reference.pose is None:
+        raise InputError(f"{query.name or 'query'} / {reference.name or 'reference'}: view_overlap needs GT poses")
+    rng = np.random.default_rng(seed)
+    clouds = []
+    for v in (query, reference):
+        pts = v.points()[0].astype(np.float64)
+        if len(pts) > max_points:
+            pts = pts[rng.choice(len(pts), max_points, replace=False)]
+        clouds.append(pts)
+    extent = max(2 * float(np.linalg.norm(c - c.mean(0), axis=1).max()) if len(c) else 0.0 for c in clouds)
+    thr = max(0.05 * extent, 5.0)
+    syms = np.eye(3)[None] if sym_R is None or len(sym_R) == 0 else np.asarray(sym_R, dtype=np.float64)
+    syms = syms[:: max(1, math.ceil(len(syms) / 72))]  # a continuous symmetry: every 5 deg is enough here
+    best = 0.0
+    T_r_inv = np.linalg.inv(np.asarray(reference.pose, dtype=np.float64))
+    for S in syms:
+        Ts = np.eye(4)
+        Ts[:3, :3] = S
+        oq, orf = gt_overlap_masks(clouds[0], clouds[1], np.asarray(query.pose, dtype=np.float64) @ Ts @ T_r_inv, thr)
+        best = max(best, 0.5 * (float(oq.mean()) + float(orf.mean())) if len(oq) and len(orf) else 0.0)
+    return best
+
+
+def overlap_label(x: float, bins: Sequence[tuple[float, float]] = OVERLAP_BINS) -> str:
+    """The :data:`OVERLAP_BINS` label (``"0.0-0.1"`` ...) of a shared-surface value."""
+    for lo, hi in bins:
+        if lo <= x < hi:
+            return f"{lo:.1f}-{min(hi, 1.0):.1f}"
+    raise InputError(f"overlap: {x} outside [0, 1]")
+
+
+def overlap_summary(records: Sequence[Mapping[str, Any]], top_k: int = 3,
+                    bins: Sequence[tuple[float, float]] = OVERLAP_BINS) -> list[dict]:
+    """Per shared-surface bin (records with ``gt_overlap``; + an ``all`` row): ``pairs``, ``top1`` (pairs under 10
+    deg), ``topk`` (pairs with one of the first ``top_k`` alternatives under 10 deg, ``alt_rot_err_deg``),
+    ``flagged`` (pairs flagged ``ambiguous``), ``flagged_solved`` / ``solved`` (flags among the pairs under 10 deg)."""
+    rows = []
+    have = [r for r in records if r.get("gt_overlap") is not None]
+    for lab in [overlap_label(lo, bins) for lo, _ in bins] + ["all"]:
+        rs = [r for r in have if lab == "all" or overlap_label(r["gt_overlap"], bins) == lab]
+        if not rs:
+            continue
+        solved = [r for r in rs if r["rot_err_deg"] < 10]
+        rows.append({
+            "bin": lab, "pairs": len(rs), "top1": len(solved),
+            "topk": sum(min((r.get("alt_rot_err_deg") or [r["rot_err_deg"]])[:top_k]) < 10 for r in rs),
+            "flagged": sum(bool(r.get("ambiguous")) for r in rs),
+            "solved": len(solved), "flagged_solved": sum(bool(r.get("ambiguous")) for r in solved),
         })  # fmt: skip
     return rows
 

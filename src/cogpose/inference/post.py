@@ -56,6 +56,13 @@ class PostConfig:
     visibility_power: float = 3.0  #: the free-space factor (share of non-violating points) enters to this power
     n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
     alt_min_deg: float = 30.0  #: a runner-up is reported only this far in rotation from every pose before it
+    turned_copies: bool = True  #: add the winner's half turns about the reference's axes to the alternatives
+    # the ambiguous flag (cogpose.inference.ambiguity), calibrated on the synthetic yardstick 2026-12-18
+    # (benchmarks/calibrate_ambiguity.py: the most low-overlap pairs flagged with <= 10 % of the solved pairs)
+    amb_min_shared: float = 0.3  #: flag when the pose explains less than this share of the views' points
+    amb_min_colour: float = -1.0  #: flag when the matched points' colours agree less than this (-1: never)
+    amb_max_runner_up: float = 0.6  #: flag when a distinct alternative scores this share of the winner ...
+    amb_runner_up_colour: float = 0.2  #: ... and the matched points' colours agree less than this
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -202,6 +209,14 @@ class _Points:
     F_q: torch.Tensor | None  # [M, D]
 
 
+def _merge(a: tuple, b: tuple) -> tuple:
+    """Two candidate pools ``(R [K, 3, 3], t [K, 3], scores [K], sources)`` -> one, best score first."""
+    R, t, sc = torch.cat([a[0], b[0].to(a[0])]), torch.cat([a[1], b[1].to(a[1])]), torch.cat([a[2], b[2].to(a[2])])
+    order = sc.argsort(descending=True)
+    src = list(a[3]) + list(b[3])
+    return R[order], t[order], sc[order], [src[int(i)] for i in order]
+
+
 def _in_mm(stage: Mapping[str, Any], norm: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
     """A phase's normalised points -> ``P [B, N, 3]``, ``Q [B, M, 3]`` in mm."""
     sc = norm["scale"][:, None, None].float()
@@ -225,6 +240,11 @@ class PostProcessor:
         self.appearance = appearance
         self.seed = int(seed)
         self.device = torch.device(device)
+        if self.device.type == "cpu":  # the k-d trees' module, loaded with the model rather than in the first pair
+            try:
+                import scipy.spatial  # noqa: F401
+            except ImportError:  # the core needs only torch + numpy (brute-force neighbours then)
+                pass
 
     # ------------------------------------------------------------------ the two entry points
     def from_network(self, out: Mapping[str, Any], batch: Mapping[str, Any],
@@ -296,7 +316,10 @@ class PostProcessor:
                     best_R, best_t, best_s, j = polished
                     won = source[int(order[j])] + "+icp"
             R_out[b], t_out[b], s_out[b] = best_R.double(), best_t.double(), best_s
-            alts = self.alternatives(Rc, tc, order, s2, source, (best_R, best_t, best_s, won))
+            pool = (Rc[order], tc[order], s2.sort(descending=True).values, [source[int(i)] for i in order])
+            if from_plans and self.config.n_alternatives > 1 and self.config.turned_copies:
+                pool = _merge(pool, self.turned_copies(best_R, best_t, pts, tau, vis, cache=caches[b], size=size))
+            alts = self.alternatives(*pool, (best_R, best_t, best_s, won))
             infos.append({"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s, "alternatives": alts})
         return PostOutput(R_out, t_out, s_out, infos)
 
@@ -373,29 +396,58 @@ class PostProcessor:
         s2 = score_hypotheses(R[top], t[top], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
         return top[s2.argsort(descending=True)], s2
 
-    def alternatives(self, R: torch.Tensor, t: torch.Tensor, order: torch.Tensor, scores: torch.Tensor,
-                     source: Sequence[str], best: tuple) -> list[dict]:
-        """The winner ``best = (R, t, score, source)`` and the best-verified candidates whose rotation is at least
-        ``alt_min_deg`` from every pose kept before them, up to ``n_alternatives`` poses in all, best first:
-        ``[{"R", "t" (query -> reference, float64 numpy), "score", "source"}]``. ``scores`` are the fine-point scores
-        of :meth:`verify` (aligned with its top candidates, so ``scores.sort(descending=True)`` follows ``order``)."""
+    def alternatives(self, R: torch.Tensor, t: torch.Tensor, scores: torch.Tensor, source: Sequence[str],
+                     best: tuple) -> list[dict]:
+        """The winner ``best = (R, t, score, source)`` and the best-scored candidates ``R [K, 3, 3]``, ``t [K, 3]``
+        (``scores [K]`` best first, ``source`` their names) whose rotation is at least ``alt_min_deg`` from every pose
+        kept before them, up to ``n_alternatives`` poses in all, best first:
+        ``[{"R", "t" (query -> reference, float64 numpy), "score", "source"}]``."""
         from cogpose.geometry.transforms import rotation_angle_deg
 
         o = self.config
         kept = [best[0].double()]
         out = [{"R": best[0].double().cpu().numpy(), "t": best[1].double().cpu().numpy(), "score": float(best[2]),
                 "source": best[3]}]  # fmt: skip
-        ranked = scores.sort(descending=True).values
-        for i in range(len(order)):
+        for i in range(len(R)):
             if len(out) >= o.n_alternatives:
                 break
-            Ri = R[order[i]].double()
+            Ri = R[i].double()
             gap = rotation_angle_deg(torch.stack(kept).transpose(-1, -2) @ Ri)
             if bool((gap >= o.alt_min_deg).all()):
                 kept.append(Ri)
-                out.append({"R": Ri.cpu().numpy(), "t": t[order[i]].double().cpu().numpy(), "score": float(ranked[i]),
-                            "source": source[int(order[i])]})  # fmt: skip
+                out.append({"R": Ri.cpu().numpy(), "t": t[i].double().cpu().numpy(), "score": float(scores[i]),
+                            "source": source[i]})  # fmt: skip
         return out
+
+    def turned_copies(self, R: torch.Tensor, t: torch.Tensor, pts: _Points, tau: torch.Tensor, vis: dict | None,
+                      cache: PairCache, size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list]:
+        """The pose ``R [3, 3]``, ``t [3]`` followed by a half turn of the reference's points about each principal
+        axis of the reference cloud (through its centroid), ICP-aligned on the dense clouds and scored like every
+        candidate: ``(R [3, 3, 3], t [3, 3], scores [3], sources)``.
+
+        A shape-symmetric object (a box, a bottle) seen from two sides fits such a turned copy about as well as the
+        pose itself: then only the appearance tells them apart, and :mod:`cogpose.inference.ambiguity` reads the
+        runner-up's score. The hypotheses rarely hold such a copy (they come from the same matches). Only for a
+        pass from scratch (:meth:`from_network`), with at most 8 ICP steps (they serve the alternatives, not the
+        returned pose)."""
+        from cogpose.geometry.icp import icp_point_to_plane
+        from cogpose.matching.hypotheses import score_hypotheses
+
+        q = pts.q.double()
+        C = q.mean(0)
+        _, V = torch.linalg.eigh((q - C).T @ (q - C))
+        A = 2 * V.T[:, :, None] * V.T[:, None, :] - torch.eye(3, dtype=q.dtype, device=q.device)  # [3, 3, 3]
+        R0 = A @ R.double()
+        t0 = (A @ (t.double() - C)[:, None])[..., 0] + C
+        (dp, dpv), (dq, dqv) = cache.dense("q"), cache.dense("r")
+        res = icp_point_to_plane(
+            dp.expand(3, -1, -1), dq.expand(3, -1, -1), cache.normals("r").expand(3, -1, -1), R0, t0,
+            max_dist=0.1 * size, min_dist=torch.clamp(0.01 * size, min=2.0), iters=min(self.config.icp_iters, 8),
+            src_valid=dpv.expand(3, -1), dst_valid=dqv.expand(3, -1),
+        )  # fmt: skip
+        sc = score_hypotheses(res.R.to(R.dtype), res.t.to(R.dtype), pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q,
+                              tau, vis)  # fmt: skip
+        return res.R.to(R.dtype), res.t.to(R.dtype), sc, ["turned"] * 3
 
     def polish(self, R: torch.Tensor, t: torch.Tensor, order: torch.Tensor, best: tuple, pts: _Points,
                tau: torch.Tensor, vis: dict | None, cache: PairCache, size: torch.Tensor):

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 
 __all__ = ["PoseResult", "results_from_outputs"]
 
@@ -32,6 +33,10 @@ class PoseResult:
             camera, "score", "source"}``: the returned pose, then verified candidates at least ``alt_min_deg``
             (30) from every pose before them (:meth:`cogpose.inference.post.PostProcessor.alternatives`; a
             shape-symmetric flip shows here). Empty with ``pipeline="paper"``.
+        ambiguous: whether one reference does not decide this pair (:mod:`cogpose.inference.ambiguity`): the
+            views share too little surface under the pose, their appearance does not agree there, or a distinct
+            alternative fits almost as well; ``ambiguity`` holds the ``reason`` (None when not ambiguous) and the
+            evidence (``shared_query``, ``shared_reference``, ``shared``, ``agreement``, ``runner_up``).
     """
 
     R: np.ndarray
@@ -44,6 +49,8 @@ class PoseResult:
     timings: dict[str, float] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
     alternatives: list[dict] = field(default_factory=list)
+    ambiguous: bool = False
+    ambiguity: dict[str, Any] = field(default_factory=dict)
 
     @property
     def T(self) -> np.ndarray:
@@ -54,12 +61,31 @@ class PoseResult:
         return T
 
 
+def _colours(batch: dict, side: str, b: int) -> torch.Tensor | None:
+    """Colours ``[n, 3]`` of pair ``b``'s valid points of ``side`` (``"q"`` / ``"r"``), from the crop at their
+    crop coordinates (None when the batch has no crops)."""
+    if f"{side}_image" not in batch or f"{side}_uv" not in batch:
+        return None
+    img, uv = batch[f"{side}_image"][b], batch[f"{side}_uv"][b][batch[f"{side}_valid"][b]]
+    S_h, S_w = img.shape[0], img.shape[1]
+    u = uv[:, 0].round().long().clamp(0, S_w - 1)
+    v = uv[:, 1].round().long().clamp(0, S_h - 1)
+    return img[v, u].float()
+
+
 def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: Any, post_info: list[dict],
-                         timings: dict[str, float], **common: Any) -> list[PoseResult]:
+                         timings: dict[str, float], post: Any = None, appearance: Any = None,
+                         **common: Any) -> list[PoseResult]:
     """One :class:`PoseResult` per pair of a batch from the network's outputs ``out`` and the chosen poses
     ``R_rq [B, 3, 3]``, ``t_rq [B, 3]`` (query -> reference, mm; returned inverted, reference -> query) with their
-    ``scores [B]``; ``post_info``: per-pair details of the post-processing, ``common``: entries of every ``extra``."""
+    ``scores [B]``; ``post_info``: per-pair details of the post-processing, ``common``: entries of every ``extra``.
+    ``post``: the :class:`~cogpose.inference.post.PostConfig` whose ``amb_*`` thresholds set ``ambiguous`` (None:
+    the defaults); ``appearance``: the backbone columns of the appearance evidence (None: geometry only)."""
     from cogpose.geometry.transforms import invert_rt
+    from cogpose.inference.ambiguity import assess, pose_evidence
+    from cogpose.inference.post import PostConfig
+
+    post = post or PostConfig()
     from cogpose.matching.correspondence import delta_marginal
 
     R_qr, t_qr = invert_rt(R_rq, t_rq)
@@ -81,8 +107,16 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
             else:
                 T[:3, :3], T[:3, 3], score = a["R"].T, -a["R"].T @ a["t"], float(a["score"])
             alts.append({"T": T, "score": score, "source": a["source"]})
-        vq = batch["q_valid"][b].cpu().numpy()
-        vr = batch["r_valid"][b].cpu().numpy()
+        vq_t, vr_t = batch["q_valid"][b], batch["r_valid"][b]
+        feats = (None, None)
+        if appearance is not None and "q_feats" in batch:
+            feats = (batch["q_feats"][b][vq_t][:, appearance], batch["r_feats"][b][vr_t][:, appearance])
+        ev = pose_evidence(torch.as_tensor(R_rq[b]), torch.as_tensor(t_rq[b]), batch["q_points"][b][vq_t],
+                           batch["r_points"][b][vr_t], *feats, C_p=_colours(batch, "q", b), C_q=_colours(batch, "r", b))
+        amb, reason, runner_up = assess(ev, alts, post.amb_min_shared, post.amb_min_colour, post.amb_max_runner_up,
+                                        post.amb_runner_up_colour)  # fmt: skip
+        vq = vq_t.cpu().numpy()
+        vr = vr_t.cpu().numpy()
         c_p = last["c_p"][b].float().cpu().numpy()
         c_q = last["c_q"][b].float().cpu().numpy()
         # indices into the valid-only arrays returned in the result
@@ -118,5 +152,7 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
             timings=dict(timings),
             extra=extra,
             alternatives=alts,
+            ambiguous=amb,
+            ambiguity={"reason": reason, **ev, "runner_up": runner_up},
         ))  # fmt: skip
     return results

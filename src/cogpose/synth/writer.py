@@ -76,6 +76,7 @@ class SynthConfig:
     min_pool: int = 16
     max_distractors: int = 4
     occluder_prob: float = 0.5
+    elevation_deg: tuple[float, float] = (10.0, 80.0)
     depth_noise: float = 1.0
     mask_noise: float = 0.5
     colour_jitter: float = 1.0
@@ -101,6 +102,8 @@ class SynthConfig:
             (self.mesh_scale > 0, "--mesh-scale: must be > 0"),
             (self.image_format in ("jpg", "png"), f"--image-format: expected jpg or png, got {self.image_format!r}"),
             (self.depth_scale > 0, "--depth-scale: must be > 0"),
+            (len(self.elevation_deg) == 2 and 0 <= self.elevation_deg[0] <= self.elevation_deg[1] <= 89,
+             f"--elevation: expected LO,HI with 0 <= LO <= HI <= 89 deg, got {self.elevation_deg}"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -118,6 +121,9 @@ class SynthConfig:
             d.pop("views_per_scene")
         if d["camera_step_deg"] == 0:  # likewise
             d.pop("camera_step_deg")
+        d["elevation_deg"] = [float(x) for x in d["elevation_deg"]]
+        if d["elevation_deg"] == [10.0, 80.0]:  # likewise
+            d.pop("elevation_deg")
         return d
 
 
@@ -221,6 +227,7 @@ def render_image(lib: ObjectLibrary, image: int) -> dict:
         width=conf.width, height=conf.height, max_distractors=conf.max_distractors,
         occluder_prob=conf.occluder_prob, depth_noise=conf.depth_noise, mask_noise=conf.mask_noise,
         colour_jitter=conf.colour_jitter, camera_step_deg=conf.camera_step_deg,
+        elevation_deg=tuple(float(x) for x in conf.elevation_deg),
     )
     vps = int(conf.views_per_scene)
     layout = np.random.default_rng([conf.seed, 3, int(image) // vps]) if vps > 1 else None

@@ -1,0 +1,112 @@
+"""Whether one reference decides a pose: the evidence under the returned pose and the ``ambiguous`` flag.
+
+Two views of an object far apart may share almost no visible surface (the reference sees one side of a box, the
+query the other). No correspondence method decides such a pair from one reference: a shape-symmetric flip maps
+the reference's surface onto the query's and fits better than the truth, which explains nothing. What the
+estimator can see without ground truth, under the pose it returns (:func:`pose_evidence`):
+
+* ``shared_query`` / ``shared_reference``: the share of each view's points with a point of the other view within
+  the overlap distance (``max(0.05 x size, 5 mm)``, the definition of the pairs' GT overlap in
+  :mod:`cogpose.eval.overlap`, ``size`` the reference cloud's extent as in the verification);
+* ``agreement``: how much more alike the appearance features of those matched points are than those of random
+  point pairs (mean cosine over the geometric matches minus the mean over all pairs), and the same for the
+  points' colours (``colour_agreement``). A flip that lays one textured side onto another fits by shape and not
+  by appearance: its agreement is near 0;
+* ``runner_up``: the best distinct alternative's verification score over the returned pose's
+  (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away).
+
+:func:`assess` turns them into ``(ambiguous, reason)`` with the thresholds ``amb_*`` of
+:class:`~cogpose.inference.post.PostConfig`; the defaults are calibrated on the synthetic yardstick
+(``benchmarks/bench_wide.py``, docs/RESULTS.md, "Pairs one reference cannot decide"), never on real pairs.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import torch
+
+from cogpose.errors import InputError
+
+__all__ = ["pose_evidence", "assess", "REMEDY"]
+
+#: what the user can do about an ambiguous pair (the CLI prints it)
+REMEDY = "add a reference that sees the query's side of the object (--reference several times)"
+
+
+def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Tensor,
+                  F_p: torch.Tensor | None = None, F_q: torch.Tensor | None = None,
+                  tau: float | torch.Tensor | None = None, C_p: torch.Tensor | None = None,
+                  C_q: torch.Tensor | None = None) -> dict[str, float]:
+    """The module's evidence for ONE pair under the pose ``R [3, 3]``, ``t [3]`` (query -> reference, mm:
+    ``q ~= R p + t``).
+
+    Args:
+        P: ``[N, 3]`` valid query points, Q: ``[M, 3]`` valid reference points (mm).
+        F_p, F_q: ``[N, D]``, ``[M, D]`` appearance features (normalised here; None: no ``agreement``).
+        tau: the overlap distance in mm (None: ``max(0.05 x the reference cloud's extent, 5 mm)``).
+        C_p, C_q: ``[N, 3]``, ``[M, 3]`` the points' colours (any range; None: no ``colour_agreement``).
+
+    Returns:
+        ``{"shared_query", "shared_reference", "shared", "agreement", "colour_agreement"}`` (``shared`` the mean
+        of the two; ``agreement`` None without features or without matched points; ``colour_agreement``
+        ``1 - d_matched / d_random`` of the colours standardised per view (a global gain or offset of one image
+        cancels), 0 at chance, 1 when every matched pair has the same colour; None without colours).
+    """
+    if P.ndim != 2 or P.shape[-1] != 3 or Q.ndim != 2 or Q.shape[-1] != 3:
+        raise InputError(f"points: expected P [N, 3] and Q [M, 3], got {tuple(P.shape)} and {tuple(Q.shape)}")
+    if len(P) == 0 or len(Q) == 0:
+        return {"shared_query": 0.0, "shared_reference": 0.0, "shared": 0.0, "agreement": None}
+    P, Q, R, t = P.double(), Q.double(), R.double().to(P.device), t.double().to(P.device)
+    if tau is None:
+        size = 2 * (Q - Q.mean(0)).norm(dim=-1).max()
+        tau = max(0.05 * float(size), 5.0)
+    tau = float(tau)
+    D = torch.cdist(P @ R.T + t, Q)  # [N, M]
+    d_p, j = D.min(1)
+    d_q, _ = D.min(0)
+    in_p, in_q = d_p <= tau, d_q <= tau
+    out = {"shared_query": float(in_p.double().mean()), "shared_reference": float(in_q.double().mean())}
+    out["shared"] = 0.5 * (out["shared_query"] + out["shared_reference"])
+    out["agreement"] = None
+    if F_p is not None and F_q is not None and bool(in_p.any()):
+        fp = torch.nn.functional.normalize(F_p.double(), dim=-1)
+        fq = torch.nn.functional.normalize(F_q.double(), dim=-1)
+        matched = (fp[in_p] * fq[j[in_p]]).sum(-1).mean()
+        chance = fp.mean(0) @ fq.mean(0)  # = the mean cosine over all N x M pairs
+        out["agreement"] = float(matched - chance)
+    out["colour_agreement"] = None
+    if C_p is not None and C_q is not None and bool(in_p.any()):
+        cp, cq = (_standardise(c.double()) for c in (C_p, C_q))
+        d_match = (cp[in_p] - cq[j[in_p]]).norm(dim=-1).mean()
+        d_rand = torch.cdist(cp, cq).mean().clamp_min(1e-9)
+        out["colour_agreement"] = float(1 - d_match / d_rand)
+    return out
+
+
+def _standardise(c: torch.Tensor) -> torch.Tensor:
+    """Colours ``[N, 3]`` -> zero mean, unit variance per channel over the view's points."""
+    return (c - c.mean(0)) / c.std(0).clamp_min(1e-6)
+
+
+def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: float, min_colour: float,
+           max_runner_up: float, runner_up_colour: float) -> tuple[bool, str | None, float | None]:
+    """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` and the pose's
+    ``alternatives`` (:attr:`PoseResult.alternatives`, the returned pose first).
+
+    Reasons, checked in this order: ``"little shared surface"`` (``shared < min_shared``), ``"the views' colours
+    do not agree under the pose"`` (``colour_agreement < min_colour``), ``"a distinct pose fits almost as well"``
+    (``runner_up >= max_runner_up`` while ``colour_agreement < runner_up_colour``: a close runner-up matters when
+    the colours do not settle it). Missing evidence (no colours) does not flag.
+    """
+    runner_up = None
+    if len(alternatives) > 1 and float(alternatives[0]["score"]) > 0:
+        runner_up = float(alternatives[1]["score"]) / float(alternatives[0]["score"])
+    if evidence["shared"] < min_shared:
+        return True, "little shared surface", runner_up
+    col = evidence.get("colour_agreement")
+    if col is not None and col < min_colour:
+        return True, "the views' colours do not agree under the pose", runner_up
+    if runner_up is not None and runner_up >= max_runner_up and (col is None or col < runner_up_colour):
+        return True, "a distinct pose fits almost as well", runner_up
+    return False, None, runner_up

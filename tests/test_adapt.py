@@ -173,3 +173,28 @@ def test_adapt_cli_errors(tmp_path, capsys):
 
     assert main(["adapt", "--data", str(tmp_path / "none"), "--run-dir", str(tmp_path / "r")]) != 0
     assert "--data" in capsys.readouterr().err
+
+
+def test_label_free_pairs_do_not_depend_on_the_poses():
+    """A label-free run's pairs read no pose: the same cache with every pose removed (NaN) gives identical
+    batches, with the curriculum and the capture-order gap too (the curriculum then has nothing to act on: all
+    pairs are in the first bin)."""
+    from cogpose.data.view_cache import CachedPairDataset
+
+    g = torch.Generator().manual_seed(0)
+    n_views, n_pts = 10, 96
+    poses = torch.eye(4).repeat(n_views, 1, 1)
+    poses[:, :3, 3] = torch.randn(n_views, 3, generator=g) * 100
+    data = {"points": torch.randn(n_views, n_pts, 3, generator=g) * 50,
+            "valid": torch.ones(n_views, n_pts, dtype=torch.bool), "feats": torch.randn(n_views, n_pts, 8, generator=g),
+            "pose": poses, "obj_id": torch.tensor([1] * 5 + [2] * 5),
+            "name": [f"o{i // 5}/{i:02d}" for i in range(n_views)]}  # fmt: skip
+    blind = {**data, "pose": torch.full_like(poses, float("nan"))}
+    for opts in ({}, {"max_index_gap": 2}, {"curriculum": [[0, 30.0], [6, 180.0]]}):
+        a = list(CachedPairDataset(data, n_fine=64, n_coarse=16, pairs_per_epoch=12, ignore_poses=True, **opts))
+        b = list(CachedPairDataset(blind, n_fine=64, n_coarse=16, pairs_per_epoch=12, ignore_poses=True, **opts))
+        assert len(a) == len(b) == 12
+        for x, y in zip(a, b):
+            assert x.keys() == y.keys() and "T_q_r" not in x
+            for k in x:
+                assert torch.equal(x[k], y[k]), (opts, k)

@@ -127,7 +127,8 @@ def _render_box(T_cam_model: np.ndarray, name: str):
 @pytest.fixture(scope="module")
 def box_views():
     T_r = np.eye(4)
-    T_r[:3, :3], T_r[:3, 3] = _rot("x", 195.0) @ _rot("z", 12.0), [10.0, -5.0, 450.0]  # the top and one long side face the camera
+    # the top and one long side face the camera
+    T_r[:3, :3], T_r[:3, 3] = _rot("x", 195.0) @ _rot("z", 12.0), [10.0, -5.0, 450.0]
     T_back = T_r.copy()
     T_back[:3, :3] = T_r[:3, :3] @ _rot("x", 180.0)  # from the other side: the bottom and the other long side
     T_near = T_r.copy()

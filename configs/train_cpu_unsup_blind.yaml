@@ -12,8 +12,13 @@
 #     verifies with score >= 0.6 and its own rotation is at most max_angle_deg (the estimate says the views are
 #     near);
 #   * random initialisation (warm starts only from label-free checkpoints; cog_unsupervised is not one).
-# The validation split keeps its GT: it measures, it does not train. Prepared, not yet run to the end.
+# The validation split keeps its GT: it measures, it does not train. Not yet run to the end.
 #   cogpose train --config configs/train_cpu_unsup_blind.yaml            # add --resume after a stop
+# Stage 1 ran to step 514 (2026-12-18, 21 min on one thread beside other jobs; validation at step 500, the network
+# alone: median 54.6 deg, 0.10 under 10 deg, against 61.5 / 0.125 at step 3); its resumable state is
+# state/cpu_unsup_blind/last.pt:
+#   mkdir -p runs/cpu_unsup_blind/checkpoints && cp state/cpu_unsup_blind/last.pt runs/cpu_unsup_blind/checkpoints/
+#   cogpose train --config configs/train_cpu_unsup_blind.yaml --resume
 base: train_cpu_unsup.yaml
 run:
   dir: runs/cpu_unsup_blind

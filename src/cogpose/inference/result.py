@@ -34,9 +34,10 @@ class PoseResult:
             (30) from every pose before them (:meth:`cogpose.inference.post.PostProcessor.alternatives`; a
             shape-symmetric flip shows here). Empty with ``pipeline="paper"``.
         ambiguous: whether one reference does not decide this pair (:mod:`cogpose.inference.ambiguity`): the
-            views share too little surface under the pose, their appearance does not agree there, or a distinct
-            alternative fits almost as well; ``ambiguity`` holds the ``reason`` (None when not ambiguous) and the
-            evidence (``shared_query``, ``shared_reference``, ``shared``, ``agreement``, ``runner_up``).
+            views share too little surface under the pose, their colours do not agree there, or a distinct
+            alternative fits almost as well while the colours do not settle it; ``ambiguity`` holds the ``reason``
+            (None when not ambiguous) and the evidence (``shared_query``, ``shared_reference``, ``shared``,
+            ``agreement``, ``colour_agreement``, ``runner_up``).
     """
 
     R: np.ndarray
@@ -84,9 +85,9 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
     from cogpose.geometry.transforms import invert_rt
     from cogpose.inference.ambiguity import assess, pose_evidence
     from cogpose.inference.post import PostConfig
+    from cogpose.matching.correspondence import delta_marginal
 
     post = post or PostConfig()
-    from cogpose.matching.correspondence import delta_marginal
 
     R_qr, t_qr = invert_rt(R_rq, t_rq)
     start = out["coarse"] if out["coarse"] is not None else out["start"]
@@ -105,7 +106,7 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
             if k == 0:  # the winner, as finally returned (a refined winner replaces the post-processing's)
                 T[:3, :3], T[:3, 3], score = R_qr[b].cpu().numpy(), t_qr[b].cpu().numpy(), float(scores[b])
             else:
-                T[:3, :3], T[:3, 3], score = a["R"].T, -a["R"].T @ a["t"], float(a["score"])
+                (T[:3, :3], T[:3, 3]), score = invert_rt(a["R"], a["t"]), float(a["score"])
             alts.append({"T": T, "score": score, "source": a["source"]})
         vq_t, vr_t = batch["q_valid"][b], batch["r_valid"][b]
         feats = (None, None)

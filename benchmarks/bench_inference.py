@@ -7,8 +7,14 @@ points. The stages are the estimator's own timings: ``preprocess`` (back-project
 ``features`` (backbone on both crops), ``coarse`` and ``fine`` (network + OT + Umeyama), ``post`` (the default
 pipeline's hypotheses, verification and ICP polish; 0 with ``--pipeline paper``); on CUDA every stage
 boundary is synchronised. Each configuration runs in a fresh child process so its peak RSS is its own
-(``ru_maxrss``; the RSS after imports and model construction is shown as "base"). On CUDA the peak allocated
-GPU memory is given, and a batched run (``estimate_batch``) gives pairs per second.
+(``ru_maxrss``; the RSS after imports and model construction is shown as "base"). ``--batch-sizes 1 8 32``
+(default) adds pairs per second of ``estimate_batch`` at each batch size. On CUDA the peak allocated GPU memory
+is given, and the device -> host copies of one estimate (torch.profiler), which would show a stage computing on the
+CPU. The prepared GPU check, for a machine with one:
+
+    .venv/bin/python benchmarks/bench_inference.py --device cuda --configs shipped --bop-pair ../shared/data/ycbv_real 0
+
+(``tests/test_bench_inference.py`` runs the same script on the CPU.)
 
 Configurations: ``default`` (the paper-sized network, :data:`cogpose.model.default_conf`), ``small``
 (:data:`cogpose.model.small_conf`), ``shipped`` (the packaged checkpoint, when present). Weights are random
@@ -61,6 +67,17 @@ def render_view(R_obj, t_obj, H: int = 480, W: int = 640):
     return RGBDView(rgb=rgb, depth=np.where(hit, s, 0).astype(np.float32), K=K, mask=hit, pose=pose, obj_id=1, name="bench")
 
 
+def rot(axis: str, deg: float):
+    """Rotation by ``deg`` about the camera's ``"x"``, ``"y"`` or ``"z"`` axis ``[3, 3]``."""
+    import numpy as np
+
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
 def _views(paths, bop_pair=None):
     import numpy as np
 
@@ -76,13 +93,6 @@ def _views(paths, bop_pair=None):
         from cogpose.data.views import RGBDView
 
         return RGBDView.from_folder(paths[0]), RGBDView.from_folder(paths[1])
-
-    def rot(axis, deg):
-        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-        i, j = {"x": (1, 2), "y": (2, 0), "z": (0, 1)}[axis]
-        R = np.eye(3)
-        R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-        return R
 
     return render_view(rot("y", 25) @ rot("x", 10), np.array([10.0, -5.0, 600.0])), render_view(
         rot("z", 40), np.array([-15.0, 8.0, 650.0])
@@ -129,6 +139,34 @@ def profile_pair(est, q, r, repeats: int) -> list[tuple[str, float]]:
     return rows
 
 
+def _pairs_per_second(est, q, r, batch_size: int, n_pairs: int, device: str) -> float:
+    """Pairs per second of :meth:`PoseEstimator.estimate_batch` at ``batch_size`` over ``max(n_pairs,
+    batch_size)`` pairs (one warm-up batch first)."""
+    import torch
+
+    n = max(int(n_pairs), int(batch_size))
+    pairs = [(q, r)] * n
+    est.estimate_batch(pairs[:batch_size], batch_size=batch_size)  # warm-up at this batch size
+    if device == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    est.estimate_batch(pairs, batch_size=batch_size)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    return n / (time.perf_counter() - t0)
+
+
+def _device_to_host_copies(est, q, r) -> dict:
+    """Device -> host copies during one estimate on a GPU (torch.profiler's memcpy events): what the pipeline
+    brings back to the CPU after the network (results, a few scalars), so that a stage that silently computes
+    on the CPU shows as many copies or megabytes."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        est.estimate(q, r)
+    return {"count": sum(1 for ev in prof.events() if "DtoH" in ev.name or "Device -> Host" in ev.name)}
+
+
 def _child(config: str, device: str, opts: dict, queue) -> None:
     import torch
 
@@ -167,18 +205,9 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
         }
         if device == "cuda":
             out["gpu_peak_mib"] = torch.cuda.max_memory_allocated() / 2**20
-            bs = opts["batch_size"]
-            pairs = [(q, r)] * (bs * 4)
-            est.estimate_batch(pairs[:bs], batch_size=bs)  # warm-up at this batch size
-            torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            res = est.estimate_batch(pairs, batch_size=bs)
-            torch.cuda.synchronize()
-            dt = time.perf_counter() - t0
-            out["batched_pairs_per_s"] = len(pairs) / dt
-            out["batched_network_pairs_per_s"] = len(pairs) / sum(
-                x.timings["features"] + x.timings["coarse"] + x.timings["fine"] for x in res
-            )
+            out["host_copies"] = _device_to_host_copies(est, q, r)
+        out["batched"] = {bs: _pairs_per_second(est, q, r, bs, opts["batch_pairs"], device)
+                          for bs in opts["batch_sizes"]}  # fmt: skip
         if opts.get("profile"):
             out["profile"] = profile_pair(est, q, r, opts["repeats"])
         queue.put(out)
@@ -189,12 +218,14 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--configs", nargs="+", default=["small", "default", "shipped"])
-    ap.add_argument("--devices", nargs="+", default=None, help="default: cpu, plus cuda when available")
+    ap.add_argument("--devices", "--device", nargs="+", default=None, help="default: cpu, plus cuda when available")
     ap.add_argument("--backbone", default="xfeat_mnv2")
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
-    ap.add_argument("--batch-size", type=int, default=32, help="batched GPU throughput run")
+    ap.add_argument("--batch-sizes", type=int, nargs="*", default=[1, 8, 32],
+                    help="pairs per estimate_batch call for the pairs/s columns (none: skip)")
+    ap.add_argument("--batch-pairs", type=int, default=32, help="pairs timed at each batch size (at least one batch)")
     ap.add_argument("--views", nargs=2, default=None, metavar=("QUERY_DIR", "REFERENCE_DIR"))
     ap.add_argument("--pipeline", choices=["full", "paper"], default="full", help="estimator pipeline")
     ap.add_argument("--bop-pair", nargs=2, default=None, metavar=("BOP_ROOT", "INDEX"),
@@ -206,7 +237,7 @@ def main(argv=None) -> int:
     devices = args.devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     opts = {
         "backbone": args.backbone, "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads,
-        "batch_size": args.batch_size, "views": args.views, "pipeline": args.pipeline, "bop_pair": args.bop_pair,
+        "batch_sizes": args.batch_sizes, "batch_pairs": args.batch_pairs, "views": args.views, "pipeline": args.pipeline, "bop_pair": args.bop_pair,
         "profile": args.profile,
     }  # fmt: skip
     ctx = mp.get_context("spawn")
@@ -231,7 +262,8 @@ def main(argv=None) -> int:
           f"({os.cpu_count()} cores, torch threads {args.threads or torch.get_num_threads()}); "
           f"{'GPU: ' + torch.cuda.get_device_name() if torch.cuda.is_available() else 'no GPU'}")
     head = f"{'config':8} {'device':6} {'params':>9} " + " ".join(f"{s:>10}" for s in STAGES)
-    head += f" {'min total':>10} {'RSS base':>9} {'RSS peak':>9} {'GPU peak':>9} {'batched':>10}"
+    head += f" {'min total':>10} {'RSS base':>9} {'RSS peak':>9} {'GPU peak':>9}"
+    head += "".join(f" {'batch ' + str(bs):>10}" for bs in args.batch_sizes)
     print(head)
     print("-" * len(head))
     for r in results:
@@ -240,18 +272,23 @@ def main(argv=None) -> int:
             continue
         ms = " ".join(f"{1000 * r['median'][s]:8.1f}ms" for s in STAGES)
         gpu = f"{r['gpu_peak_mib']:7.0f}Mi" if "gpu_peak_mib" in r else f"{'-':>9}"
-        bat = f"{r['batched_pairs_per_s']:6.1f}/s" if "batched_pairs_per_s" in r else f"{'-':>10}"
+        bat = "".join(f" {r['batched'][bs]:6.2f}/s  " for bs in args.batch_sizes)
         print(
             f"{r['config']:8} {r['device']:6} {r['params']:9d} {ms} {1000 * r['min']['total']:8.1f}ms "
-            f"{r['base_mib']:7.0f}Mi {r['peak_mib']:7.0f}Mi {gpu} {bat:>10}"
+            f"{r['base_mib']:7.0f}Mi {r['peak_mib']:7.0f}Mi {gpu}{bat}"
         )
+        if "host_copies" in r:
+            print(f"{'':16} device -> host copies in one estimate: {r['host_copies']['count']}")
+    if args.batch_sizes:
+        print("batch N: pairs per second of estimate_batch at N pairs per call (network batched, the "
+              "post-processing of a batch's pairs in PostConfig.workers threads)")
     for r in results:
         if r.get("profile"):
             print(f"\nprofile, {r['config']} on {r['device']} (seconds per pair inside each part; parts nest):")
             for label, sec in r["profile"]:
                 print(f"  {label:46} {1000 * sec:8.1f} ms")
     print("\ntargets: CPU total <= 1000 ms, RSS peak <= 2048 MiB; GPU total <= 50 ms, batched >= 100 pairs/s")
-    return 0
+    return 1 if any("error" in r for r in results) else 0
 
 
 if __name__ == "__main__":

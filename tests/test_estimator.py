@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,7 @@ from cogpose.errors import CheckpointError, InputError
 from cogpose.estimator import (
     DEFAULT_CHECKPOINT,
     PoseEstimator,
+    PostConfig,
     PoseResult,
     load_checkpoint,
     read_checkpoint_info,
@@ -101,6 +104,45 @@ def test_deterministic_and_batch_equals_single(estimator, views):
     batch = estimator.estimate_batch([(q, r), (r, q), (q, r)], batch_size=2)
     assert len(batch) == 3
     assert np.allclose(batch[0].R, a.R, atol=1e-4) and np.allclose(batch[2].t, a.t, atol=1e-2)
+    # the second pair of a batch draws its hypotheses as it would alone
+    c = estimator.estimate(r, q)
+    assert np.allclose(batch[1].R, c.R, atol=1e-4) and np.allclose(batch[1].t, c.t, atol=1e-2)
+    assert batch[1].extra["hypothesis"] == c.extra["hypothesis"]
+
+
+def test_batch_post_processing_in_threads_equals_one_after_another(estimator, views):
+    q, r = views
+    pairs = [(q, r), (r, q), (q, r), (r, q)]
+    post = estimator.postprocessor.config
+    try:
+        estimator.postprocessor.config = dataclasses.replace(post, workers=1)
+        seq = estimator.estimate_batch(pairs, batch_size=4)
+        estimator.postprocessor.config = dataclasses.replace(post, workers=3)
+        par = estimator.estimate_batch(pairs, batch_size=4)
+    finally:
+        estimator.postprocessor.config = post
+    for a, b in zip(seq, par):
+        assert np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) and a.score == b.score
+        assert a.extra["hypothesis"] == b.extra["hypothesis"]
+    with pytest.raises(InputError, match="post.workers"):
+        PostConfig(workers=-1)
+
+
+def test_the_pipeline_gives_the_same_pose_on_the_gpu_search_path(monkeypatch, estimator, views):
+    """Every neighbour search of the full pipeline (verification, ICP polish) on the brute-force path a GPU takes,
+    run here on the CPU: the same pose and score as with the k-d trees."""
+    from cogpose.geometry.icp import NearestNeighbours
+
+    pytest.importorskip("scipy")
+    q, r = views
+    est = estimator
+    a = est.estimate(q, r)
+    monkeypatch.setattr(NearestNeighbours, "default_backend", "torch")
+    b = est.estimate(q, r)
+    assert a.extra["hypothesis"] == b.extra["hypothesis"]
+    # the tree searches in float64, cdist in the clouds' float32: ICP ends a hair apart
+    assert float(rotation_error_deg(a.R, b.R)) < 0.05 and np.allclose(a.t, b.t, atol=0.1)
+    assert abs(a.score - b.score) < 1e-3
 
 
 def test_input_errors(estimator, views):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -108,6 +109,16 @@ class ExactOverlapOracle(Oracle):
         return super().estimate(query, reference)
 
 
+class BatchOracle(Oracle):
+    """An :class:`Oracle` with ``estimate_batch`` (one call per batch, logged); a pair it refuses fails the batch."""
+
+    def estimate_batch(self, pairs, batch_size=8):
+        if self.log:
+            with open(self.log + ".batches", "a", encoding="utf-8") as f:
+                f.write(f"{len(pairs)}\n")
+        return [self.estimate(q, r) for q, r in pairs]
+
+
 # ------------------------------------------------------------------------------------------------ fixtures
 @pytest.fixture(scope="session")
 def ycbv_pairs(ycbv_root, tmp_path_factory) -> Path:
@@ -124,6 +135,7 @@ def ycbv_pairs(ycbv_root, tmp_path_factory) -> Path:
 def oracles(monkeypatch):
     monkeypatch.setitem(methods.REGISTRY, "oracle", "test_eval_runner:Oracle")
     monkeypatch.setitem(methods.REGISTRY, "oracle_exact", "test_eval_runner:ExactOverlapOracle")
+    monkeypatch.setitem(methods.REGISTRY, "oracle_batch", "test_eval_runner:BatchOracle")
 
 
 def _jsonl(path: Path) -> list[dict]:
@@ -259,6 +271,59 @@ def test_eval_resume_does_not_redo_and_checks_method(ycbv_root, ycbv_pairs, tmp_
     with pytest.raises(InputError, match="pairs_fingerprint"):
         runner.evaluate(ycbv_root, "oracle", out, pairs=other, limit=8, progress=False)
     assert (out / "pairs.json").read_text() == before
+
+
+@pytest.mark.data
+def test_eval_batched_calls_and_a_failing_pair(ycbv_root, ycbv_pairs, tmp_path, oracles, monkeypatch):
+    """--batch-size: estimate_batch per chunk of pairs; a chunk with a refused pair is rerun pair by pair, so that
+    only that pair is recorded as failed; the records equal the unbatched run's."""
+    log = tmp_path / "calls.txt"
+    monkeypatch.setenv("COGPOSE_TEST_ORACLE_LOG", str(log))
+    sel = runner.select_pairs(read_pairs(ycbv_pairs).pairs, 7)
+    bad = runner.pair_key(sel[4].query)
+    opts = {"fail_key": bad}
+    one = runner.evaluate(ycbv_root, "oracle_batch", tmp_path / "one", pairs=ycbv_pairs, limit=7, progress=False,
+                          method_options=opts, metrics=["mssd"])  # fmt: skip
+    assert not (tmp_path / "calls.txt.batches").exists()  # batch 1: estimate pair by pair
+    bat = runner.evaluate(ycbv_root, "oracle_batch", tmp_path / "bat", pairs=ycbv_pairs, limit=7, progress=False,
+                          method_options=opts, metrics=["mssd"], batch_size=3)  # fmt: skip
+    n = len(sel)
+    sizes = [int(x) for x in (tmp_path / "calls.txt.batches").read_text().split()]
+    assert sizes == [k for k in (min(3, n - s) for s in range(0, n, 3)) if k > 1]  # a chunk of one: estimate
+    a = {r["key"]: r for r in _jsonl(tmp_path / "one" / "journal.jsonl")}
+    b = {r["key"]: r for r in _jsonl(tmp_path / "bat" / "journal.jsonl")}
+    assert a.keys() == b.keys() and [k for k in b if b[k]["status"] == "failed"] == [bad]
+    for k in a:
+        if k != bad:
+            assert np.allclose(a[k]["R"], b[k]["R"]) and np.allclose(a[k]["t"], b[k]["t"])
+    assert bat.scores["AR_MSSD"] == pytest.approx(one.scores["AR_MSSD"])
+    from cogpose.errors import InputError
+
+    with pytest.raises(InputError, match="batch_size"):
+        runner.evaluate(ycbv_root, "oracle_batch", tmp_path / "x", pairs=ycbv_pairs, limit=2, batch_size=0)
+
+
+@pytest.mark.data
+def test_a_second_eval_into_one_folder_refuses(ycbv_root, ycbv_pairs, tmp_path, oracles, capsys):
+    """Two runs into one --out: the second refuses with one line naming the first; a lock left by a killed run
+    (its process gone) is taken over; the lock is gone after a run."""
+    from cogpose.errors import InputError
+    from cogpose.io import FolderLock
+
+    out = tmp_path / "shared"
+    with FolderLock(out, "cogpose eval"):  # this process is the first run, still writing
+        with pytest.raises(InputError, match=r"cogpose eval \(pid \d+ on .*\) is writing there"):
+            runner.evaluate(ycbv_root, "oracle", out, pairs=ycbv_pairs, limit=2, progress=False, metrics=["mssd"])
+        rc = cli_main(["eval", "--dataset", str(ycbv_root), "--method", "oracle", "--pairs", str(ycbv_pairs),
+                       "--limit", "2", "--out", str(out), "--no-progress"])  # fmt: skip
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc != 0 and len(err) == 1 and "is writing there" in err[0]
+        assert not (out / "journal.jsonl").exists()
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    stale = {"pid": int(gone.stdout), "host": socket.gethostname(), "what": "cogpose eval"}
+    (out / FolderLock.NAME).write_text(json.dumps(stale))
+    res = runner.evaluate(ycbv_root, "oracle", out, pairs=ycbv_pairs, limit=2, progress=False, metrics=["mssd"])
+    assert res.n_estimated_now == res.n_pairs and not (out / FolderLock.NAME).exists()
 
 
 @pytest.mark.data

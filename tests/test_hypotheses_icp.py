@@ -117,3 +117,27 @@ def test_free_space_window_forgives_silhouette_edges():
     assert free_space_violation(far_away, d5, K, m).item() == 1.0
     hole = torch.zeros(8, 8)
     assert (nearest_surface(hole, 5, "cpu") == 0).all()  # no measurement in the window: still none
+
+
+def test_nearest_neighbours_gpu_path_agrees_with_the_tree():
+    """The brute-force path (the one a GPU takes) and the k-d tree give the same neighbours, with a validity mask
+    and within an upper bound (beyond it the tree says inf, the brute force the true, larger distance)."""
+    from cogpose.geometry.icp import NearestNeighbours
+
+    pytest.importorskip("scipy")
+    g = torch.Generator().manual_seed(0)
+    y = torch.rand(2, 300, 3, generator=g, dtype=torch.float64) * 100
+    valid = torch.rand(2, 300, generator=g) > 0.3
+    x = torch.rand(2, 500, 3, generator=g, dtype=torch.float64) * 120 - 10
+    d_t, i_t = NearestNeighbours(y, valid, backend="tree")(x)
+    d_b, i_b = NearestNeighbours(y, valid, backend="torch")(x)
+    assert torch.allclose(d_t, d_b) and torch.equal(i_t, i_b)
+    assert bool(valid.gather(1, i_b).all())
+    d_t, i_t = NearestNeighbours(y, valid, backend="tree")(x, upper=8.0)
+    d_b, i_b = NearestNeighbours(y, valid, backend="torch")(x, upper=8.0)
+    near = d_b < 8.0
+    assert torch.allclose(d_t[near], d_b[near]) and torch.equal(i_t[near], i_b[near])
+    assert torch.isinf(d_t[~near]).all() and bool(near.any()) and bool((~near).any())
+    with pytest.raises(ValueError, match="backend"):
+        NearestNeighbours(y, valid, backend="faiss")
+

@@ -17,6 +17,7 @@ __all__ = [
     "atomic_write_jsonl",
     "atomic_torch_save",
     "to_jsonable",
+    "FolderLock",
 ]
 
 
@@ -95,3 +96,68 @@ def to_jsonable(x: Any) -> Any:
     if isinstance(x, Path):
         return str(x)
     return str(x)
+
+
+class FolderLock:
+    """One writer per output folder: ``with FolderLock(out, "cogpose eval"):`` creates ``out/.lock`` (pid, host,
+    start time) or raises :class:`~cogpose.errors.InputError` naming the process that holds it, so that two runs
+    never append to one journal. A lock whose process is gone (killed run, same host) is taken over."""
+
+    NAME = ".lock"
+
+    def __init__(self, folder: str | Path, what: str = "cogpose"):
+        self.path, self.what, self._held = Path(folder) / self.NAME, what, False
+
+    def _holder(self) -> dict | None:
+        try:
+            info = json.loads(self.path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None  # gone, or torn while it was written: not a live holder
+        return info if isinstance(info, dict) else None
+
+    @staticmethod
+    def _alive(info: dict) -> bool:
+        import socket
+
+        if info.get("host") != socket.gethostname():
+            return True  # another machine's process cannot be checked: assume it runs
+        try:
+            os.kill(int(info.get("pid", -1)), 0)
+        except (ProcessLookupError, ValueError, OverflowError):
+            return False
+        except PermissionError:
+            return True
+        return True
+
+    def __enter__(self) -> "FolderLock":
+        import socket
+        import time
+
+        from cogpose.errors import InputError
+
+        me = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "what": self.what,
+                         "since": time.strftime("%Y-%m-%d %H:%M:%S")})  # fmt: skip
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                info = self._holder()
+                if info is not None and self._alive(info):
+                    raise InputError(
+                        f"out {self.path.parent}: {info.get('what', 'another run')} (pid {info.get('pid')} on "
+                        f"{info.get('host')}, since {info.get('since')}) is writing there; wait for it to end or "
+                        "use another --out"
+                    ) from None
+                self.path.unlink(missing_ok=True)  # stale: its process is gone
+                continue
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(me)
+            self._held = True
+            return self
+        raise InputError(f"out {self.path.parent}: could not take {self.path} (another run keeps creating it)")
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._held:
+            self.path.unlink(missing_ok=True)
+            self._held = False

@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
         method_options=split_options(args.option),
         progress=not args.no_progress,
         restart=args.restart,
+        batch_size=args.batch_size,
         command="cogpose " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["bench"] else None,
     )
     print(bench_markdown(res))

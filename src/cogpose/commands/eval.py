@@ -43,6 +43,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder (an earlier run there is resumed)")
     parser.add_argument("--restart", action="store_true", help="discard an earlier run in OUT instead of resuming it")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--batch-size", type=int, default=1, help="pairs per estimate_batch call of methods that "
+                        "have one (cog); the journal is still written pair by pair (default: %(default)s)")  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -81,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         metrics=metrics,
         progress=not args.no_progress,
         restart=args.restart,
+        batch_size=args.batch_size,
     )
     print_scores(res.scores)
     print(f"wrote {res.csv_path}, {res.out_dir / SCORES}, {res.out_dir / PER_OBJECT}")

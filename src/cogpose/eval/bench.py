@@ -219,9 +219,10 @@ def run_bench(
     progress: bool = True,
     restart: bool = False,
     command: str | None = None,
+    batch_size: int = 1,
 ) -> BenchResult:
     """Run ``methods`` (names or method objects) on the same pairs; write ``OUT/bench.{md,csv,json}`` and
-    ``OUT/runtime_vs_ar.png`` (module docstring)."""
+    ``OUT/runtime_vs_ar.png`` (module docstring). ``batch_size``: :func:`~cogpose.eval.runner.evaluate`'s."""
     from cogpose.data.bop import BopDataset
     from cogpose.data.pairs import make_pairs, read_pairs, write_pairs
     from cogpose.eval.runner import PAIRS_RESULTS, evaluate, read_jsonl
@@ -247,7 +248,7 @@ def run_bench(
             run = evaluate(ds.root, m, out_dir / name, pairs=pairs_path, masks=masks,
                            checkpoint=checkpoint if name.startswith("cog") and isinstance(m, str) else None,
                            limit=limit, method_options=opts, split=ds.split, metrics=metrics, progress=progress,
-                           restart=restart)  # fmt: skip
+                           restart=restart, batch_size=batch_size)  # fmt: skip
         except (DependencyError, CheckpointError) as exc:
             skipped[name] = f"{type(exc).__name__}: {exc}"
             continue

@@ -276,23 +276,34 @@ def _mask_overlaps(det: Any, gt_mask: np.ndarray) -> bool:
     return bool(np.any(det.mask(tuple(gt_mask.shape)) & gt_mask))
 
 
-def _estimate_pair(ctx: _Context, method: Any, pair: Any, predicts_conf: bool, points_dir: Path | None) -> dict:
-    """Run the method on one pair -> the journal record (raises on failure)."""
-    from cogpose.data.pairs import compose_query_pose, relative_pose
-    from cogpose.geometry.transforms import rotation_error_deg
-
-    ds = ctx.ds
+def _pair_views(ctx: _Context, pair: Any) -> tuple[Any, Any, dict]:
+    """One pair's query view (GT, detected or given mask), reference view and detection details."""
     q, r = pair.query, pair.reference
-    rv = ds.view(r.scene_id, r.im_id, r.gt_id, mask="visib")
+    rv = ctx.ds.view(r.scene_id, r.im_id, r.gt_id, mask="visib")
     if ctx.masks == "detect":  # the query mask found from the reference alone
         from cogpose.detect.evaluation import detect_query_view
 
         qv, det_info = detect_query_view(ctx, q, rv)
     else:
         qv, det_info = ctx.query_view(q)
+    return qv, rv, det_info
+
+
+def _estimate_pair(ctx: _Context, method: Any, pair: Any, predicts_conf: bool, points_dir: Path | None) -> dict:
+    """Run the method on one pair -> the journal record (raises on failure)."""
+    qv, rv, det_info = _pair_views(ctx, pair)
     t0 = time.perf_counter()
     res = method.estimate(qv, rv)
-    dt = time.perf_counter() - t0
+    return _pair_record(ctx, pair, qv, rv, det_info, res, time.perf_counter() - t0, predicts_conf, points_dir)
+
+
+def _pair_record(ctx: _Context, pair: Any, qv: Any, rv: Any, det_info: dict, res: Any, dt: float,
+                 predicts_conf: bool, points_dir: Path | None) -> dict:
+    """The journal record of one pair's result ``res`` (``dt``: its seconds)."""
+    from cogpose.data.pairs import compose_query_pose, relative_pose
+    from cogpose.geometry.transforms import rotation_error_deg
+
+    q, r = pair.query, pair.reference
     R = np.asarray(res.R, dtype=np.float64).reshape(3, 3)
     t = np.asarray(res.t, dtype=np.float64).reshape(3)
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
@@ -440,6 +451,7 @@ def evaluate(
     restart: bool = False,
     method_name: str | None = None,
     on_record: Callable[[dict], None] | None = None,
+    batch_size: int = 1,
 ) -> EvalRun:
     """Run a method on every pair of a BOP dataset split, write the results and score them (module docstring).
 
@@ -461,44 +473,51 @@ def evaluate(
         save_points: save per-pair clouds + confidences (default: when the method predicts confidences).
         restart: discard the journal / CSV of an earlier run in ``out``.
         on_record: called with each new journal record (tests, progress hooks).
+        batch_size: pairs per call of the method's ``estimate_batch`` (COG: one network pass and the post-processing
+            in threads, :class:`~cogpose.inference.post.PostConfig` ``workers``); the journal is still written
+            pair by pair. 1: ``estimate`` pair by pair.
     """
+    if int(batch_size) < 1:
+        raise InputError(f"batch_size: must be >= 1, got {batch_size}")
     from cogpose.data.bop import BopDataset
     from cogpose.data.pairs import write_pairs
     from cogpose.eval.results_io import bop_dataset_name, result_filename
+    from cogpose.io import FolderLock
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    ds = BopDataset(dataset, split=split)
-    name = method_name or (method if isinstance(method, str) else str(getattr(method, "name", type(method).__name__)))
-    method_obj = None if isinstance(method, str) else method
-    masks_s = str(masks)
-    detections = None
-    if masks_s not in ("gt", "detect"):
-        from cogpose.data.detections import load_detections
+    with FolderLock(out_dir, "cogpose eval"):  # one run per folder: a second refuses instead of mixing journals
+        ds = BopDataset(dataset, split=split)
+        name = method_name or (method if isinstance(method, str) else str(getattr(method, "name", type(method).__name__)))
+        method_obj = None if isinstance(method, str) else method
+        masks_s = str(masks)
+        detections = None
+        if masks_s not in ("gt", "detect"):
+            from cogpose.data.detections import load_detections
 
-        detections = load_detections(masks_s)
-    if restart:
-        for fn in (JOURNAL, FAILURES, PAIRS_RESULTS, SCORES, PER_OBJECT, PAIRS_USED):
-            (out_dir / fn).unlink(missing_ok=True)
-    ps = _load_pairs(ds, pairs, out_dir, progress)
-    info = {"format": "cogpose-eval-run", "version": 1, "method": name, "dataset": str(Path(ds.root).resolve()),
-            "split": ds.split, "masks": masks_s if detections is None else str(Path(masks_s).resolve()),
-            "pairs_fingerprint": _fingerprint(ps.pairs), "method_options": dict(method_options or {}),
-            "checkpoint": None if checkpoint is None else str(checkpoint)}  # fmt: skip
-    _check_run_info(out_dir, info, restart)  # before pairs.json is (re)written: a refused run changes nothing
-    write_pairs(out_dir / PAIRS_USED, ps)
-    selected = select_pairs(ps.pairs, limit)
-    csv_path = out_dir / result_filename(name, bop_dataset_name(ds.root), ds.split.split("_")[0])
-    if restart:
-        csv_path.unlink(missing_ok=True)
+            detections = load_detections(masks_s)
+        if restart:
+            for fn in (JOURNAL, FAILURES, PAIRS_RESULTS, SCORES, PER_OBJECT, PAIRS_USED):
+                (out_dir / fn).unlink(missing_ok=True)
+        ps = _load_pairs(ds, pairs, out_dir, progress)
+        info = {"format": "cogpose-eval-run", "version": 1, "method": name, "dataset": str(Path(ds.root).resolve()),
+                "split": ds.split, "masks": masks_s if detections is None else str(Path(masks_s).resolve()),
+                "pairs_fingerprint": _fingerprint(ps.pairs), "method_options": dict(method_options or {}),
+                "checkpoint": None if checkpoint is None else str(checkpoint)}  # fmt: skip
+        _check_run_info(out_dir, info, restart)  # before pairs.json is (re)written: a refused run changes nothing
+        write_pairs(out_dir / PAIRS_USED, ps)
+        selected = select_pairs(ps.pairs, limit)
+        csv_path = out_dir / result_filename(name, bop_dataset_name(ds.root), ds.split.split("_")[0])
+        if restart:
+            csv_path.unlink(missing_ok=True)
 
-    run = _PairRun(out_dir, read_journal(out_dir), selected, detections, on_record, progress)
-    pending = [p for p in selected if pair_key(p.query) not in run.journal]
-    if pending and method_obj is None:  # before any file is written: a method that cannot be built leaves no CSV
-        method_obj = build_method(name if method_name is None else method, checkpoint, method_options)
-    run.estimate(csv_path, _Context(ds, detections, masks_s), method_obj, name, pending, save_points)
-    records, scores = _write_run_results(run, ds, ps, csv_path, name, masks_s, metrics, limit is not None, progress)
-    return EvalRun(out_dir, csv_path, scores, len(selected), run.n_new, records)
+        run = _PairRun(out_dir, read_journal(out_dir), selected, detections, on_record, progress, batch_size)
+        pending = [p for p in selected if pair_key(p.query) not in run.journal]
+        if pending and method_obj is None:  # before any file is written: a method that cannot be built leaves no CSV
+            method_obj = build_method(name if method_name is None else method, checkpoint, method_options)
+        run.estimate(csv_path, _Context(ds, detections, masks_s), method_obj, name, pending, save_points)
+        records, scores = _write_run_results(run, ds, ps, csv_path, name, masks_s, metrics, limit is not None, progress)
+        return EvalRun(out_dir, csv_path, scores, len(selected), run.n_new, records)
 
 
 class _PairRun:
@@ -506,8 +525,9 @@ class _PairRun:
     detection times, and the estimation of the pending pairs (journal + results CSV written pair by pair)."""
 
     def __init__(self, out_dir: Path, journal: dict, selected: Sequence[Any], detections: Any,
-                 on_record: Callable[[dict], None] | None, progress: bool):
+                 on_record: Callable[[dict], None] | None, progress: bool, batch_size: int = 1):
         self.out_dir, self.journal, self.selected = out_dir, journal, selected
+        self.batch_size = int(batch_size)
         self.on_record, self.progress, self.n_new = on_record, progress, 0
         self.by_image: dict[tuple[int, int], list[Any]] = defaultdict(list)
         for p in selected:
@@ -546,23 +566,43 @@ class _PairRun:
                 bar = tqdm(total=len(self.selected), initial=len(self.selected) - len(pending), desc=f"eval {name}",
                            unit="pair")  # fmt: skip
             with open(self.out_dir / JOURNAL, "a", encoding="utf-8") as jf:
-                for p in pending:
-                    rec = self._estimate_one(ctx, method_obj, p, predicts_conf, points_dir)
-                    _append_jsonl(jf, rec)
-                    self.journal[rec["key"]] = json.loads(json.dumps(to_jsonable(rec)))
-                    self.n_new += 1
-                    if self.on_record is not None:
-                        self.on_record(rec)
-                    if bar is not None:
-                        bar.update(1)
-                        if rec["status"] == "failed":
-                            bar.set_postfix(failed=sum(1 for pp in self.selected
-                                                       if self.journal.get(pair_key(pp.query), {}).get("status") == "failed"))  # fmt: skip
-                    self._write_image_if_done(writer, (p.query.scene_id, p.query.im_id))
+                for s in range(0, len(pending), self.batch_size):
+                    chunk = pending[s : s + self.batch_size]
+                    for p, rec in zip(chunk, self._estimate_chunk(ctx, method_obj, chunk, predicts_conf, points_dir)):
+                        _append_jsonl(jf, rec)
+                        self.journal[rec["key"]] = json.loads(json.dumps(to_jsonable(rec)))
+                        self.n_new += 1
+                        if self.on_record is not None:
+                            self.on_record(rec)
+                        if bar is not None:
+                            bar.update(1)
+                            if rec["status"] == "failed":
+                                bar.set_postfix(failed=sum(1 for pp in self.selected
+                                                           if self.journal.get(pair_key(pp.query), {}).get("status") == "failed"))  # fmt: skip
+                        self._write_image_if_done(writer, (p.query.scene_id, p.query.im_id))
             if bar is not None:
                 bar.close()
         finally:
             writer.close()
+
+    def _estimate_chunk(self, ctx: Any, method_obj: Any, chunk: Sequence[Any], predicts_conf: bool,
+                        points_dir: Path | None) -> list[dict]:
+        """The records of ``chunk``'s pairs: one ``estimate_batch`` call when the method has one (the time of each
+        pair is the batch's share), else pair by pair. A batch that fails is run again pair by pair, so that only
+        the pair that fails is recorded as failed."""
+        if len(chunk) == 1 or not hasattr(method_obj, "estimate_batch"):
+            return [self._estimate_one(ctx, method_obj, p, predicts_conf, points_dir) for p in chunk]
+        try:
+            views = [_pair_views(ctx, p) for p in chunk]
+            t0 = time.perf_counter()
+            results = method_obj.estimate_batch([(qv, rv) for qv, rv, _ in views], batch_size=len(chunk))
+            dt = (time.perf_counter() - t0) / len(chunk)
+            return [_pair_record(ctx, p, qv, rv, det, res, dt, predicts_conf, points_dir)
+                    for p, (qv, rv, det), res in zip(chunk, views, results)]  # fmt: skip
+        except (DependencyError, CheckpointError, ImportError, KeyboardInterrupt):
+            raise
+        except Exception:  # noqa: BLE001 - one bad pair fails its batch: retried one by one below
+            return [self._estimate_one(ctx, method_obj, p, predicts_conf, points_dir) for p in chunk]
 
     def _estimate_one(self, ctx: Any, method_obj: Any, p: Any, predicts_conf: bool, points_dir: Path | None) -> dict:
         """One pair's journal record; a failure of the pair is recorded (and logged to the failures file)."""

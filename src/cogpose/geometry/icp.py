@@ -35,13 +35,24 @@ class NearestNeighbours:
 
     On the CPU with scipy installed a k-d tree per target is built once and queried at every ICP iteration
     (~20x faster than the brute-force distance matrix at 1k points); otherwise (GPU, or no scipy) chunked
-    ``torch.cdist``.
+    ``torch.cdist`` on the targets' device, so that nothing leaves the GPU. ``backend``: ``"auto"`` (that choice),
+    ``"tree"`` or ``"torch"`` (the GPU's path, on any device: the tests run it on the CPU); the class attribute
+    :attr:`default_backend` is what ``"auto"`` means for every search of the pipeline.
     """
 
-    def __init__(self, y: torch.Tensor, y_valid: torch.Tensor | None, chunk: int = 2048):
+    #: what ``backend="auto"`` means ("auto": the k-d tree on the CPU, ``torch.cdist`` elsewhere)
+    default_backend = "auto"
+
+    def __init__(self, y: torch.Tensor, y_valid: torch.Tensor | None, chunk: int = 2048, backend: str = "auto"):
         self.y, self.valid, self.chunk = y, y_valid, chunk
         self.trees = None
-        if y.device.type == "cpu":
+        if backend == "auto":
+            backend = type(self).default_backend
+        if backend not in ("auto", "tree", "torch"):
+            raise ValueError(f"backend: expected 'auto', 'tree' or 'torch', got {backend!r}")
+        if backend == "tree" and y.device.type != "cpu":
+            raise ValueError(f"backend: the k-d tree runs on the CPU only, the targets are on {y.device}")
+        if backend == "tree" or (backend == "auto" and y.device.type == "cpu"):
             try:
                 from scipy.spatial import cKDTree
             except ImportError:  # the core needs only torch + numpy

@@ -57,6 +57,8 @@ class PostConfig:
     n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
     alt_min_deg: float = 30.0  #: a runner-up is reported only this far in rotation from every pose before it
     turned_copies: bool = True  #: add the winner's half turns about the reference's axes to the alternatives
+    #: pairs of a batch post-processed at once in threads (0: as many as torch's CPU threads; 1: one after another)
+    workers: int = 0
     # the ambiguous flag (cogpose.inference.ambiguity), calibrated on the synthetic yardstick 2026-12-18
     # (benchmarks/calibrate_ambiguity.py: the most low-overlap pairs flagged with <= 10 % of the solved pairs)
     amb_min_shared: float = 0.3  #: flag when the pose explains less than this share of the views' points
@@ -78,6 +80,8 @@ class PostConfig:
                 except (TypeError, ValueError) as exc:
                     raise InputError(f"post.{f.name}: expected a {kind.__name__}, got {value!r}") from exc
             object.__setattr__(self, f.name, value)
+        if self.workers < 0:
+            raise InputError(f"post.workers: expected >= 0 (0: torch's CPU threads), got {self.workers}")
 
     @classmethod
     def paper(cls) -> "PostConfig":
@@ -282,46 +286,57 @@ class PostProcessor:
         Pc, Qc = _in_mm(coarse, out["norm"]) if from_plans else (None, None)
         B, dev = P.shape[0], self.device
         caches = caches if caches is not None else PairCache.for_batch(batch, B)
+        args = (out, batch, views, caches, from_plans, fine, coarse, start, P, Q, Pc, Qc)
+        workers = min(B, self.config.workers if self.config.workers > 0 else torch.get_num_threads())
+        if workers > 1:  # the pairs are independent: numpy, scipy and torch release the GIL in their kernels
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                rows = list(pool.map(lambda b: self._one(b, *args), range(B)))
+        else:
+            rows = [self._one(b, *args) for b in range(B)]
+        R_out = torch.stack([r[0].double().to(dev) for r in rows])
+        t_out = torch.stack([r[1].double().to(dev) for r in rows])
+        s_out = torch.tensor([float(r[2]) for r in rows], dtype=torch.float64, device=dev)
+        return PostOutput(R_out, t_out, s_out, [r[3] for r in rows])
+
+    def _one(self, b, out, batch, views, caches, from_plans, fine, coarse, start, P, Q, Pc, Qc):
+        """Pair ``b`` of :meth:`_choose` -> (R ``[3, 3]``, t ``[3]``, score, info). Its hypotheses are drawn from
+        a generator of its own, seeded with ``seed``: a pair gets the same answer in any batch, at any place."""
         gen = torch.Generator(device="cpu").manual_seed(self.seed)
-        R_out = torch.zeros(B, 3, 3, dtype=torch.float64, device=dev)
-        t_out = torch.zeros(B, 3, dtype=torch.float64, device=dev)
-        s_out = torch.zeros(B, dtype=torch.float64, device=dev)
-        infos = []
-        for b in range(B):
-            vp, vq = fine["valid_p"][b], fine["valid_q"][b]
-            q = Q[b][vq]
-            size = 2 * (q - q.mean(0)).norm(dim=-1).max().clamp_min(1.0)  # extent of the reference cloud (mm)
-            cands_R = [out["R"][b].float()[None], start["R_mm"][b].float()[None]]
-            cands_t = [out["t"][b].float()[None], start["t_mm"][b].float()[None]]
-            source = ["network", "coarse" if from_plans else "init"]
-            if from_plans and self.config.hypotheses:
-                self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,
-                                cands_R, cands_t, source)  # fmt: skip
-            Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
-            F_p, F_q, vis = self._evidence(batch, b, views, caches[b], size)
-            pts = _Points(P[b][vp], q, fine["c_p"][b].float()[vp], fine["c_q"][b].float()[vq],
-                          None if F_p is None else F_p[vp], None if F_q is None else F_q[vq])  # fmt: skip
-            first = None
-            if from_plans:
-                vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
-                first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
-                                None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp],
-                                None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip
-            tau = self.config.tau * size
-            order, s2 = self.verify(Rc, tc, pts, tau, vis, first)
-            best_R, best_t, best_s, won = Rc[order[0]], tc[order[0]], float(s2.max()), source[int(order[0])]
-            if self.config.polish:
-                polished = self.polish(Rc, tc, order, (best_R, best_t, best_s), pts, tau, vis, caches[b], size)
-                if polished is not None:
-                    best_R, best_t, best_s, j = polished
-                    won = source[int(order[j])] + "+icp"
-            R_out[b], t_out[b], s_out[b] = best_R.double(), best_t.double(), best_s
-            pool = (Rc[order], tc[order], s2.sort(descending=True).values, [source[int(i)] for i in order])
-            if from_plans and self.config.n_alternatives > 1 and self.config.turned_copies:
-                pool = _merge(pool, self.turned_copies(best_R, best_t, pts, tau, vis, cache=caches[b], size=size))
-            alts = self.alternatives(*pool, (best_R, best_t, best_s, won))
-            infos.append({"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s, "alternatives": alts})
-        return PostOutput(R_out, t_out, s_out, infos)
+        vp, vq = fine["valid_p"][b], fine["valid_q"][b]
+        q = Q[b][vq]
+        size = 2 * (q - q.mean(0)).norm(dim=-1).max().clamp_min(1.0)  # extent of the reference cloud (mm)
+        cands_R = [out["R"][b].float()[None], start["R_mm"][b].float()[None]]
+        cands_t = [out["t"][b].float()[None], start["t_mm"][b].float()[None]]
+        source = ["network", "coarse" if from_plans else "init"]
+        if from_plans and self.config.hypotheses:
+            self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,
+                            cands_R, cands_t, source)  # fmt: skip
+        Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
+        F_p, F_q, vis = self._evidence(batch, b, views, caches[b], size)
+        pts = _Points(P[b][vp], q, fine["c_p"][b].float()[vp], fine["c_q"][b].float()[vq],
+                      None if F_p is None else F_p[vp], None if F_q is None else F_q[vq])  # fmt: skip
+        first = None
+        if from_plans:
+            vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
+            first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
+                            None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp],
+                            None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip
+        tau = self.config.tau * size
+        order, s2 = self.verify(Rc, tc, pts, tau, vis, first)
+        best_R, best_t, best_s, won = Rc[order[0]], tc[order[0]], float(s2.max()), source[int(order[0])]
+        if self.config.polish:
+            polished = self.polish(Rc, tc, order, (best_R, best_t, best_s), pts, tau, vis, caches[b], size)
+            if polished is not None:
+                best_R, best_t, best_s, j = polished
+                won = source[int(order[j])] + "+icp"
+        pool = (Rc[order], tc[order], s2.sort(descending=True).values, [source[int(i)] for i in order])
+        if from_plans and self.config.n_alternatives > 1 and self.config.turned_copies:
+            pool = _merge(pool, self.turned_copies(best_R, best_t, pts, tau, vis, cache=caches[b], size=size))
+        alts = self.alternatives(*pool, (best_R, best_t, best_s, won))
+        info = {"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s, "alternatives": alts}
+        return best_R, best_t, best_s, info
 
     def hypotheses(self, fine: Mapping[str, Any], coarse: Mapping[str, Any], points: tuple[torch.Tensor, ...],
                    b: int, size: torch.Tensor, cache: PairCache, gen: torch.Generator,

@@ -1,31 +1,34 @@
-# Label-free to the end: the recipe of train_cpu_unsup.yaml (pseudo-pose self-training, no GT in any loss) with a
-# pair sampler that reads no pose either. train_cpu_unsup.yaml (the shipped cog_unsupervised) still chose its pairs
-# by GT-rotation bins and a GT-rotation curriculum; here
-#   * data.cache.ignore_poses: any two views of an object, drawn uniformly; the batches carry no pose at all
+# Label-free to the end: the recipe of train_cpu_unsup.yaml (the paper's unsupervised losses, then pseudo-pose
+# self-training; no GT in any loss) with a pair sampler that reads no pose either. train_cpu_unsup.yaml (the
+# shipped cog_unsupervised) chose its pairs by GT-rotation bins and a GT-rotation curriculum; here
+#   * the training views are video-like captures (data/wide/video, VIDEO=1 bash scripts/make_data.sh): each
+#     training mesh filmed by one camera path of 16 frames whose azimuth advances 10 deg per frame
+#     (cogpose synth --camera-step 10), as a hand-held capture would;
+#   * data.cache.ignore_poses + max_index_gap: two frames of one capture at most max_index_gap frames apart (the
+#     prior of a video: nearby frames see nearby viewpoints); the batches carry no pose at all
 #     (tests/test_adapt.py::test_label_free_pairs_do_not_depend_on_the_poses: identical batches with every pose
 #     removed from the cache);
 #   * stage 1 (this file): the paper's unsupervised losses (Chamfer-RBF pose loss, pseudo confidence labels, no
-#     match loss), as train_cpu_unsup.yaml's steps 0-772: a 3-step check (2026-12-18) showed the random network's
-#     pseudo poses scoring 0.18-0.19, none accepted at min_score 0.6, so pseudo-pose training cannot start cold;
-#   * stage 2 (from the step where the pseudo poses verify; set train.pseudo_pose.enabled and the loss of
-#     train_cpu_unsup.yaml): the curriculum is the estimator's own, a pair's pseudo pose is used only when it
-#     verifies with score >= 0.6 and its own rotation is at most max_angle_deg (the estimate says the views are
-#     near);
+#     match loss), as train_cpu_unsup.yaml's steps 0-772 on its <= 30 deg pairs; stage 2 (from the step where the
+#     pseudo poses verify: train.pseudo_pose.enabled with the loss of train_cpu_unsup.yaml, and a wider gap) uses
+#     a pair's pseudo pose only when it verifies with score >= 0.6 and its own rotation is at most max_angle_deg;
 #   * random initialisation (warm starts only from label-free checkpoints; cog_unsupervised is not one).
-# The validation split keeps its GT: it measures, it does not train. Not yet run to the end.
-#   cogpose train --config configs/train_cpu_unsup_blind.yaml            # add --resume after a stop
-# Stage 1 ran to step 514 (2026-12-18, 21 min on one thread beside other jobs; validation at step 500, the network
-# alone: median 54.6 deg, 0.10 under 10 deg, against 61.5 / 0.125 at step 3); its resumable state is
-# state/cpu_unsup_blind/last.pt:
-#   mkdir -p runs/cpu_unsup_blind/checkpoints && cp state/cpu_unsup_blind/last.pt runs/cpu_unsup_blind/checkpoints/
-#   cogpose train --config configs/train_cpu_unsup_blind.yaml --resume
+# The validation split keeps its GT: it measures, it does not train.
+#   VIDEO=1 bash scripts/make_data.sh                                   # data/wide/video + its view cache
+#   cogpose train --config configs/train_cpu_unsup_blind.yaml           # add --resume after a stop
+# Tried first (2026-12-18, not kept): any two views of an object of data/wide/train (max_index_gap 0), 772 steps of
+# stage 1. Those renders are independent cameras, so uniform pairs are wide: GT rotation median 127 deg, 3 % under
+# 30 deg (benchmarks/diag_pseudo_pose.py, 96 pairs); after stage 1 no pseudo pose verified at 0.6 in stage 2
+# (pseudo_score 0.13-0.18 per batch), and those scoring >= 0.5 were all wrong. docs/TRIED.md.
 base: train_cpu_unsup.yaml
 run:
-  dir: runs/cpu_unsup_blind
+  dir: runs/cpu_unsup_video
   seed: 5
 data:
+  train: [data/wide/video]
   cache:
     ignore_poses: true
+    max_index_gap: 3
     curriculum: null
 loss:
   supervised: false

@@ -9,6 +9,9 @@
 #   data/wide/side   only with SIDE=1: the same 11 held-out meshes seen from the side (camera elevation 3-20 deg),
 #                    so that views from opposite azimuths share little surface: the pairs one reference cannot
 #                    decide, on which the estimator's ambiguous flag is calibrated; 264 images, ~5 CPU minutes
+#   data/wide/video  only with VIDEO=1: 1376 video-like frames of the 86 training meshes, one camera path of 16
+#                    frames per mesh whose azimuth advances 10 deg per frame (the label-free recipe
+#                    configs/train_cpu_unsup_blind.yaml pairs near frames by capture order); ~26 CPU minutes + caching
 #   data/wide/train2 only with TRAIN2=1: 1376 more views of the same meshes, another seed, for the tried recipe
 #                    configs/train_cpu_wide_more.yaml (not part of the shipped checkpoint; 7.5 minutes with
 #                    --workers 2, 3 minutes of caching)
@@ -27,6 +30,11 @@ if [ "${TRAIN2:-0}" = 1 ]; then
     $PY -m cogpose synth --meshes $M --split train --out data/wide/train2 --num-images 1376 --views-per-object 16 \
         --views-per-scene 8 --images-per-shard 96 --seed 22 --workers 2
     $PY -m cogpose cache-views data/wide/train2
+fi
+if [ "${VIDEO:-0}" = 1 ]; then
+    $PY -m cogpose synth --meshes $M --split train --out data/wide/video --num-images 1376 --views-per-object 16 \
+        --views-per-scene 16 --camera-step 10 --images-per-shard 96 --seed 23 ${SYNTH_WORKERS:+--workers $SYNTH_WORKERS}
+    $PY -m cogpose cache-views data/wide/video
 fi
 if [ "${SIDE:-0}" = 1 ]; then
     $PY -m cogpose synth --meshes $M --split val --out data/wide/side --num-images 264 --views-per-object 24 \

@@ -13,7 +13,11 @@ estimator can see without ground truth, under the pose it returns (:func:`pose_e
   points' colours (``colour_agreement``). A flip that lays one textured side onto another fits by shape and not
   by appearance: its agreement is near 0;
 * ``runner_up``: the best distinct alternative's verification score over the returned pose's
-  (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away).
+  (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away);
+* ``colour_margin``: the returned pose's colour agreement minus the best of the alternatives that explain the
+  views' shape about as well (``shared`` at least ``RIVAL_FIT`` of the returned pose's; :func:`colour_margin`). A
+  shape-symmetric object seen from two sides fits turned as well as it fits the returned way; only its colours can
+  tell the two apart, and when the views share no surface they do not.
 
 :func:`assess` turns them into ``(ambiguous, reason)`` with the thresholds ``amb_*`` of
 :class:`~cogpose.inference.post.PostConfig`; the defaults are calibrated on the synthetic yardstick
@@ -28,7 +32,10 @@ import torch
 
 from cogpose.errors import InputError
 
-__all__ = ["pose_evidence", "assess", "REMEDY"]
+__all__ = ["pose_evidence", "colour_margin", "assess", "REMEDY", "RIVAL_FIT"]
+
+#: an alternative whose ``shared`` is at least this share of the returned pose's explains the shape as well
+RIVAL_FIT = 0.9
 
 #: what the user can do about an ambiguous pair (the CLI prints it)
 REMEDY = "add a reference that sees the query's side of the object (--reference several times)"
@@ -84,20 +91,34 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
     return out
 
 
+def colour_margin(evidence: dict[str, Any], rivals: Sequence[dict[str, Any]], fit: float = RIVAL_FIT) -> float | None:
+    """The returned pose's ``colour_agreement`` minus the largest among ``rivals`` (:func:`pose_evidence` of the
+    alternatives) whose ``shared`` is at least ``fit`` x the returned pose's; None when no rival fits the shape that
+    well or colours are missing."""
+    col = evidence.get("colour_agreement")
+    if col is None:
+        return None
+    fitting = [r["colour_agreement"] for r in rivals
+               if r.get("colour_agreement") is not None and r["shared"] >= fit * evidence["shared"]]  # fmt: skip
+    return None if not fitting else float(col - max(fitting))
+
+
 def _standardise(c: torch.Tensor) -> torch.Tensor:
     """Colours ``[N, 3]`` -> zero mean, unit variance per channel over the view's points."""
     return (c - c.mean(0)) / c.std(0).clamp_min(1e-6)
 
 
 def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: float, min_colour: float,
-           max_runner_up: float, runner_up_colour: float) -> tuple[bool, str | None, float | None]:
-    """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` and the pose's
-    ``alternatives`` (:attr:`PoseResult.alternatives`, the returned pose first).
+           max_runner_up: float, runner_up_colour: float,
+           min_colour_margin: float = -9.0) -> tuple[bool, str | None, float | None]:
+    """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` (with ``colour_margin`` when
+    known) and the pose's ``alternatives`` (:attr:`PoseResult.alternatives`, the returned pose first).
 
     Reasons, checked in this order: ``"little shared surface"`` (``shared < min_shared``), ``"the views' colours
     do not agree under the pose"`` (``colour_agreement < min_colour``), ``"a distinct pose fits almost as well"``
     (``runner_up >= max_runner_up`` while ``colour_agreement < runner_up_colour``: a close runner-up matters when
-    the colours do not settle it). Missing evidence (no colours) does not flag.
+    the colours do not settle it), ``"the shape fits turned as well and the colours do not tell which way"``
+    (``colour_margin < min_colour_margin``). Missing evidence (no colours, no rival) does not flag.
     """
     runner_up = None
     if len(alternatives) > 1 and float(alternatives[0]["score"]) > 0:
@@ -109,4 +130,7 @@ def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: f
         return True, "the views' colours do not agree under the pose", runner_up
     if runner_up is not None and runner_up >= max_runner_up and (col is None or col < runner_up_colour):
         return True, "a distinct pose fits almost as well", runner_up
+    margin = evidence.get("colour_margin")
+    if margin is not None and margin < min_colour_margin:
+        return True, "the shape fits turned as well and the colours do not tell which way", runner_up
     return False, None, runner_up

@@ -65,6 +65,8 @@ class PostConfig:
     amb_min_colour: float = -1.0  #: flag when the matched points' colours agree less than this (-1: never)
     amb_max_runner_up: float = 0.6  #: flag when a distinct alternative scores this share of the winner ...
     amb_runner_up_colour: float = 0.2  #: ... and the matched points' colours agree less than this
+    #: flag when an alternative fits the shape as well and the returned pose's colours agree by less than this more
+    amb_min_colour_margin: float = -9.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

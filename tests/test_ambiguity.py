@@ -40,6 +40,11 @@ def test_evidence_of_a_right_and_of_a_wrong_pose():
     assert abs(other["colour_agreement"]) < 0.1
     with pytest.raises(InputError, match="points"):
         pose_evidence(I, z, P[:, :2], P)
+    # colour_texture: colours that change smoothly over the surface agree between neighbours, noise does not
+    smooth = torch.stack([torch.sin(P[:, 0] / 15), torch.cos(P[:, 1] / 11), torch.sin(P[:, 2] / 9)], -1) * 100 + 128
+    assert pose_evidence(I, z, P, P, C_p=smooth, C_q=smooth)["colour_texture"] > 0.6
+    assert abs(pose_evidence(I, z, P, P, C_p=C, C_q=C)["colour_texture"]) < 0.15
+    assert pose_evidence(I, z, P, P, C_p=smooth, C_q=smooth, texture=False)["colour_texture"] is None
 
 
 def test_assess_reasons_in_order():
@@ -61,6 +66,12 @@ def test_assess_reasons_in_order():
     assert flag and "turned" in reason
     assert assess({**turned, "colour_margin": 0.3}, one, **THRESHOLDS, min_colour_margin=0.1)[0] is False
     assert assess({**turned, "colour_margin": None}, one, **THRESHOLDS, min_colour_margin=0.1)[0] is False
+    # a textured object whose colours match across the views far less than within one
+    flip = {"shared": 0.9, "colour_agreement": 0.1, "colour_texture": 0.8}
+    flag, reason, _ = assess(flip, one, **THRESHOLDS, min_texture=0.5, min_consistency=0.3)
+    assert flag and "textured" in reason
+    assert assess({**flip, "colour_agreement": 0.5}, one, **THRESHOLDS, min_texture=0.5, min_consistency=0.3)[0] is False
+    assert assess({**flip, "colour_texture": 0.3}, one, **THRESHOLDS, min_texture=0.5, min_consistency=0.3)[0] is False
 
 
 def test_colour_margin_counts_only_rivals_that_fit_the_shape():

@@ -12,6 +12,10 @@ estimator can see without ground truth, under the pose it returns (:func:`pose_e
   point pairs (mean cosine over the geometric matches minus the mean over all pairs), and the same for the
   points' colours (``colour_agreement``). A flip that lays one textured side onto another fits by shape and not
   by appearance: its agreement is near 0;
+* ``colour_texture``: the colour agreement of neighbouring points within each view (their mean): what a right
+  pose can reach on this object. A textured object seen right agrees about as much across the views as within
+  one; a low ``colour_agreement`` says "wrong surfaces matched" only where this is high (on a uniform object
+  colours are noise and agree little even under the right pose);
 * ``runner_up``: the best distinct alternative's verification score over the returned pose's
   (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away);
 * ``colour_margin``: the returned pose's colour agreement minus the best of the alternatives that explain the
@@ -44,7 +48,7 @@ REMEDY = "add a reference that sees the query's side of the object (--reference 
 def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Tensor,
                   F_p: torch.Tensor | None = None, F_q: torch.Tensor | None = None,
                   tau: float | torch.Tensor | None = None, C_p: torch.Tensor | None = None,
-                  C_q: torch.Tensor | None = None) -> dict[str, float]:
+                  C_q: torch.Tensor | None = None, texture: bool = True) -> dict[str, float]:
     """The module's evidence for ONE pair under the pose ``R [3, 3]``, ``t [3]`` (query -> reference, mm:
     ``q ~= R p + t``).
 
@@ -53,6 +57,7 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
         F_p, F_q: ``[N, D]``, ``[M, D]`` appearance features (normalised here; None: no ``agreement``).
         tau: the overlap distance in mm (None: ``max(0.05 x the reference cloud's extent, 5 mm)``).
         C_p, C_q: ``[N, 3]``, ``[M, 3]`` the points' colours (any range; None: no ``colour_agreement``).
+        texture: also ``colour_texture`` (the same for every pose of a pair: the alternatives skip it).
 
     Returns:
         ``{"shared_query", "shared_reference", "shared", "agreement", "colour_agreement"}`` (``shared`` the mean
@@ -82,13 +87,29 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
         matched = (fp[in_p] * fq[j[in_p]]).sum(-1).mean()
         chance = fp.mean(0) @ fq.mean(0)  # = the mean cosine over all N x M pairs
         out["agreement"] = float(matched - chance)
-    out["colour_agreement"] = None
+    out["colour_agreement"] = out["colour_texture"] = None
     if C_p is not None and C_q is not None and bool(in_p.any()):
         cp, cq = (_standardise(c.double()) for c in (C_p, C_q))
         d_match = (cp[in_p] - cq[j[in_p]]).norm(dim=-1).mean()
         d_rand = torch.cdist(cp, cq).mean().clamp_min(1e-9)
         out["colour_agreement"] = float(1 - d_match / d_rand)
+        if texture:
+            out["colour_texture"] = 0.5 * (_self_agreement(P, cp) + _self_agreement(Q, cq))
     return out
+
+
+def _self_agreement(X: torch.Tensor, c: torch.Tensor) -> float:
+    """How alike the (standardised) colours ``c [n, 3]`` of neighbouring points of ONE view ``X [n, 3]`` are:
+    ``1 - d_neighbour / d_random``, the colour agreement a right pose reaches at best on this object (about 1 on a
+    textured surface whose colour changes slowly, about 0 on a uniform one, where colours are noise)."""
+    if len(X) < 2:
+        return 0.0
+    D = torch.cdist(X, X)
+    D.fill_diagonal_(float("inf"))
+    nn = D.argmin(1)
+    d_nb = (c - c[nn]).norm(dim=-1).mean()
+    d_rand = torch.cdist(c, c).mean().clamp_min(1e-9)
+    return float(1 - d_nb / d_rand)
 
 
 def colour_margin(evidence: dict[str, Any], rivals: Sequence[dict[str, Any]], fit: float = RIVAL_FIT) -> float | None:
@@ -110,7 +131,8 @@ def _standardise(c: torch.Tensor) -> torch.Tensor:
 
 def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: float, min_colour: float,
            max_runner_up: float, runner_up_colour: float,
-           min_colour_margin: float = -9.0) -> tuple[bool, str | None, float | None]:
+           min_colour_margin: float = -9.0, min_texture: float = 9.0,
+           min_consistency: float = 0.0) -> tuple[bool, str | None, float | None]:
     """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` (with ``colour_margin`` when
     known) and the pose's ``alternatives`` (:attr:`PoseResult.alternatives`, the returned pose first).
 
@@ -118,7 +140,9 @@ def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: f
     do not agree under the pose"`` (``colour_agreement < min_colour``), ``"a distinct pose fits almost as well"``
     (``runner_up >= max_runner_up`` while ``colour_agreement < runner_up_colour``: a close runner-up matters when
     the colours do not settle it), ``"the shape fits turned as well and the colours do not tell which way"``
-    (``colour_margin < min_colour_margin``). Missing evidence (no colours, no rival) does not flag.
+    (``colour_margin < min_colour_margin``), ``"the object is textured and its colours do not match under the
+    pose"`` (``colour_texture >= min_texture`` and ``colour_agreement < min_consistency x colour_texture``).
+    Missing evidence (no colours, no rival) does not flag.
     """
     runner_up = None
     if len(alternatives) > 1 and float(alternatives[0]["score"]) > 0:
@@ -133,4 +157,7 @@ def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: f
     margin = evidence.get("colour_margin")
     if margin is not None and margin < min_colour_margin:
         return True, "the shape fits turned as well and the colours do not tell which way", runner_up
+    tex = evidence.get("colour_texture")
+    if col is not None and tex is not None and tex >= min_texture and col < min_consistency * tex:
+        return True, "the object is textured and its colours do not match under the pose", runner_up
     return False, None, runner_up

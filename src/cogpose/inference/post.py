@@ -67,6 +67,8 @@ class PostConfig:
     amb_runner_up_colour: float = 0.2  #: ... and the matched points' colours agree less than this
     #: flag when an alternative fits the shape as well and the returned pose's colours agree by less than this more
     amb_min_colour_margin: float = -9.0
+    amb_min_texture: float = 9.0  #: flag a textured object (colour_texture at least this; 9: never) ...
+    amb_min_consistency: float = 0.0  #: ... whose colours agree across the views less than this x within one
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -117,13 +117,14 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
         views = (batch["q_points"][b][vq_t], batch["r_points"][b][vr_t], *feats)
         colours = {"C_p": _colours(batch, "q", b), "C_q": _colours(batch, "r", b)}
         ev = pose_evidence(torch.as_tensor(R_rq[b]), torch.as_tensor(t_rq[b]), *views, **colours)
-        rivals = [pose_evidence(torch.as_tensor(a["R"]), torch.as_tensor(a["t"]), *views, **colours)
+        rivals = [pose_evidence(torch.as_tensor(a["R"]), torch.as_tensor(a["t"]), *views, **colours, texture=False)
                   for a in info_alts[1:]]  # fmt: skip
         for alt, rv in zip(alts[1:], rivals):
             alt["shared"], alt["colour_agreement"] = rv["shared"], rv.get("colour_agreement")
         ev["colour_margin"] = colour_margin(ev, rivals)
         amb, reason, runner_up = assess(ev, alts, post.amb_min_shared, post.amb_min_colour, post.amb_max_runner_up,
-                                        post.amb_runner_up_colour, post.amb_min_colour_margin)  # fmt: skip
+                                        post.amb_runner_up_colour, post.amb_min_colour_margin, post.amb_min_texture,
+                                        post.amb_min_consistency)  # fmt: skip
         vq = vq_t.cpu().numpy()
         vr = vr_t.cpu().numpy()
         c_p = last["c_p"][b].float().cpu().numpy()

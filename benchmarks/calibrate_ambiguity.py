@@ -27,9 +27,6 @@ GRID = {
     "amb_min_colour": (-1.0, 0.0, 0.05, 0.1, 0.15, 0.2),
     "amb_max_runner_up": (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 9.0),
     "amb_runner_up_colour": (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 9.0),
-    "amb_min_colour_margin": (-9.0, 0.0, 0.1),
-    "amb_min_texture": (0.2, 0.3, 0.4, 0.5, 9.0),
-    "amb_min_consistency": (0.1, 0.2, 0.3, 0.4, 0.5),
 }
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from cogpose.errors import InputError
-from cogpose.inference.ambiguity import assess, colour_margin, pose_evidence
+from cogpose.inference.ambiguity import assess, pose_evidence
 
 THRESHOLDS = {"min_shared": 0.5, "min_colour": 0.05, "max_runner_up": 0.9, "runner_up_colour": 0.3}
 
@@ -40,11 +40,6 @@ def test_evidence_of_a_right_and_of_a_wrong_pose():
     assert abs(other["colour_agreement"]) < 0.1
     with pytest.raises(InputError, match="points"):
         pose_evidence(I, z, P[:, :2], P)
-    # colour_texture: colours that change smoothly over the surface agree between neighbours, noise does not
-    smooth = torch.stack([torch.sin(P[:, 0] / 15), torch.cos(P[:, 1] / 11), torch.sin(P[:, 2] / 9)], -1) * 100 + 128
-    assert pose_evidence(I, z, P, P, C_p=smooth, C_q=smooth)["colour_texture"] > 0.6
-    assert abs(pose_evidence(I, z, P, P, C_p=C, C_q=C)["colour_texture"]) < 0.15
-    assert pose_evidence(I, z, P, P, C_p=smooth, C_q=smooth, texture=False)["colour_texture"] is None
 
 
 def test_assess_reasons_in_order():
@@ -60,28 +55,6 @@ def test_assess_reasons_in_order():
     assert flag and "distinct pose" in reason and ru == pytest.approx(0.96)
     assert assess({"shared": 0.9, "colour_agreement": 0.2}, [{"score": 0.5}, {"score": 0.2}], **THRESHOLDS)[0] is False
     assert assess({"shared": 0.9, "colour_agreement": None}, one, **THRESHOLDS)[0] is False  # no colours: no such test
-    turned = {"shared": 0.9, "colour_agreement": 0.5, "colour_margin": 0.02}
-    assert assess(turned, one, **THRESHOLDS)[0] is False  # the margin test is off by default
-    flag, reason, _ = assess(turned, one, **THRESHOLDS, min_colour_margin=0.1)
-    assert flag and "turned" in reason
-    assert assess({**turned, "colour_margin": 0.3}, one, **THRESHOLDS, min_colour_margin=0.1)[0] is False
-    assert assess({**turned, "colour_margin": None}, one, **THRESHOLDS, min_colour_margin=0.1)[0] is False
-    # a textured object whose colours match across the views far less than within one
-    flip = {"shared": 0.9, "colour_agreement": 0.1, "colour_texture": 0.8}
-    flag, reason, _ = assess(flip, one, **THRESHOLDS, min_texture=0.5, min_consistency=0.3)
-    assert flag and "textured" in reason
-    assert assess({**flip, "colour_agreement": 0.5}, one, **THRESHOLDS, min_texture=0.5, min_consistency=0.3)[0] is False
-    assert assess({**flip, "colour_texture": 0.3}, one, **THRESHOLDS, min_texture=0.5, min_consistency=0.3)[0] is False
-
-
-def test_colour_margin_counts_only_rivals_that_fit_the_shape():
-    ev = {"shared": 0.9, "colour_agreement": 0.4}
-    rivals = [{"shared": 0.85, "colour_agreement": 0.35}, {"shared": 0.3, "colour_agreement": 0.9},
-              {"shared": 0.95, "colour_agreement": None}]  # fmt: skip
-    assert colour_margin(ev, rivals) == pytest.approx(0.05)  # the 0.3-shared rival explains too little shape
-    assert colour_margin(ev, rivals[1:2]) is None and colour_margin(ev, []) is None
-    assert colour_margin({**ev, "colour_agreement": None}, rivals) is None
-    assert colour_margin(ev, rivals, fit=0.3) == pytest.approx(-0.5)
 
 
 def test_view_overlap_and_overlap_summary():
@@ -179,9 +152,6 @@ def test_box_from_opposite_sides_is_flagged_with_its_flip(box_views):
     flip = np.eye(4)  # the same depth map: the identity lays the reference's points onto the query's
     gaps = [symmetric_rotation_error(np.asarray(a["T"])[:3, :3], flip[:3, :3]) for a in res.alternatives]
     assert min(gaps) < 10.0, gaps
-    # every alternative carries its own evidence; a turned copy fits the box's shape, so the margin is known
-    assert all("shared" in a and "colour_agreement" in a for a in res.alternatives[1:])
-    assert res.ambiguity["colour_margin"] is not None
     res2 = est.estimate(near, ref)
     print("near:", res2.ambiguous, res2.ambiguity, [a["score"] for a in res2.alternatives])
     T_gt = near.pose @ np.linalg.inv(ref.pose)

@@ -12,16 +12,8 @@ estimator can see without ground truth, under the pose it returns (:func:`pose_e
   point pairs (mean cosine over the geometric matches minus the mean over all pairs), and the same for the
   points' colours (``colour_agreement``). A flip that lays one textured side onto another fits by shape and not
   by appearance: its agreement is near 0;
-* ``colour_texture``: the colour agreement of neighbouring points within each view (their mean): what a right
-  pose can reach on this object. A textured object seen right agrees about as much across the views as within
-  one; a low ``colour_agreement`` says "wrong surfaces matched" only where this is high (on a uniform object
-  colours are noise and agree little even under the right pose);
 * ``runner_up``: the best distinct alternative's verification score over the returned pose's
-  (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away);
-* ``colour_margin``: the returned pose's colour agreement minus the best of the alternatives that explain the
-  views' shape about as well (``shared`` at least ``RIVAL_FIT`` of the returned pose's; :func:`colour_margin`). A
-  shape-symmetric object seen from two sides fits turned as well as it fits the returned way; only its colours can
-  tell the two apart, and when the views share no surface they do not.
+  (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away).
 
 :func:`assess` turns them into ``(ambiguous, reason)`` with the thresholds ``amb_*`` of
 :class:`~cogpose.inference.post.PostConfig`; the defaults are calibrated on the synthetic yardstick
@@ -36,10 +28,7 @@ import torch
 
 from cogpose.errors import InputError
 
-__all__ = ["pose_evidence", "colour_margin", "assess", "REMEDY", "RIVAL_FIT"]
-
-#: an alternative whose ``shared`` is at least this share of the returned pose's explains the shape as well
-RIVAL_FIT = 0.9
+__all__ = ["pose_evidence", "assess", "REMEDY"]
 
 #: what the user can do about an ambiguous pair (the CLI prints it)
 REMEDY = "add a reference that sees the query's side of the object (--reference several times)"
@@ -48,7 +37,7 @@ REMEDY = "add a reference that sees the query's side of the object (--reference 
 def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Tensor,
                   F_p: torch.Tensor | None = None, F_q: torch.Tensor | None = None,
                   tau: float | torch.Tensor | None = None, C_p: torch.Tensor | None = None,
-                  C_q: torch.Tensor | None = None, texture: bool = True) -> dict[str, float]:
+                  C_q: torch.Tensor | None = None) -> dict[str, float]:
     """The module's evidence for ONE pair under the pose ``R [3, 3]``, ``t [3]`` (query -> reference, mm:
     ``q ~= R p + t``).
 
@@ -57,7 +46,6 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
         F_p, F_q: ``[N, D]``, ``[M, D]`` appearance features (normalised here; None: no ``agreement``).
         tau: the overlap distance in mm (None: ``max(0.05 x the reference cloud's extent, 5 mm)``).
         C_p, C_q: ``[N, 3]``, ``[M, 3]`` the points' colours (any range; None: no ``colour_agreement``).
-        texture: also ``colour_texture`` (the same for every pose of a pair: the alternatives skip it).
 
     Returns:
         ``{"shared_query", "shared_reference", "shared", "agreement", "colour_agreement"}`` (``shared`` the mean
@@ -87,41 +75,13 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
         matched = (fp[in_p] * fq[j[in_p]]).sum(-1).mean()
         chance = fp.mean(0) @ fq.mean(0)  # = the mean cosine over all N x M pairs
         out["agreement"] = float(matched - chance)
-    out["colour_agreement"] = out["colour_texture"] = None
+    out["colour_agreement"] = None
     if C_p is not None and C_q is not None and bool(in_p.any()):
         cp, cq = (_standardise(c.double()) for c in (C_p, C_q))
         d_match = (cp[in_p] - cq[j[in_p]]).norm(dim=-1).mean()
         d_rand = torch.cdist(cp, cq).mean().clamp_min(1e-9)
         out["colour_agreement"] = float(1 - d_match / d_rand)
-        if texture:
-            out["colour_texture"] = 0.5 * (_self_agreement(P, cp) + _self_agreement(Q, cq))
     return out
-
-
-def _self_agreement(X: torch.Tensor, c: torch.Tensor) -> float:
-    """How alike the (standardised) colours ``c [n, 3]`` of neighbouring points of ONE view ``X [n, 3]`` are:
-    ``1 - d_neighbour / d_random``, the colour agreement a right pose reaches at best on this object (about 1 on a
-    textured surface whose colour changes slowly, about 0 on a uniform one, where colours are noise)."""
-    if len(X) < 2:
-        return 0.0
-    D = torch.cdist(X, X)
-    D.fill_diagonal_(float("inf"))
-    nn = D.argmin(1)
-    d_nb = (c - c[nn]).norm(dim=-1).mean()
-    d_rand = torch.cdist(c, c).mean().clamp_min(1e-9)
-    return float(1 - d_nb / d_rand)
-
-
-def colour_margin(evidence: dict[str, Any], rivals: Sequence[dict[str, Any]], fit: float = RIVAL_FIT) -> float | None:
-    """The returned pose's ``colour_agreement`` minus the largest among ``rivals`` (:func:`pose_evidence` of the
-    alternatives) whose ``shared`` is at least ``fit`` x the returned pose's; None when no rival fits the shape that
-    well or colours are missing."""
-    col = evidence.get("colour_agreement")
-    if col is None:
-        return None
-    fitting = [r["colour_agreement"] for r in rivals
-               if r.get("colour_agreement") is not None and r["shared"] >= fit * evidence["shared"]]  # fmt: skip
-    return None if not fitting else float(col - max(fitting))
 
 
 def _standardise(c: torch.Tensor) -> torch.Tensor:
@@ -130,19 +90,14 @@ def _standardise(c: torch.Tensor) -> torch.Tensor:
 
 
 def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: float, min_colour: float,
-           max_runner_up: float, runner_up_colour: float,
-           min_colour_margin: float = -9.0, min_texture: float = 9.0,
-           min_consistency: float = 0.0) -> tuple[bool, str | None, float | None]:
-    """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` (with ``colour_margin`` when
-    known) and the pose's ``alternatives`` (:attr:`PoseResult.alternatives`, the returned pose first).
+           max_runner_up: float, runner_up_colour: float) -> tuple[bool, str | None, float | None]:
+    """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` and the pose's
+    ``alternatives`` (:attr:`PoseResult.alternatives`, the returned pose first).
 
     Reasons, checked in this order: ``"little shared surface"`` (``shared < min_shared``), ``"the views' colours
     do not agree under the pose"`` (``colour_agreement < min_colour``), ``"a distinct pose fits almost as well"``
     (``runner_up >= max_runner_up`` while ``colour_agreement < runner_up_colour``: a close runner-up matters when
-    the colours do not settle it), ``"the shape fits turned as well and the colours do not tell which way"``
-    (``colour_margin < min_colour_margin``), ``"the object is textured and its colours do not match under the
-    pose"`` (``colour_texture >= min_texture`` and ``colour_agreement < min_consistency x colour_texture``).
-    Missing evidence (no colours, no rival) does not flag.
+    the colours do not settle it). Missing evidence (no colours) does not flag.
     """
     runner_up = None
     if len(alternatives) > 1 and float(alternatives[0]["score"]) > 0:
@@ -154,10 +109,4 @@ def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: f
         return True, "the views' colours do not agree under the pose", runner_up
     if runner_up is not None and runner_up >= max_runner_up and (col is None or col < runner_up_colour):
         return True, "a distinct pose fits almost as well", runner_up
-    margin = evidence.get("colour_margin")
-    if margin is not None and margin < min_colour_margin:
-        return True, "the shape fits turned as well and the colours do not tell which way", runner_up
-    tex = evidence.get("colour_texture")
-    if col is not None and tex is not None and tex >= min_texture and col < min_consistency * tex:
-        return True, "the object is textured and its colours do not match under the pose", runner_up
     return False, None, runner_up

@@ -64,11 +64,7 @@ class PostConfig:
     amb_min_shared: float = 0.3  #: flag when the pose explains less than this share of the views' points
     amb_min_colour: float = -1.0  #: flag when the matched points' colours agree less than this (-1: never)
     amb_max_runner_up: float = 0.6  #: flag when a distinct alternative scores this share of the winner ...
-    amb_runner_up_colour: float = 0.2  #: ... and the matched points' colours agree less than this
-    #: flag when an alternative fits the shape as well and the returned pose's colours agree by less than this more
-    amb_min_colour_margin: float = -9.0
-    amb_min_texture: float = 9.0  #: flag a textured object (colour_texture at least this; 9: never) ...
-    amb_min_consistency: float = 0.0  #: ... whose colours agree across the views less than this x within one
+    amb_runner_up_colour: float = 0.15  #: ... and the matched points' colours agree less than this
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

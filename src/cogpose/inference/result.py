@@ -37,8 +37,7 @@ class PoseResult:
             views share too little surface under the pose, their colours do not agree there, or a distinct
             alternative fits almost as well while the colours do not settle it; ``ambiguity`` holds the ``reason``
             (None when not ambiguous) and the evidence (``shared_query``, ``shared_reference``, ``shared``,
-            ``agreement``, ``colour_agreement``, ``colour_margin``, ``runner_up``); each alternative after the
-            first also carries its own ``shared`` and ``colour_agreement``.
+            ``agreement``, ``colour_agreement``, ``runner_up``).
     """
 
     R: np.ndarray
@@ -84,7 +83,7 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
     ``post``: the :class:`~cogpose.inference.post.PostConfig` whose ``amb_*`` thresholds set ``ambiguous`` (None:
     the defaults); ``appearance``: the backbone columns of the appearance evidence (None: geometry only)."""
     from cogpose.geometry.transforms import invert_rt
-    from cogpose.inference.ambiguity import assess, colour_margin, pose_evidence
+    from cogpose.inference.ambiguity import assess, pose_evidence
     from cogpose.inference.post import PostConfig
     from cogpose.matching.correspondence import delta_marginal
 
@@ -102,8 +101,7 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
     for b in range(len(R_qr)):
         info = dict(post_info[b])
         alts = []
-        info_alts = info.pop("alternatives", [])
-        for k, a in enumerate(info_alts):  # query -> reference; the first is the returned pose
+        for k, a in enumerate(info.pop("alternatives", [])):  # query -> reference; the first is the returned pose
             T = np.eye(4)
             if k == 0:  # the winner, as finally returned (a refined winner replaces the post-processing's)
                 T[:3, :3], T[:3, 3], score = R_qr[b].cpu().numpy(), t_qr[b].cpu().numpy(), float(scores[b])
@@ -114,17 +112,10 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
         feats = (None, None)
         if appearance is not None and "q_feats" in batch:
             feats = (batch["q_feats"][b][vq_t][:, appearance], batch["r_feats"][b][vr_t][:, appearance])
-        views = (batch["q_points"][b][vq_t], batch["r_points"][b][vr_t], *feats)
-        colours = {"C_p": _colours(batch, "q", b), "C_q": _colours(batch, "r", b)}
-        ev = pose_evidence(torch.as_tensor(R_rq[b]), torch.as_tensor(t_rq[b]), *views, **colours)
-        rivals = [pose_evidence(torch.as_tensor(a["R"]), torch.as_tensor(a["t"]), *views, **colours, texture=False)
-                  for a in info_alts[1:]]  # fmt: skip
-        for alt, rv in zip(alts[1:], rivals):
-            alt["shared"], alt["colour_agreement"] = rv["shared"], rv.get("colour_agreement")
-        ev["colour_margin"] = colour_margin(ev, rivals)
+        ev = pose_evidence(torch.as_tensor(R_rq[b]), torch.as_tensor(t_rq[b]), batch["q_points"][b][vq_t],
+                           batch["r_points"][b][vr_t], *feats, C_p=_colours(batch, "q", b), C_q=_colours(batch, "r", b))
         amb, reason, runner_up = assess(ev, alts, post.amb_min_shared, post.amb_min_colour, post.amb_max_runner_up,
-                                        post.amb_runner_up_colour, post.amb_min_colour_margin, post.amb_min_texture,
-                                        post.amb_min_consistency)  # fmt: skip
+                                        post.amb_runner_up_colour)  # fmt: skip
         vq = vq_t.cpu().numpy()
         vr = vr_t.cpu().numpy()
         c_p = last["c_p"][b].float().cpu().numpy()

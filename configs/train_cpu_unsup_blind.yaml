@@ -16,6 +16,10 @@
 # The validation split keeps its GT: it measures, it does not train.
 #   VIDEO=1 bash scripts/make_data.sh                                   # data/wide/video + its view cache
 #   cogpose train --config configs/train_cpu_unsup_blind.yaml           # add --resume after a stop
+# Stage 1 (steps 0-772, 45 min on one thread beside other jobs, 2026-12-18): validation (200 pairs, all bins, the
+# network alone) median 51.1 deg, 0.115 under 10 deg. The resumable state is state/cpu_unsup_video/last.pt:
+#   mkdir -p runs/cpu_unsup_video/checkpoints && cp state/cpu_unsup_video/last.pt runs/cpu_unsup_video/checkpoints/
+#   cogpose train --config configs/train_cpu_unsup_blind.yaml --resume
 # Tried first (2026-12-18, not kept): any two views of an object of data/wide/train (max_index_gap 0), 772 steps of
 # stage 1. Those renders are independent cameras, so uniform pairs are wide: GT rotation median 127 deg, 3 % under
 # 30 deg (benchmarks/diag_pseudo_pose.py, 96 pairs); after stage 1 no pseudo pose verified at 0.6 in stage 2
@@ -31,10 +35,16 @@ data:
     max_index_gap: 3
     curriculum: null
 loss:
-  supervised: false
-  gamma_match: 0.0
-  conf_label: pseudo
+  # stage 2 (from step 772): the terms of train_cpu_unsup.yaml's second stage; with pseudo_pose they read the
+  # verified pseudo pose, never a GT pose (tests/test_view_cache.py::test_pseudo_pose_self_training_reads_no_gt).
+  # Steps 0-772 ran with supervised: false, gamma_match: 0.0, conf_label: pseudo, pseudo_pose.enabled: false.
+  supervised: true
+  gamma_match: 1.0
+  conf_label: gt_overlap
 train:
   init_from: ""
-  pseudo_pose: {enabled: false, min_score: 0.6, n_hypotheses: 128, polish: true, max_angle_deg: 60.0}
+  # min_score 0.4 (train_cpu_unsup.yaml: 0.6): on 48 pairs of this sampler with the step-772 network
+  # (benchmarks/diag_pseudo_pose.py --max-gap 3; GT read for that measurement only) 0.4 accepts 50 % with 92 %
+  # under 10 deg, 0.6 only 8 % (all right)
+  pseudo_pose: {enabled: true, min_score: 0.4, n_hypotheses: 128, polish: true, max_angle_deg: 60.0}
   max_steps: 3000

@@ -17,7 +17,8 @@
 #   VIDEO=1 bash scripts/make_data.sh                                   # data/wide/video + its view cache
 #   cogpose train --config configs/train_cpu_unsup_blind.yaml           # add --resume after a stop
 # Stage 1 (steps 0-772, 45 min on one thread beside other jobs, 2026-12-18): validation (200 pairs, all bins, the
-# network alone) median 51.1 deg, 0.115 under 10 deg. The resumable state is state/cpu_unsup_video/last.pt:
+# network alone) median 51.1 deg, 0.115 under 10 deg. Stage 2 to step 1047 (validation at step 1000: 44.2 deg,
+# 0.15; 44-55 % of the pairs' pseudo poses accepted). The resumable state is state/cpu_unsup_video/last.pt:
 #   mkdir -p runs/cpu_unsup_video/checkpoints && cp state/cpu_unsup_video/last.pt runs/cpu_unsup_video/checkpoints/
 #   cogpose train --config configs/train_cpu_unsup_blind.yaml --resume
 # Tried first (2026-12-18, not kept): any two views of an object of data/wide/train (max_index_gap 0), 772 steps of

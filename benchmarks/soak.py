@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_inference import render_view, rot as _rot
+from bench_inference import render_view, rot
 
 
 def rss_mib() -> float:
@@ -90,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
     est = build(args.tiny, args.threads)
     sample = Sampler(out, args.every)
-    queries = [render_view(_rot("y", a) @ _rot("x", 10), np.array([10.0, -5.0, 600.0])) for a in (10, 25, 40, 55)]
-    ref = render_view(_rot("z", 40), np.array([-15.0, 8.0, 650.0]))
+    queries = [render_view(rot("y", a) @ rot("x", 10), np.array([10.0, -5.0, 600.0])) for a in (10, 25, 40, 55)]
+    ref = render_view(rot("z", 40), np.array([-15.0, 8.0, 650.0]))
     sample("start", 0, force=True)
     for n in range(1, args.estimates + 1):
         est.estimate(queries[n % len(queries)], ref)
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def frames():
         for k in range(args.track):
-            yield render_view(_rot("y", 20 + 10 * np.sin(k / 15)) @ _rot("x", 10), np.array([10.0, -5.0, 600.0]))
+            yield render_view(rot("y", 20 + 10 * np.sin(k / 15)) @ rot("x", 10), np.array([10.0, -5.0, 600.0]))
 
     done = [0]
 

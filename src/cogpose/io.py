@@ -112,7 +112,7 @@ class FolderLock:
         try:
             info = json.loads(self.path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
-            return None  # gone, or torn while it was written: not a live holder
+            return None  # gone, or not a lock this class wrote: not a live holder
         return info if isinstance(info, dict) else None
 
     @staticmethod
@@ -138,23 +138,29 @@ class FolderLock:
         me = json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "what": self.what,
                          "since": time.strftime("%Y-%m-%d %H:%M:%S")})  # fmt: skip
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                info = self._holder()
-                if info is not None and self._alive(info):
-                    raise InputError(
-                        f"out {self.path.parent}: {info.get('what', 'another run')} (pid {info.get('pid')} on "
-                        f"{info.get('host')}, since {info.get('since')}) is writing there; wait for it to end or "
-                        "use another --out"
-                    ) from None
-                self.path.unlink(missing_ok=True)  # stale: its process is gone
-                continue
+        # the lock appears with its content at once (a hard link of a written file, which fails if the lock
+        # exists): no other run ever reads a lock half written and takes it for a stale one
+        fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=".lock.")
+        try:
             with os.fdopen(fd, "w", encoding="utf-8") as fh:
                 fh.write(me)
-            self._held = True
-            return self
+            for _ in range(2):
+                try:
+                    os.link(tmp, self.path)
+                except FileExistsError:
+                    info = self._holder()
+                    if info is not None and self._alive(info):
+                        raise InputError(
+                            f"out {self.path.parent}: {info.get('what', 'another run')} (pid {info.get('pid')} on "
+                            f"{info.get('host')}, since {info.get('since')}) is writing there; wait for it to end "
+                            "or use another --out"
+                        ) from None
+                    self.path.unlink(missing_ok=True)  # stale: its process is gone
+                    continue
+                self._held = True
+                return self
+        finally:
+            os.unlink(tmp)
         raise InputError(f"out {self.path.parent}: could not take {self.path} (another run keeps creating it)")
 
     def __exit__(self, *exc: Any) -> None:

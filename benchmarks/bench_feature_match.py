@@ -11,6 +11,8 @@ Rows:
 * ``xfeat_mnv2``: the default frozen backbone (cached features);
 * ``fpfh``: FPFH of the points (radius 0.15 x size; :func:`cogpose.geometry.fpfh.fpfh`);
 * ``oracle``: Fourier features of the GT object-frame coordinates (no camera gives them: the upper bound);
+* ``--backbones NAME ...``: another frozen image backbone of :func:`cogpose.features.build_backbone` (e.g. ``disk``),
+  run on the yardstick's views only (the same points), alone and as ``NAME + xfeat_mnv2`` (the mean of the cosines);
 * ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``); a
   geometry-only one also as ``NAME + xfeat_mnv2`` (both unit vectors concatenated: the mean of the two cosines).
 
@@ -66,11 +68,11 @@ def _timed(fn, cache: dict, views: list[int]) -> float:
     return 1000 * (time.perf_counter() - t) / len(views)
 
 
-def _backbone_ms() -> float:
-    """Time per view of the default backbone on a 224 x 224 crop with 1024 points (its cached features' cost)."""
+def _backbone_ms(name: str = "xfeat_mnv2") -> float:
+    """Time per view of a backbone on a 224 x 224 crop with 1024 points (its features' cost)."""
     from cogpose.features import build_backbone
 
-    bb = build_backbone("xfeat_mnv2")
+    bb = build_backbone(name)
     img = torch.randint(0, 255, (1, 224, 224, 3), dtype=torch.uint8)
     uv = torch.rand(1, 1024, 2) * 223
     with torch.inference_mode():
@@ -131,6 +133,7 @@ def main() -> None:
     ap.add_argument("--per-bin", type=int, default=24)
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--descriptors", nargs="*", default=[], help="NAME=PATH of learned descriptors")
+    ap.add_argument("--backbones", nargs="*", default=[], help="other frozen image backbones, e.g. disk")
     ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
                     help="BOP folder whose cross-scene pairs are scored too, as column 'ycbv' ('' = skip)")
@@ -165,12 +168,34 @@ def main() -> None:
                 lambda p, v, f, m=m: torch.cat([m(p, v, f), torch.nn.functional.normalize(f, dim=-1)], -1),
                 sum(x.numel() for x in m.parameters()), None)  # fmt: skip
     real = None
+    from cogpose.features import build_backbone
+
     if args.ycbv and Path(args.ycbv).is_dir():
         from cogpose.eval.feature_match import views_cache
         from cogpose.eval.wide import cross_scene_pairs
-        from cogpose.features import build_backbone
 
         real = views_cache(cross_scene_pairs(args.ycbv), build_backbone("xfeat_mnv2"))
+    for name in args.backbones:  # another image backbone: its features beside the cache's, on the same points
+        from cogpose.eval.feature_match import cache_views_with
+
+        bb = build_backbone(name)
+        sub, index = cache_views_with(cache, sorted({v for q, r, _ in pairs for v in (q, r)}), args.shards, bb)
+        if not torch.equal(sub["points"], cache["points"][list(index)]):
+            raise SystemExit(f"--backbones {name}: the views' points differ from the cache's (another sampling)")
+        extra = torch.zeros(*cache["points"].shape[:2], sub["feats"].shape[-1], dtype=cache["feats"].dtype)
+        extra[list(index)] = sub["feats"].to(extra.dtype)
+        both = {**cache, "feats": torch.cat([cache["feats"], extra], -1)}
+        both_real = None
+        if real is not None:
+            rv = views_cache(cross_scene_pairs(args.ycbv), bb)[0]
+            if not torch.equal(rv["points"], real[0]["points"]):
+                raise SystemExit(f"--backbones {name}: the real views' points differ from the default backbone's")
+            both_real = {**real[0], "feats": torch.cat([real[0]["feats"], rv["feats"].to(real[0]["feats"].dtype)], -1)}
+        d, ms, unit = cache["feats"].shape[-1], _backbone_ms(name), torch.nn.functional.normalize
+        extractors[f"{name} (frozen)"] = (lambda p, v, f, d=d: f[..., d:], 0, ms, (both, both_real))
+        extractors[f"{name} + xfeat_mnv2"] = (
+            lambda p, v, f, d=d: torch.cat([unit(f[..., :d], dim=-1), unit(f[..., d:], dim=-1)], -1), 0,
+            ms + _backbone_ms(), (both, both_real))  # fmt: skip
 
     def measure(fn, c: dict, real_c: dict | None) -> dict:
         res = {k: v for k, v in feature_inlier_shares(fn, c, pairs).items() if "/" not in k and k != "all"}
@@ -179,8 +204,9 @@ def main() -> None:
         return res
 
     rows = {}
-    for name, (fn, params, ms) in extractors.items():
-        res = measure(fn, cache, real[0] if real else None)
+    for name, (fn, params, ms, *own) in extractors.items():
+        c, real_c = own[0] if own else (cache, real[0] if real else None)
+        res = measure(fn, c, real_c)
         t = ms if ms is not None else _timed(fn, cache, views)
         bins = res
         rows[name] = {"bins": bins, "ms_per_view": t, "params": params}

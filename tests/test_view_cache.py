@@ -195,3 +195,23 @@ def test_pseudo_pose_max_angle_accepts_only_near_estimates(shards, cache, tmp_pa
     for a, u in zip(angles, used):
         if abs(a - 60.0) > 0.1:  # float32 round-off at the bound
             assert u == (a <= 60.0), (a, u)
+
+
+def test_cache_views_with_describes_the_same_points_anew(shards, cache, xfeat):
+    """The feature yardstick's other backbones: chosen views of a cache run again through a backbone give the
+    cache's own points, and with the cache's backbone its own features."""
+    from cogpose.data.view_cache import load_view_cache
+    from cogpose.eval.feature_match import cache_views_with
+
+    data = load_view_cache(cache)
+    views = [0, 3, len(data["name"]) - 1]
+    sub, index = cache_views_with(data, views, shards, xfeat)
+    assert sorted(index) == views and sorted(index.values()) == [0, 1, 2]
+    order = list(index)
+    assert [sub["name"][index[v]] for v in order] == [data["name"][v] for v in order]
+    assert torch.equal(sub["points"], data["points"][order])
+    torch.testing.assert_close(sub["feats"].float(), data["feats"][order].float(), atol=2e-3, rtol=0)
+    broken = {**data, "name": list(data["name"])}
+    broken["name"][0] = "999999_999999/0"
+    with pytest.raises(InputError, match="not found"):
+        cache_views_with(broken, [0], shards, xfeat)

@@ -15,6 +15,7 @@ so any extractor that maps ``(points, valid, feats)`` to descriptors is measured
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 import numpy as np
@@ -51,6 +52,40 @@ def views_cache(pairs: Sequence[dict], backbone: torch.nn.Module, n_store: int =
         out_pairs.append((2 * i, 2 * i + 1, labels.index(p["bin"])))
     cache = view_records(items, backbone, n_store=n_store, seed=seed)
     return cache, out_pairs
+
+
+def cache_views_with(cache: dict, views: Sequence[int], shards: str | Path,
+                     backbone: torch.nn.Module) -> tuple[dict, dict[int, int]]:
+    """The views ``views`` (indices into ``cache``, a :func:`cogpose.data.view_cache.load_view_cache` of the synth
+    folder ``shards``) described anew by ``backbone``: a view cache of those views (the same points: the cache's
+    sampling, from its ``meta``, is seeded by the view's name) and the map from ``cache`` index to its index there.
+    For image backbones that have no cache of their own: only the yardstick's views are run."""
+    from cogpose.data.shards import decode_sample, decoded_view, expand_shards, iter_shard_samples, parse_meta
+    from cogpose.data.view_cache import view_records
+
+    want = {str(cache["name"][v]): int(v) for v in views}
+    keys = {n.rsplit("/", 1)[0] for n in want}
+    items, index = [], {}
+    for sample in iter_shard_samples(expand_shards(shards)):
+        if sample.get("__key__") not in keys:
+            continue
+        d = decode_sample(sample, parse_meta(sample))
+        for name, v in want.items():
+            key, inst = name.rsplit("/", 1)
+            if key != d["key"]:
+                continue
+            view = decoded_view(d, int(inst), 1)
+            if view is not None:
+                index[v] = len(items)
+                items.append((view, np.asarray(view.pose, dtype=np.float64), int(view.obj_id), view.name))
+    missing = sorted(set(want.values()) - set(index))
+    if missing:
+        raise InputError(f"cache_views_with: {len(missing)} view(s) of the cache not found in {shards}, e.g. "
+                         f"{cache['name'][missing[0]]}")
+    meta = cache.get("meta", {})
+    rec = view_records(items, backbone, n_store=int(meta.get("n_store", cache["points"].shape[1])),
+                       image_size=int(meta.get("image_size", 224)), seed=int(meta.get("seed", 0)))  # fmt: skip
+    return rec, index
 
 
 def pair_angles_deg(pose: torch.Tensor, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -13,6 +13,8 @@ Rows:
 * ``oracle``: Fourier features of the GT object-frame coordinates (no camera gives them: the upper bound);
 * ``--backbones NAME ...``: another frozen image backbone of :func:`cogpose.features.build_backbone` (e.g. ``disk``),
   run on the yardstick's views only (the same points), alone and as ``NAME + xfeat_mnv2`` (the mean of the cosines);
+* ``--rectified``: normal-rectified colour patches (:mod:`cogpose.features.rectified`, candidate c), with the
+  same patches laid in the plane facing the camera as the control, and beside ``xfeat_mnv2``;
 * ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``); a
   geometry-only one also as ``NAME + xfeat_mnv2`` (both unit vectors concatenated: the mean of the two cosines).
 
@@ -83,6 +85,37 @@ def _backbone_ms(name: str = "xfeat_mnv2") -> float:
     return 1000 * (time.perf_counter() - t) / 5
 
 
+def rectified_feats(cache: dict, views: dict, frame: str, radius: float = 0.06, size: int = 16,
+                    xfeat: torch.nn.Module | None = None) -> torch.Tensor:
+    """Patch descriptors ``[V, N, d]`` of ``cache``'s points for the views ``{cache index: RGBDView}`` (zeros for the
+    other views and padded points): :func:`cogpose.features.rectified.rectified_patches` of ``radius`` x the view's
+    extent, normals from the stored points (12 neighbours); described by
+    :func:`~cogpose.features.rectified.patch_descriptor`, or with ``xfeat`` (an ``XFeatDense``) by XFeat's dense map
+    of each patch as an image of its own, at the patch centre."""
+    from cogpose.features.rectified import patch_descriptor, rectified_patches
+    from cogpose.geometry.icp import estimate_normals
+
+    def describe(patches: torch.Tensor) -> torch.Tensor:
+        if xfeat is None:
+            return patch_descriptor(patches)
+        maps = torch.cat([xfeat(patches[i : i + 256]) for i in range(0, len(patches), 256)])  # [N, 64, S/8, S/8]
+        c = maps.shape[-1] // 2
+        return torch.nn.functional.normalize(maps[..., c - 1 : c + 1, c - 1 : c + 1].mean((-1, -2)), dim=-1)
+
+    out = None
+    for v, view in views.items():
+        val = cache["valid"][v]
+        p = cache["points"][v][val].float()
+        n = estimate_normals(p[None])[0]
+        extent = 2 * float((p - p.mean(0)).norm(dim=-1).max())
+        with torch.inference_mode():
+            d = describe(rectified_patches(view.rgb, view.K, p, n, radius * extent, size, frame))
+        if out is None:
+            out = torch.zeros(*cache["points"].shape[:2], d.shape[-1], dtype=cache["feats"].dtype)
+        out[v, val] = d.to(out.dtype)
+    return out
+
+
 def network_plan_inliers(name: str, cache_dir: str, pairs, n_fine: int = 1024, n_coarse: int = 256) -> dict:
     """The COG network's plan inlier share per bin on the yardstick pairs (its cached inputs, as training sees)."""
     from cogpose.data.view_cache import CachedPairDataset
@@ -134,6 +167,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--descriptors", nargs="*", default=[], help="NAME=PATH of learned descriptors")
     ap.add_argument("--backbones", nargs="*", default=[], help="other frozen image backbones, e.g. disk")
+    ap.add_argument("--rectified", action="store_true", help="normal-rectified patch rows (candidate c)")
     ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
                     help="BOP folder whose cross-scene pairs are scored too, as column 'ycbv' ('' = skip)")
@@ -196,6 +230,32 @@ def main() -> None:
         extractors[f"{name} + xfeat_mnv2"] = (
             lambda p, v, f, d=d: torch.cat([unit(f[..., :d], dim=-1), unit(f[..., d:], dim=-1)], -1), 0,
             ms + _backbone_ms(), (both, both_real))  # fmt: skip
+
+    if args.rectified:
+        from cogpose.eval.feature_match import cache_shard_views
+
+        found = cache_shard_views(cache, sorted({v for q, r, _ in pairs for v in (q, r)}), args.shards)
+        real_views = None
+        if real is not None:
+            real_views = {2 * i + j: p[role] for i, p in enumerate(cross_scene_pairs(args.ycbv))
+                          for j, role in enumerate(("query", "reference"))}  # fmt: skip
+        d, unit = cache["feats"].shape[-1], torch.nn.functional.normalize
+        xf = build_backbone("xfeat_mnv2").xfeat
+        variants = [("tangent", "rectified patches", {}), ("image", "image-plane patches (control)", {}),
+                    ("tangent", "rectified patches -> XFeat", {"size": 32, "radius": 0.08, "xfeat": xf}),
+                    ("image", "image-plane patches -> XFeat (control)", {"size": 32, "radius": 0.08, "xfeat": xf})]
+        for frame, label, kw in variants:
+            t0 = time.perf_counter()
+            extra = rectified_feats(cache, found, frame, **kw)
+            ms = 1000 * (time.perf_counter() - t0) / len(found)
+            both = {**cache, "feats": torch.cat([cache["feats"], extra], -1)}
+            both_real = None
+            if real is not None:
+                both_real = {**real[0], "feats": torch.cat([real[0]["feats"], rectified_feats(real[0], real_views, frame, **kw)], -1)}
+            extractors[label] = (lambda p, v, f, d=d: f[..., d:], 0, ms, (both, both_real))
+            extractors[f"{label} + xfeat_mnv2"] = (
+                lambda p, v, f, d=d: torch.cat([unit(f[..., :d], dim=-1), unit(f[..., d:], dim=-1)], -1), 0,
+                ms + _backbone_ms(), (both, both_real))  # fmt: skip
 
     def measure(fn, c: dict, real_c: dict | None) -> dict:
         res = {k: v for k, v in feature_inlier_shares(fn, c, pairs).items() if "/" not in k and k != "all"}

@@ -16,13 +16,16 @@ so any extractor that maps ``(points, valid, feats)`` to descriptors is measured
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Sequence
 
 import numpy as np
 import torch
 
 from cogpose.data.view_cache import ROTATION_BINS
 from cogpose.errors import InputError
+
+if TYPE_CHECKING:
+    from cogpose.data.views import RGBDView
 
 __all__ = ["Extractor", "bin_label", "views_cache", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares"]
 
@@ -54,34 +57,43 @@ def views_cache(pairs: Sequence[dict], backbone: torch.nn.Module, n_store: int =
     return cache, out_pairs
 
 
-def cache_views_with(cache: dict, views: Sequence[int], shards: str | Path,
-                     backbone: torch.nn.Module) -> tuple[dict, dict[int, int]]:
-    """The views ``views`` (indices into ``cache``, a :func:`cogpose.data.view_cache.load_view_cache` of the synth
-    folder ``shards``) described anew by ``backbone``: a view cache of those views (the same points: the cache's
-    sampling, from its ``meta``, is seeded by the view's name) and the map from ``cache`` index to its index there.
-    For image backbones that have no cache of their own: only the yardstick's views are run."""
+def cache_shard_views(cache: dict, views: Sequence[int], shards: str | Path) -> dict[int, "RGBDView"]:
+    """The RGB-D views behind ``views`` (indices into ``cache``, a :func:`cogpose.data.view_cache.load_view_cache` of
+    the synth folder ``shards``), read again from the shards: ``{cache index: view}`` (InputError when one is
+    missing)."""
     from cogpose.data.shards import decode_sample, decoded_view, expand_shards, iter_shard_samples, parse_meta
-    from cogpose.data.view_cache import view_records
 
     want = {str(cache["name"][v]): int(v) for v in views}
     keys = {n.rsplit("/", 1)[0] for n in want}
-    items, index = [], {}
+    found: dict[int, "RGBDView"] = {}
     for sample in iter_shard_samples(expand_shards(shards)):
         if sample.get("__key__") not in keys:
             continue
         d = decode_sample(sample, parse_meta(sample))
         for name, v in want.items():
             key, inst = name.rsplit("/", 1)
-            if key != d["key"]:
-                continue
-            view = decoded_view(d, int(inst), 1)
-            if view is not None:
-                index[v] = len(items)
-                items.append((view, np.asarray(view.pose, dtype=np.float64), int(view.obj_id), view.name))
-    missing = sorted(set(want.values()) - set(index))
+            if key == d["key"]:
+                view = decoded_view(d, int(inst), 1)
+                if view is not None:
+                    found[v] = view
+    missing = sorted(set(want.values()) - set(found))
     if missing:
-        raise InputError(f"cache_views_with: {len(missing)} view(s) of the cache not found in {shards}, e.g. "
+        raise InputError(f"cache_shard_views: {len(missing)} view(s) of the cache not found in {shards}, e.g. "
                          f"{cache['name'][missing[0]]}")
+    return found
+
+
+def cache_views_with(cache: dict, views: Sequence[int], shards: str | Path,
+                     backbone: torch.nn.Module) -> tuple[dict, dict[int, int]]:
+    """The views ``views`` of ``cache`` (:func:`cache_shard_views`) described anew by ``backbone``: a view cache of
+    those views (the same points: the cache's sampling, from its ``meta``, is seeded by the view's name) and the map
+    from ``cache`` index to its index there. For image backbones that have no cache of their own: only the
+    yardstick's views are run."""
+    from cogpose.data.view_cache import view_records
+
+    found = cache_shard_views(cache, views, shards)
+    index = {v: i for i, v in enumerate(found)}
+    items = [(w, np.asarray(w.pose, dtype=np.float64), int(w.obj_id), w.name) for w in found.values()]
     meta = cache.get("meta", {})
     rec = view_records(items, backbone, n_store=int(meta.get("n_store", cache["points"].shape[1])),
                        image_size=int(meta.get("image_size", 224)), seed=int(meta.get("seed", 0)))  # fmt: skip

@@ -233,18 +233,20 @@ def sequence(scene):
 
 def test_track_sequence_close_to_gt_and_reinit(estimator, sequence):
     frames, reference = sequence
-    seen = []
-    res = estimator.track(frames, reference, on_frame=lambda v, fe: seen.append(v.name))
+    seen, starts = [], []
+    res = estimator.track(frames, reference, on_frame=lambda v, fe: (seen.append(v.name), starts.append(fe.result.extra["start"])))
     assert seen == [f.name for f in frames]
+    assert all(f.result is None and f.hypothesis for f in res.frames)  # not kept: memory stays flat on long videos
     assert [f.mode for f in res.frames] == ["init"] + ["track"] * 5
     for f in res.frames:
         assert f.rotation_error_deg < 3.0 and f.translation_error_mm < 5.0, (f.index, f.rotation_error_deg, f.translation_error_mm)
         np.testing.assert_allclose(f.T_query_model, f.T_query_reference @ reference.pose, atol=1e-9)
-    assert all(f.result.extra["start"] == "init" for f in res.frames[1:])
+    assert all(s == "init" for s in starts[1:])
     s = res.summary()
     assert s["frames"] == 6 and s["fps"] > 0 and s["n_reinit"] == 0 and s["max_rotation_error_deg"] < 3.0
     # threshold 1.0: every tracked frame is re-estimated from scratch, and stays right
-    forced = estimator.track(frames[:3], reference, reinit_score=1.0)
+    forced = estimator.track(frames[:3], reference, reinit_score=1.0, keep_results=True)
+    assert all(f.result is not None and f.result.extra["hypothesis"] == f.hypothesis for f in forced.frames)
     assert [f.mode for f in forced.frames] == ["init", "reinit", "reinit"]
     assert all(f.tracked_score is not None and f.reinit_won is not None for f in forced.frames[1:])
     assert all(f.score >= f.tracked_score for f in forced.frames[1:])

@@ -59,7 +59,10 @@ class FrameEstimate:
         T_query_model: ``[4, 4]`` object pose in the frame camera, ``None`` without a reference pose.
         time_s: seconds spent on this frame (estimates only, not loading).
         rotation_error_deg, translation_error_mm: error of the object pose when the frame has a GT pose.
-        result: the kept :class:`~cogpose.estimator.PoseResult` (not serialised).
+        hypothesis: the hypothesis the kept pose came from (``PoseResult.extra["hypothesis"]``).
+        result: the kept :class:`~cogpose.estimator.PoseResult` (not serialised): always set while ``on_frame``
+            runs, kept afterwards only with ``track_sequence(keep_results=True)`` (each holds its clouds and
+            confidences, ~0.5 MB: a long sequence would grow without bound).
     """
 
     index: int
@@ -76,12 +79,13 @@ class FrameEstimate:
     obj_id: int | None = None
     rotation_error_deg: float | None = None
     translation_error_mm: float | None = None
+    hypothesis: str | None = None
     result: Any = field(default=None, repr=False)
 
     def to_json(self) -> dict:
         d = {k: getattr(self, k) for k in ("index", "name", "scene_id", "im_id", "obj_id", "mode", "score",
                                            "tracked_score", "reinit_won", "time_s")}
-        d["hypothesis"] = (getattr(self.result, "extra", None) or {}).get("hypothesis")
+        d["hypothesis"] = self.hypothesis
         d["T_query_reference"] = self.T_query_reference.tolist()
         d["T_query_model"] = None if self.T_query_model is None else self.T_query_model.tolist()
         if self.rotation_error_deg is not None:
@@ -145,6 +149,7 @@ def track_sequence(
     reinit_score: float = DEFAULT_REINIT_SCORE,
     progress: bool = False,
     on_frame: Callable[[Any, FrameEstimate], None] | None = None,
+    keep_results: bool = False,
 ) -> TrackResult:
     """Track the object of ``reference`` through ``frames`` (module docstring).
 
@@ -156,7 +161,9 @@ def track_sequence(
             ``0``: never).
         progress: show a tqdm progress bar (when tqdm is installed).
         on_frame: called as ``on_frame(view, frame_estimate)`` after each frame (e.g. to draw an overlay while
-            the view is in memory).
+            the view is in memory); ``frame_estimate.result`` is the frame's full PoseResult there.
+        keep_results: keep every frame's PoseResult in the returned frames (memory grows with the sequence:
+            ~0.5 MB a frame); by default only the poses, scores and errors are kept.
 
     Returns:
         :class:`TrackResult`.
@@ -191,12 +198,15 @@ def track_sequence(
                                T_query_reference=T_q_r, T_query_model=None if T_r_m is None else T_q_r @ T_r_m,
                                time_s=dt, tracked_score=tracked_score, reinit_won=reinit_won,
                                scene_id=getattr(view, "scene_id", None), im_id=getattr(view, "im_id", None),
-                               obj_id=getattr(view, "obj_id", None), result=res)
+                               obj_id=getattr(view, "obj_id", None),
+                               hypothesis=(getattr(res, "extra", None) or {}).get("hypothesis"), result=res)
             if fe.T_query_model is not None and getattr(view, "pose", None) is not None:
                 fe.rotation_error_deg, fe.translation_error_mm = map(float, pose_errors(fe.T_query_model, view.pose))
             out.append(fe)
             if on_frame is not None:
                 on_frame(view, fe)
+            if not keep_results:
+                fe.result = None
             if bar is not None:
                 bar.set_postfix(score=f"{fe.score:.2f}", mode=mode, refresh=False)
                 bar.update(1)

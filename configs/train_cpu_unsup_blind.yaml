@@ -17,8 +17,11 @@
 #   VIDEO=1 bash scripts/make_data.sh                                   # data/wide/video + its view cache
 #   cogpose train --config configs/train_cpu_unsup_blind.yaml           # add --resume after a stop
 # Stage 1 (steps 0-772, 45 min on one thread beside other jobs, 2026-12-18): validation (200 pairs, all bins, the
-# network alone) median 51.1 deg, 0.115 under 10 deg. Stage 2 to step 1047 (validation at step 1000: 44.2 deg,
-# 0.15; 44-55 % of the pairs' pseudo poses accepted). The resumable state is state/cpu_unsup_video/last.pt:
+# network alone) median 51.1 deg, 0.115 under 10 deg. Stage 2 steps 772-1700 (max_steps 3000 until step 1047,
+# then 1700; 44-55 % of the pairs' pseudo poses accepted): validation at steps 1000 / 1500 / 1700 median 44.2 /
+# 40.9 / 40.0 deg, 0.15 / 0.185 / 0.19 under 10 deg; 1700 steps, ~2.0 CPU hours in all (one thread beside other
+# jobs). Exported: cogpose train --config configs/train_cpu_unsup_blind.yaml --export PATH.
+# The state at step 1700 is state/cpu_unsup_video/last.pt (to continue with a larger max_steps):
 #   mkdir -p runs/cpu_unsup_video/checkpoints && cp state/cpu_unsup_video/last.pt runs/cpu_unsup_video/checkpoints/
 #   cogpose train --config configs/train_cpu_unsup_blind.yaml --resume
 # Tried first (2026-12-18, not kept): any two views of an object of data/wide/train (max_index_gap 0), 772 steps of
@@ -48,4 +51,7 @@ train:
   # (benchmarks/diag_pseudo_pose.py --max-gap 3; GT read for that measurement only) 0.4 accepts 50 % with 92 %
   # under 10 deg, 0.6 only 8 % (all right)
   pseudo_pose: {enabled: true, min_score: 0.4, n_hypotheses: 128, polish: true, max_angle_deg: 60.0}
-  max_steps: 3000
+  # 3000 until step 1047; 1700 from there (the cosine schedule re-reads it on resume: the learning rate drops
+  # at step 1057, docs/images/training_curves_cpu_unsup_blind.png) to fit the CPU time of 2026-12-18 (stage 2
+  # steps took 4-8 s on this 2-core machine beside other jobs)
+  max_steps: 1700

@@ -19,7 +19,7 @@
 # Stage 1 (steps 0-772, 45 min on one thread beside other jobs, 2026-12-18): validation (200 pairs, all bins, the
 # network alone) median 51.1 deg, 0.115 under 10 deg. Stage 2 steps 772-1700 (max_steps 3000 until step 1047,
 # then 1700; 44-55 % of the pairs' pseudo poses accepted): validation at steps 1000 / 1500 / 1700 median 44.2 /
-# 40.9 / 40.0 deg, 0.15 / 0.185 / 0.19 under 10 deg; 1700 steps, ~2.0 CPU hours in all (one thread beside other
+# 40.9 / 40.0 deg, 0.15 / 0.185 / 0.19 under 10 deg; 1700 steps, 2.3 hours of step + data time in all (one thread beside other
 # jobs). Exported: cogpose train --config configs/train_cpu_unsup_blind.yaml --export PATH.
 # The state at step 1700 is state/cpu_unsup_video/last.pt (to continue with a larger max_steps):
 #   mkdir -p runs/cpu_unsup_video/checkpoints && cp state/cpu_unsup_video/last.pt runs/cpu_unsup_video/checkpoints/

@@ -6,9 +6,13 @@ Runs ``--estimates`` :meth:`PoseEstimator.estimate` calls (the shipped checkpoin
 rendered pairs of a textured ellipsoid in turn (``bench_inference.render_view``), then tracks ``--track`` frames
 of a slowly turning ellipsoid against one reference (:meth:`PoseEstimator.track`, frames made one at a time).
 Every ``--every`` calls the resident set size (``/proc/self/statm``) is printed and appended to ``--out`` (JSON
-lines, so a stopped soak keeps its samples). After ``--warmup`` calls of each phase (allocator pools, caches
-and lazy imports settle), the growth to the phase's last sample must stay under ``--max-growth-mib``, else the
-exit status is 1. ``--tiny``: a random tiny network, geometry only, 256 / 64 points (the test's quick run).
+lines, so a stopped soak keeps its samples). After the warm-up of each phase (allocator pools, caches and lazy
+imports settle: ``--warmup`` calls, by default the first half of the phase), the growth to the phase's last sample
+must stay under ``--max-growth-mib``, else the exit status is 1. Half, not a fixed count: tracking settles more
+slowly than single estimates (its re-initialisations allocate the larger buffers now and then; measured
+2026-12-18: 358 MiB after 100 tracked frames, 456 MiB from frame 500 to frame 1000 within 0.3 MiB), while a
+leak grows through the second half as through the first (the frames that kept their results: +195 MiB from
+frame 500 to 1000). ``--tiny``: a random tiny network, geometry only, 256 / 64 points (the test's quick run).
 """
 
 from __future__ import annotations
@@ -79,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--estimates", type=int, default=1000)
     ap.add_argument("--track", type=int, default=1000, help="frames tracked after the estimates")
     ap.add_argument("--every", type=int, default=100, help="calls between RSS samples")
-    ap.add_argument("--warmup", type=int, default=100, help="calls of each phase before the growth is measured")
+    ap.add_argument("--warmup", type=int, default=None,
+                    help="calls of each phase before the growth is measured (default: half of the phase)")
     ap.add_argument("--max-growth-mib", type=float, default=64.0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--tiny", action="store_true", help="a random tiny network (quick runs)")
@@ -111,9 +116,10 @@ def main(argv: list[str] | None = None) -> int:
         est.track(frames(), ref, on_frame=on_frame)
     worst = 0.0
     for phase, count in (("estimate", args.estimates), ("track", args.track)):
-        g = sample.growth(phase, min(args.warmup, max(count - 1, 0)))
+        warm = count // 2 if args.warmup is None else args.warmup
+        g = sample.growth(phase, min(warm, max(count - 1, 0)))
         if g is not None:
-            print(f"{phase}: RSS growth after {args.warmup} calls: {g:+.1f} MiB over {count} calls")
+            print(f"{phase}: RSS growth after {warm} calls: {g:+.1f} MiB over {count} calls")
             worst = max(worst, g)
     print(f"max growth {worst:+.1f} MiB (limit {args.max_growth_mib:.0f} MiB)")
     return 0 if worst <= args.max_growth_mib else 1

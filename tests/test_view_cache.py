@@ -215,3 +215,26 @@ def test_cache_views_with_describes_the_same_points_anew(shards, cache, xfeat):
     broken["name"][0] = "999999_999999/0"
     with pytest.raises(InputError, match="not found"):
         cache_views_with(broken, [0], shards, xfeat)
+
+
+def test_feature_yardstick_script_runs_with_other_rows(shards, cache, tmp_path):
+    """benchmarks/bench_feature_match.py on a tiny render: the frozen, FPFH, rectified-patch and oracle rows, the
+    table and the plot (the numbers themselves are the benchmark's; here only that every row is scored)."""
+    import json
+    import subprocess
+    import sys
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_feature_match.py"
+    if not script.is_file():
+        pytest.skip("benchmarks/ is not part of an installed package")
+    out = tmp_path / "fm.png"
+    res = subprocess.run([sys.executable, str(script), "--cache", str(cache), "--shards", str(shards), "--per-bin", "2",
+                          "--ycbv", "", "--rectified", "--out", str(out)], capture_output=True, text=True, timeout=900,
+                         cwd=script.parent)  # fmt: skip
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    assert {"xfeat_mnv2 (frozen)", "fpfh", "rectified patches", "image-plane patches (control)",
+            "rectified patches -> XFeat", "oracle (GT object coords)"} <= set(rows)  # fmt: skip
+    scored = [v for r in rows.values() for v in r["bins"].values() if v == v]  # not NaN
+    assert scored and all(0.0 <= v <= 1.0 for v in scored)
+    assert out.is_file() and out.with_suffix(".md").read_text().startswith("| feature |")

@@ -188,10 +188,12 @@ def main() -> None:
     cache = load_view_cache(args.cache)
     _, _, degenerate = synth_symmetries([args.shards])
     pairs = select_cache_pairs(cache, args.per_bin, seed=args.seed, exclude_objects=degenerate)
-    views = sorted({v for q, r, _ in pairs for v in (q, r)})[:32]
+    pair_views = sorted({v for q, r, _ in pairs for v in (q, r)})
+    views = pair_views[:32]  # the timed views
+    xfeat_ms = _backbone_ms() if not args.no_baselines or args.backbones or args.rectified else None
     extractors: dict = {}
     if not args.no_baselines:
-        extractors["xfeat_mnv2 (frozen)"] = (lambda p, v, f: f, 0, _backbone_ms())
+        extractors["xfeat_mnv2 (frozen)"] = (lambda p, v, f: f, 0, xfeat_ms)
         extractors["fpfh"] = (fpfh_extractor, 0, None)
     for item in args.descriptors:
         name, path = item.split("=", 1)
@@ -201,45 +203,56 @@ def main() -> None:
             extractors[f"{name} + xfeat_mnv2"] = (
                 lambda p, v, f, m=m: torch.cat([m(p, v, f), torch.nn.functional.normalize(f, dim=-1)], -1),
                 sum(x.numel() for x in m.parameters()), None)  # fmt: skip
-    real = None
+    real = real_pairs = None
     from cogpose.features import build_backbone
 
     if args.ycbv and Path(args.ycbv).is_dir():
         from cogpose.eval.feature_match import views_cache
         from cogpose.eval.wide import cross_scene_pairs
 
-        real = views_cache(cross_scene_pairs(args.ycbv), build_backbone("xfeat_mnv2"))
+        real_pairs = cross_scene_pairs(args.ycbv)
+        real = views_cache(real_pairs, build_backbone("xfeat_mnv2"))
+
+    def add_rows(label: str, extra: torch.Tensor, extra_real: torch.Tensor | None, ms: float,
+                 beside: str | None = None) -> None:
+        """Rows of another feature ``extra [V, N, d]`` of the cache's points (``extra_real``: of the real views'):
+        ``label`` alone, and ``beside`` (default ``label + xfeat_mnv2``) with the frozen features (the mean of the
+        two cosines)."""
+        d, unit = cache["feats"].shape[-1], torch.nn.functional.normalize
+        both = {**cache, "feats": torch.cat([cache["feats"], extra.to(cache["feats"].dtype)], -1)}
+        both_real = None
+        if real is not None:
+            both_real = {**real[0], "feats": torch.cat([real[0]["feats"], extra_real.to(real[0]["feats"].dtype)], -1)}
+        extractors[label] = (lambda p, v, f: f[..., d:], 0, ms, (both, both_real))
+        extractors[beside or f"{label} + xfeat_mnv2"] = (
+            lambda p, v, f: torch.cat([unit(f[..., :d], dim=-1), unit(f[..., d:], dim=-1)], -1), 0, ms + xfeat_ms,
+            (both, both_real))  # fmt: skip
+
     for name in args.backbones:  # another image backbone: its features beside the cache's, on the same points
         from cogpose.eval.feature_match import cache_views_with
 
         bb = build_backbone(name)
-        sub, index = cache_views_with(cache, sorted({v for q, r, _ in pairs for v in (q, r)}), args.shards, bb)
+        sub, index = cache_views_with(cache, pair_views, args.shards, bb)
         if not torch.equal(sub["points"], cache["points"][list(index)]):
             raise SystemExit(f"--backbones {name}: the views' points differ from the cache's (another sampling)")
         extra = torch.zeros(*cache["points"].shape[:2], sub["feats"].shape[-1], dtype=cache["feats"].dtype)
         extra[list(index)] = sub["feats"].to(extra.dtype)
-        both = {**cache, "feats": torch.cat([cache["feats"], extra], -1)}
-        both_real = None
+        extra_real = None
         if real is not None:
-            rv = views_cache(cross_scene_pairs(args.ycbv), bb)[0]
+            rv = views_cache(real_pairs, bb)[0]
             if not torch.equal(rv["points"], real[0]["points"]):
                 raise SystemExit(f"--backbones {name}: the real views' points differ from the default backbone's")
-            both_real = {**real[0], "feats": torch.cat([real[0]["feats"], rv["feats"].to(real[0]["feats"].dtype)], -1)}
-        d, ms, unit = cache["feats"].shape[-1], _backbone_ms(name), torch.nn.functional.normalize
-        extractors[f"{name} (frozen)"] = (lambda p, v, f, d=d: f[..., d:], 0, ms, (both, both_real))
-        extractors[f"{name} + xfeat_mnv2"] = (
-            lambda p, v, f, d=d: torch.cat([unit(f[..., :d], dim=-1), unit(f[..., d:], dim=-1)], -1), 0,
-            ms + _backbone_ms(), (both, both_real))  # fmt: skip
+            extra_real = rv["feats"]
+        add_rows(f"{name} (frozen)", extra, extra_real, _backbone_ms(name), beside=f"{name} + xfeat_mnv2")
 
     if args.rectified:
         from cogpose.eval.feature_match import cache_shard_views
 
-        found = cache_shard_views(cache, sorted({v for q, r, _ in pairs for v in (q, r)}), args.shards)
+        found = cache_shard_views(cache, pair_views, args.shards)
         real_views = None
         if real is not None:
-            real_views = {2 * i + j: p[role] for i, p in enumerate(cross_scene_pairs(args.ycbv))
+            real_views = {2 * i + j: p[role] for i, p in enumerate(real_pairs)
                           for j, role in enumerate(("query", "reference"))}  # fmt: skip
-        d, unit = cache["feats"].shape[-1], torch.nn.functional.normalize
         xf = build_backbone("xfeat_mnv2").xfeat
         variants = [("tangent", "rectified patches", {}), ("image", "image-plane patches (control)", {}),
                     ("tangent", "rectified patches -> XFeat", {"size": 32, "radius": 0.08, "xfeat": xf}),
@@ -248,14 +261,7 @@ def main() -> None:
             t0 = time.perf_counter()
             extra = rectified_feats(cache, found, frame, **kw)
             ms = 1000 * (time.perf_counter() - t0) / len(found)
-            both = {**cache, "feats": torch.cat([cache["feats"], extra], -1)}
-            both_real = None
-            if real is not None:
-                both_real = {**real[0], "feats": torch.cat([real[0]["feats"], rectified_feats(real[0], real_views, frame, **kw)], -1)}
-            extractors[label] = (lambda p, v, f, d=d: f[..., d:], 0, ms, (both, both_real))
-            extractors[f"{label} + xfeat_mnv2"] = (
-                lambda p, v, f, d=d: torch.cat([unit(f[..., :d], dim=-1), unit(f[..., d:], dim=-1)], -1), 0,
-                ms + _backbone_ms(), (both, both_real))  # fmt: skip
+            add_rows(label, extra, None if real is None else rectified_feats(real[0], real_views, frame, **kw), ms)
 
     def measure(fn, c: dict, real_c: dict | None) -> dict:
         res = {k: v for k, v in feature_inlier_shares(fn, c, pairs).items() if "/" not in k and k != "all"}

@@ -63,20 +63,20 @@ def cache_shard_views(cache: dict, views: Sequence[int], shards: str | Path) -> 
     missing)."""
     from cogpose.data.shards import decode_sample, decoded_view, expand_shards, iter_shard_samples, parse_meta
 
-    want = {str(cache["name"][v]): int(v) for v in views}
-    keys = {n.rsplit("/", 1)[0] for n in want}
+    by_key: dict[str, list[tuple[int, int]]] = {}  # sample key -> [(instance, cache index)]
+    for v in views:
+        key, inst = str(cache["name"][v]).rsplit("/", 1)
+        by_key.setdefault(key, []).append((int(inst), int(v)))
     found: dict[int, "RGBDView"] = {}
     for sample in iter_shard_samples(expand_shards(shards)):
-        if sample.get("__key__") not in keys:
+        if sample.get("__key__") not in by_key:
             continue
         d = decode_sample(sample, parse_meta(sample))
-        for name, v in want.items():
-            key, inst = name.rsplit("/", 1)
-            if key == d["key"]:
-                view = decoded_view(d, int(inst), 1)
-                if view is not None:
-                    found[v] = view
-    missing = sorted(set(want.values()) - set(found))
+        for inst, v in by_key[sample["__key__"]]:
+            view = decoded_view(d, inst, 1)
+            if view is not None:
+                found[v] = view
+    missing = sorted({int(v) for v in views} - set(found))
     if missing:
         raise InputError(f"cache_shard_views: {len(missing)} view(s) of the cache not found in {shards}, e.g. "
                          f"{cache['name'][missing[0]]}")

@@ -55,7 +55,7 @@ def main() -> None:
                             max_index_gap=args.max_gap)
     with_gt = CachedPairDataset(cache, n_fine=base.n_fine, n_coarse=base.n_coarse)
     rng = np.random.default_rng(args.seed)
-    pairs = [free._draw(rng, 0) for _ in range(args.pairs)]
+    pairs = [free.draw(rng, 0) for _ in range(args.pairs)]
     gen = torch.Generator().manual_seed(args.seed)
     rows = []
     for b0 in tqdm(range(0, len(pairs), 8), desc="pseudo poses", unit="batch"):

@@ -119,6 +119,24 @@ def load_config(
     return apply_overrides(cfg, overrides, strict=strict)
 
 
+def load_recipe(cls: type, path: str | Path | None = None, overrides: Iterable[str] = (),
+                nested: Mapping[str, Mapping[str, Any]] | None = None) -> Any:
+    """A recipe dataclass ``cls`` from its defaults <- YAML ``path`` (None: none) <- ``key=value`` overrides; a key
+    the dataclass lacks is an InputError. ``nested``: ``{key: defaults}`` of dict-valued keys, merged under the file's
+    values so that ``key.sub=value`` overrides are checked against them."""
+    import dataclasses
+
+    base = {f.name: f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            for f in dataclasses.fields(cls)}  # fmt: skip
+    d = {**base, **(load_yaml(path) if path else {})}
+    unknown = set(d) - set(base)
+    if unknown:
+        raise InputError(f"{cls.__name__} config {path}: unknown keys {sorted(unknown)}")
+    for key, defaults in (nested or {}).items():
+        d[key] = {**defaults, **dict(d[key] or {})}
+    return cls(**apply_overrides(d, overrides))
+
+
 def to_namespace(d: Mapping[str, Any]) -> SimpleNamespace:
     """Nested dict -> nested SimpleNamespace (LightGlue-style ``self.conf.x.y`` access)."""
     return SimpleNamespace(**{k: to_namespace(v) if isinstance(v, Mapping) else v for k, v in d.items()})

@@ -35,7 +35,8 @@ from torch.utils.data import IterableDataset, get_worker_info
 from cogpose.errors import InputError
 from cogpose.geometry.transforms import rotation_angle_deg
 
-__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "CachedPairDataset", "cache_dir_for"]
+__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop", "CachedPairDataset",
+           "cache_dir_for"]
 
 CACHE_VERSION = 1
 #: GT relative rotation bins (deg, [lo, hi)) of the pair sampler; the wide-baseline yardstick uses the same ones
@@ -119,6 +120,20 @@ def _missing_targets(items: list[tuple[Any, Path]], desc: str, unit: str, progre
         bar.close()
 
 
+def view_crop(view: Any, name: str, n_store: int, image_size: int, seed: int) -> tuple[Any, np.ndarray, np.ndarray]:
+    """The cache's sampling of a view (``rgb, depth, K, mask``): the ``n_store`` points drawn with a seed from
+    ``(seed, name)`` (a :func:`cogpose.geometry.pointcloud.random_subsample` result: ``points [n_store, 3]`` mm,
+    ``valid``, ``idx``), the mask's square crop ``[S, S, 3]`` uint8 and the points' crop pixels ``[n_store, 2]``."""
+    from cogpose.data.sampling import crop_around_mask
+    from cogpose.geometry.pointcloud import backproject, random_subsample
+
+    pts, uv = backproject(view.depth, view.K, view.mask)
+    gen = torch.Generator().manual_seed(_stable_seed(int(seed), name))
+    sub = random_subsample(torch.from_numpy(pts), int(n_store), generator=gen)
+    crop, uv_crop = crop_around_mask(view.rgb, view.mask, uv[sub.idx.numpy()], size=int(image_size))
+    return sub, crop, uv_crop
+
+
 class _ViewRecords:
     """Collects the cached record of views (points, valid, features, pose, obj_id, name) of one cache file;
     backbone calls are batched (``batch_size`` views)."""
@@ -132,13 +147,7 @@ class _ViewRecords:
 
     def add(self, view: Any, pose: np.ndarray, obj_id: int, name: str) -> None:
         """One view (``rgb, depth, K, mask`` attributes); ``pose [4, 4]`` (all NaN when unknown)."""
-        from cogpose.data.sampling import crop_around_mask
-        from cogpose.geometry.pointcloud import backproject, random_subsample
-
-        pts, uv = backproject(view.depth, view.K, view.mask)
-        gen = torch.Generator().manual_seed(_stable_seed(self.seed, name))
-        sub = random_subsample(torch.from_numpy(pts), self.n_store, generator=gen)
-        crop, uv_crop = crop_around_mask(view.rgb, view.mask, uv[sub.idx.numpy()], size=self.image_size)
+        sub, crop, uv_crop = view_crop(view, name, self.n_store, self.image_size, self.seed)
         self.pending.append((crop, uv_crop))
         self.rec["points"].append(sub.points.float())
         self.rec["valid"].append(sub.valid)
@@ -357,7 +366,7 @@ class CachedPairDataset(IterableDataset):
             if len(idx) < 2:
                 continue
             a, b = np.triu_indices(len(idx), 1)
-            if self.ignore_poses:  # one list of all pairs, in the first bin (always allowed by _draw)
+            if self.ignore_poses:  # one list of all pairs, in the first bin (always allowed by draw)
                 if self.max_index_gap:  # positions among all the object's views (dropped views keep theirs)
                     pos = np.nonzero(obj == o)[0].searchsorted(idx)
                     keep = pos[b] - pos[a] <= self.max_index_gap
@@ -393,7 +402,8 @@ class CachedPairDataset(IterableDataset):
         """Number of candidate pairs per GT-rotation bin, over all objects."""
         return [int(sum(len(l[k]) for l in self.by_obj_bin.values())) for k in range(len(ROTATION_BINS))]
 
-    def _draw(self, rng: np.random.Generator, index: int) -> tuple[int, int]:
+    def draw(self, rng: np.random.Generator, index: int) -> tuple[int, int]:
+        """One pair ``(query view, reference view)`` of the stream, for pair index ``index`` (its curriculum)."""
         max_deg = self.max_deg_at(index)
         allowed = np.array([hi <= max_deg + 1e-6 or lo == 0.0 for lo, hi in ROTATION_BINS])
         for _ in range(100):
@@ -454,7 +464,7 @@ class CachedPairDataset(IterableDataset):
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
         chunk: list[tuple[int, int]] = []
         for i in range(self.pairs_per_epoch):
-            q, r = self._draw(rng, epoch * self.pairs_per_epoch + i)
+            q, r = self.draw(rng, epoch * self.pairs_per_epoch + i)
             if i % nw != wid:
                 continue
             chunk.append((q, r))

@@ -32,16 +32,13 @@ import torch
 
 from cogpose.errors import InputError
 
-__all__ = ["DescriptorTrainConfig", "infonce_loss", "train_descriptor", "main"]
+__all__ = ["DescriptorTrainConfig", "InfoNCERecipe", "infonce_loss", "warmup_cosine", "train_descriptor", "main"]
 
 
 @dataclass
-class DescriptorTrainConfig:
-    """Recipe of a descriptor run (YAML keys of the same names; ``model`` overrides ``point_descriptor.default_conf``)."""
+class InfoNCERecipe:
+    """The keys every contrastive feature recipe has (this one's and :mod:`cogpose.train.backbone_tune`'s)."""
 
-    train_caches: Sequence[str] = ("data/wide/train/cache_xfeat_mnv2",)
-    val_cache: str = "data/wide/val/cache_xfeat_mnv2"
-    val_shards: str = "data/wide/val"  # its synth_config names the shape-degenerate objects left out ("": none)
     out: str = "runs/descriptor"
     steps: int = 3000
     batch_pairs: int = 12
@@ -58,6 +55,15 @@ class DescriptorTrainConfig:
     ckpt_every: int = 50
     seed: int = 0
     threads: int = 1
+
+
+@dataclass
+class DescriptorTrainConfig(InfoNCERecipe):
+    """Recipe of a descriptor run (YAML keys of the same names; ``model`` overrides ``point_descriptor.default_conf``)."""
+
+    train_caches: Sequence[str] = ("data/wide/train/cache_xfeat_mnv2",)
+    val_cache: str = "data/wide/val/cache_xfeat_mnv2"
+    val_shards: str = "data/wide/val"  # its synth_config names the shape-degenerate objects left out ("": none)
     reload_cache: bool = False  # re-read the training caches at every checkpoint when shards were added (a cache
     # that is still being built: training starts on what is there; a resumed run then differs from an uninterrupted one)
     model: dict = field(default_factory=dict)
@@ -94,6 +100,87 @@ def infonce_loss(
     return total / max(n_terms, 1), {"nn_inlier": nn_inl}
 
 
+def warmup_cosine(step: int, lr: float, warmup: int, steps: int) -> float:
+    """Learning rate at ``step``: linear warm-up over ``warmup`` steps, then a cosine to 0 at ``steps``."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    return lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, steps - warmup))))
+
+
+def open_run(cfg: Any) -> Path:
+    """Start or resume a recipe's run folder ``cfg.out``: threads, the folder, ``config.json``, the seed."""
+    torch.set_num_threads(int(cfg.threads))
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1, default=list))
+    torch.manual_seed(cfg.seed)
+    return out
+
+
+def save_state(obj: dict, path: Path) -> None:
+    """``torch.save`` ``obj`` to ``path`` atomically (a run's resumable state)."""
+    import io
+
+    from cogpose.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(buf.getvalue(), path)
+
+
+class RunLog:
+    """A run's ``metrics.jsonl`` (appended): validation rows as they come, and every ``log_every`` steps one train
+    row with the means of what :meth:`train` collected since the last one."""
+
+    def __init__(self, out: Path, log_every: int) -> None:
+        self.f = open(Path(out) / "metrics.jsonl", "a")
+        self.log_every, self.acc, self.t0 = int(log_every), {}, time.time()
+
+    def write(self, row: dict) -> None:
+        self.f.write(json.dumps(row) + "\n")
+        self.f.flush()
+
+    def train(self, step: int, lr: float, **values: float) -> dict | None:
+        """Collect one step's values; the train row when ``step`` is a multiple of ``log_every`` (else None)."""
+        for k, v in values.items():
+            self.acc.setdefault(k, []).append(float(v))
+        if step % self.log_every:
+            return None
+        row = {"step": step, "kind": "train", **{k: float(np.mean(v)) for k, v in self.acc.items()}, "lr": lr,
+               "s_per_step": (time.time() - self.t0) / self.log_every}  # fmt: skip
+        self.acc, self.t0 = {}, time.time()
+        self.write(row)
+        return row
+
+    def close(self) -> None:
+        self.f.close()
+
+
+def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, clip: float = 5.0) -> None:
+    """Backward, clip the gradient norm to ``clip``, step."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, clip)
+    opt.step()
+
+
+def resume_state(path: Path, module: torch.nn.Module, opt: torch.optim.Optimizer, key: str = "model") -> tuple[int, float]:
+    """Load a :func:`save_state` file (``{key: weights, "opt", "step", "best"}``) into ``module`` and ``opt`` when it
+    exists; returns ``(step, best)`` (``(0, -1.0)`` for a new run)."""
+    if not path.is_file():
+        return 0, -1.0
+    st = torch.load(path, map_location="cpu", weights_only=False)
+    module.load_state_dict(st[key])
+    opt.load_state_dict(st["opt"])
+    return int(st["step"]), float(st["best"])
+
+
+def val_line(row: dict) -> str:
+    """One line of a validation row (its bins and summary, not the pair counts)."""
+    return "val step %d: %s" % (row["step"], " ".join(f"{k} {row[k]:.3f}" for k in row if "/" not in k
+                                                      and k not in ("step", "kind")))  # fmt: skip
+
+
 def _stack(samples: list[dict]) -> dict[str, torch.Tensor]:
     keys = ("q_points", "r_points", "q_valid", "r_valid", "q_feats", "r_feats", "T_q_r")
     return {k: torch.stack([s[k] for s in samples]) for k in keys}
@@ -121,22 +208,12 @@ def train_descriptor(cfg: DescriptorTrainConfig, progress: bool = True) -> Path:
     from cogpose.eval.feature_match import select_cache_pairs
     from cogpose.eval.wide import synth_symmetries
     from cogpose.features.point_descriptor import PointDescriptor, save_descriptor
-    from cogpose.io import atomic_write_bytes
 
-    torch.set_num_threads(int(cfg.threads))
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1, default=list))
-    torch.manual_seed(cfg.seed)
+    out = open_run(cfg)
     model = PointDescriptor(cfg.model)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step, best = 0, -1.0
     state_path = out / "state.pt"
-    if state_path.is_file():
-        st = torch.load(state_path, map_location="cpu", weights_only=False)
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        step, best = int(st["step"]), float(st["best"])
+    step, best = resume_state(state_path, model, opt)
     train = load_view_cache(list(cfg.train_caches))
     if model.conf["d_in"] and train["feats"].shape[-1] != model.conf["d_in"]:
         raise InputError(f"model.d_in: {model.conf['d_in']}, but the cache's features are {train['feats'].shape[-1]}-d")
@@ -146,15 +223,11 @@ def train_descriptor(cfg: DescriptorTrainConfig, progress: bool = True) -> Path:
     per_epoch = cfg.ckpt_every * cfg.batch_pairs
 
     def lr_at(s: int) -> float:
-        if s < cfg.warmup:
-            return cfg.lr * (s + 1) / cfg.warmup
-        return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, (s - cfg.warmup) / max(1, cfg.steps - cfg.warmup))))
+        return warmup_cosine(s, cfg.lr, cfg.warmup, cfg.steps)
 
-    metrics_f = open(out / "metrics.jsonl", "a")
+    runlog = RunLog(out, cfg.log_every)
     bar = tqdm(total=cfg.steps, initial=step, desc="descriptor", unit="step", disable=not progress)
     model.train()
-    acc: dict[str, list[float]] = {}
-    t0 = time.time()
     n_files = _cache_files(cfg.train_caches)
     while step < cfg.steps:
         if cfg.reload_cache and _cache_files(cfg.train_caches) != n_files:
@@ -174,39 +247,24 @@ def train_descriptor(cfg: DescriptorTrainConfig, progress: bool = True) -> Path:
             dr = model(b["r_points"], b["r_valid"], b["r_feats"])
             loss, info = infonce_loss(dq, dr, b["q_points"], b["r_points"], b["q_valid"], b["r_valid"], b["T_q_r"],
                                       cfg.pos_radius, cfg.tau)  # fmt: skip
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-            opt.step()
+            optimizer_step(opt, loss, model.parameters())
             step += 1
             bar.update(1)
-            acc.setdefault("loss", []).append(float(loss.detach()))
-            acc.setdefault("nn_inlier", []).append(info["nn_inlier"])
-            if step % cfg.log_every == 0:
-                row = {"step": step, "kind": "train", **{k: float(np.mean(v)) for k, v in acc.items()},
-                       "lr": lr_at(step), "s_per_step": (time.time() - t0) / cfg.log_every}  # fmt: skip
-                acc, t0 = {}, time.time()
-                metrics_f.write(json.dumps(row) + "\n")
-                metrics_f.flush()
+            row = runlog.train(step, lr_at(step), loss=float(loss.detach()), nn_inlier=info["nn_inlier"])
+            if row is not None:
                 bar.set_postfix(loss=f"{row['loss']:.3f}", inl=f"{row['nn_inlier']:.2f}")
             if step % cfg.val_every == 0 or step == cfg.steps:
                 row = _validate(model, val, val_pairs, step)
-                metrics_f.write(json.dumps(row) + "\n")
-                metrics_f.flush()
-                bar.write("val step %d: %s" % (step, " ".join(f"{k} {row[k]:.3f}" for k in row if "/" not in k
-                                                              and k not in ("step", "kind"))))  # fmt: skip
+                runlog.write(row)
+                bar.write(val_line(row))
                 if row["wide"] > best:
                     best = row["wide"]
                     save_descriptor(model, out / "descriptor.pt", meta={"step": step, "val": row, "config": dataclasses.asdict(cfg)})
             if step >= cfg.steps:
                 break
-        import io
-
-        buf = io.BytesIO()
-        torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best}, buf)
-        atomic_write_bytes(buf.getvalue(), state_path)
+        save_state({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best}, state_path)
     bar.close()
-    metrics_f.close()
+    runlog.close()
     if not (out / "descriptor.pt").is_file():
         save_descriptor(model, out / "descriptor.pt", meta={"step": step, "config": dataclasses.asdict(cfg)})
     return out
@@ -214,18 +272,11 @@ def train_descriptor(cfg: DescriptorTrainConfig, progress: bool = True) -> Path:
 
 def load_descriptor_config(path: str | None, overrides: Sequence[str] = ()) -> DescriptorTrainConfig:
     """A :class:`DescriptorTrainConfig` from YAML ``path`` (None: the defaults) with ``key=value`` overrides."""
-    from cogpose.config import apply_overrides, load_yaml
-
-    base = dataclasses.asdict(DescriptorTrainConfig())
-    d = {**base, **(load_yaml(path) if path else {})}
-    unknown = set(d) - set(base)
-    if unknown:
-        raise InputError(f"descriptor config {path}: unknown keys {sorted(unknown)}")
+    from cogpose.config import load_recipe
     from cogpose.features.point_descriptor import default_conf
 
-    d["model"] = {**default_conf, **dict(d["model"] or {})}  # so that model.KEY=value overrides are checked
-    d = apply_overrides(d, overrides)
-    return DescriptorTrainConfig(**d)
+    # model defaults merged in, so that model.KEY=value overrides are checked
+    return load_recipe(DescriptorTrainConfig, path, overrides, nested={"model": default_conf})
 
 
 def main(argv: Sequence[str] | None = None) -> None:

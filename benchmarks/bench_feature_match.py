@@ -11,8 +11,9 @@ Rows:
 * ``xfeat_mnv2``: the default frozen backbone (cached features);
 * ``fpfh``: FPFH of the points (radius 0.15 x size; :func:`cogpose.geometry.fpfh.fpfh`);
 * ``oracle``: Fourier features of the GT object-frame coordinates (no camera gives them: the upper bound);
-* ``--backbones NAME ...``: another frozen image backbone of :func:`cogpose.features.build_backbone` (e.g. ``disk``),
-  run on the yardstick's views only (the same points), alone and as ``NAME + xfeat_mnv2`` (the mean of the cosines);
+* ``--backbones [LABEL=]NAME[:KEY=VALUE,...] ...``: another image backbone of :func:`cogpose.features.build_backbone`
+  with its options (e.g. ``disk``, ``tuned=xfeat_mnv2:finetuned=runs/backbone_tune/backbone.pt``), run on the
+  yardstick's views only (the same points), alone and as ``LABEL + xfeat_mnv2`` (the mean of the cosines);
 * ``--rectified``: normal-rectified colour patches (:mod:`cogpose.features.rectified`, candidate c), with the
   same patches laid in the plane facing the camera as the control, and beside ``xfeat_mnv2``;
 * ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``); a
@@ -70,11 +71,27 @@ def _timed(fn, cache: dict, views: list[int]) -> float:
     return 1000 * (time.perf_counter() - t) / len(views)
 
 
-def _backbone_ms(name: str = "xfeat_mnv2") -> float:
+def parse_backbone_spec(spec: str) -> tuple[str, str, dict]:
+    """``[LABEL=]NAME[:KEY=VALUE,...]`` -> ``(label, name, options)``; the label defaults to the spec itself."""
+    eq, colon = spec.find("="), spec.find(":")
+    label = spec
+    if eq >= 0 and (colon < 0 or eq < colon):
+        label, spec = spec[:eq], spec[eq + 1 :]
+    name, _, rest = spec.partition(":")
+    opts = {}
+    for item in filter(None, rest.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--backbones {spec}: option {item!r} is not KEY=VALUE")
+        opts[key] = value
+    return label, name, opts
+
+
+def _backbone_ms(name: str = "xfeat_mnv2", **opts) -> float:
     """Time per view of a backbone on a 224 x 224 crop with 1024 points (its features' cost)."""
     from cogpose.features import build_backbone
 
-    bb = build_backbone(name)
+    bb = build_backbone(name, **opts)
     img = torch.randint(0, 255, (1, 224, 224, 3), dtype=torch.uint8)
     uv = torch.rand(1, 1024, 2) * 223
     with torch.inference_mode():
@@ -166,7 +183,7 @@ def main() -> None:
     ap.add_argument("--per-bin", type=int, default=24)
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--descriptors", nargs="*", default=[], help="NAME=PATH of learned descriptors")
-    ap.add_argument("--backbones", nargs="*", default=[], help="other frozen image backbones, e.g. disk")
+    ap.add_argument("--backbones", nargs="*", default=[], help="other image backbones, [LABEL=]NAME[:KEY=VALUE,...], e.g. disk")
     ap.add_argument("--rectified", action="store_true", help="normal-rectified patch rows (candidate c)")
     ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
@@ -228,10 +245,11 @@ def main() -> None:
             lambda p, v, f: torch.cat([unit(f[..., :d], dim=-1), unit(f[..., d:], dim=-1)], -1), 0, ms + xfeat_ms,
             (both, both_real))  # fmt: skip
 
-    for name in args.backbones:  # another image backbone: its features beside the cache's, on the same points
+    for spec in args.backbones:  # another image backbone: its features beside the cache's, on the same points
         from cogpose.eval.feature_match import cache_views_with
 
-        bb = build_backbone(name)
+        label, name, opts = parse_backbone_spec(spec)
+        bb = build_backbone(name, **opts)
         sub, index = cache_views_with(cache, pair_views, args.shards, bb)
         if not torch.equal(sub["points"], cache["points"][list(index)]):
             raise SystemExit(f"--backbones {name}: the views' points differ from the cache's (another sampling)")
@@ -243,7 +261,8 @@ def main() -> None:
             if not torch.equal(rv["points"], real[0]["points"]):
                 raise SystemExit(f"--backbones {name}: the real views' points differ from the default backbone's")
             extra_real = rv["feats"]
-        add_rows(f"{name} (frozen)", extra, extra_real, _backbone_ms(name), beside=f"{name} + xfeat_mnv2")
+        add_rows(f"{label} (frozen)" if label == name else label, extra, extra_real, _backbone_ms(name, **opts),
+                 beside=f"{label} + xfeat_mnv2")
 
     if args.rectified:
         from cogpose.eval.feature_match import cache_shard_views

@@ -116,6 +116,11 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
                 rec["gt_overlap"] = p["gt_overlap"]
             if hasattr(res, "ambiguous") and status == "ok":  # the flag and its evidence (cogpose.inference.ambiguity)
                 rec["ambiguous"], rec["ambiguity"] = bool(res.ambiguous), res.ambiguity
+            stage = res.extra.get("plan_stage") if status == "ok" and hasattr(res, "extra") else None
+            if stage:  # the staged search's first stage (post.early_exit): its winner's score and error
+                rec["plan_stage"] = {"score": float(stage["score"]), "exit": bool(stage["exit"]),
+                                     "rot_err_deg": symmetric_rotation_error((np.asarray(stage["T"]) @ r.pose)[:3, :3],
+                                                                             q.pose[:3, :3], p["sym_R"])}  # fmt: skip
             if alts:  # the rotation error of each reported alternative (the first is the returned pose)
                 rec["alt_rot_err_deg"] = [symmetric_rotation_error((A @ r.pose)[:3, :3], q.pose[:3, :3], p["sym_R"])
                                           for A in alts]  # fmt: skip

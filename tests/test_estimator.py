@@ -367,6 +367,28 @@ def test_geometric_hypotheses_and_refined_winner(views):
         assert np.allclose(c.T, a.T) and c.extra["hypothesis"] == a.extra["hypothesis"]
 
 
+def test_staged_search_ends_early_or_gives_the_one_stage_answer(views):
+    """post.early_exit: above 1 both stages always run (the first only recorded) and the answer is the one-stage
+    answer; at a threshold every winner passes, the FPFH hypotheses and the second fine pass are skipped."""
+    q, r = views
+    torch.manual_seed(0)
+    model = COG({**TINY, "feat_dim": 0})
+    base = {"geo_hypotheses": 48, "refine_winner": True}
+    one = PoseEstimator(model, n_fine=256, n_coarse=64, post=base).estimate(q, r)
+    rec = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "early_exit": 2.0}).estimate(q, r)
+    assert "plan_stage" not in one.extra
+    np.testing.assert_allclose(rec.T, one.T, atol=1e-9)
+    assert rec.score == pytest.approx(one.score) and rec.extra["n_hypotheses"] == one.extra["n_hypotheses"]
+    stage = rec.extra["plan_stage"]
+    assert stage["exit"] is False and stage["score"] <= rec.score + 1e-6 and stage["T"].shape == (4, 4)
+    early = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "early_exit": 1e-6}).estimate(q, r)
+    assert early.extra["plan_stage"]["exit"] is True
+    assert early.extra["n_hypotheses"] == one.extra["n_hypotheses"] - 48  # no FPFH hypotheses
+    assert ">" not in early.extra["hypothesis"]  # no second fine pass
+    np.testing.assert_allclose(early.T, early.extra["plan_stage"]["T"], atol=1e-9)
+    assert early.score == pytest.approx(early.extra["plan_stage"]["score"])
+
+
 class _OffOracleCOG(COG):
     """A COG whose final pose is the GT query -> reference pose turned by 10 deg about the x axis through the
     query cloud's centroid."""

@@ -227,14 +227,20 @@ def test_feature_yardstick_script_runs_with_other_rows(shards, cache, tmp_path):
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_feature_match.py"
     if not script.is_file():
         pytest.skip("benchmarks/ is not part of an installed package")
+    from cogpose.features import build_backbone
+    from cogpose.train.backbone_tune import save_backbone_weights
+
+    same = tmp_path / "same.pt"  # a "fine-tuned" file with the pretrained weights: its row must be the frozen one
+    save_backbone_weights(build_backbone("xfeat_mnv2"), same, {})
     out = tmp_path / "fm.png"
     res = subprocess.run([sys.executable, str(script), "--cache", str(cache), "--shards", str(shards), "--per-bin", "2",
-                          "--ycbv", "", "--rectified", "--out", str(out)], capture_output=True, text=True, timeout=900,
-                         cwd=script.parent)  # fmt: skip
+                          "--ycbv", "", "--rectified", "--backbones", f"tuned=xfeat_mnv2:finetuned={same}",
+                          "--out", str(out)], capture_output=True, text=True, timeout=900, cwd=script.parent)  # fmt: skip
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     rows = json.loads(out.with_suffix(".json").read_text())["rows"]
     assert {"xfeat_mnv2 (frozen)", "fpfh", "rectified patches", "image-plane patches (control)",
-            "rectified patches -> XFeat", "oracle (GT object coords)"} <= set(rows)  # fmt: skip
+            "rectified patches -> XFeat", "oracle (GT object coords)", "tuned", "tuned + xfeat_mnv2"} <= set(rows)
+    assert rows["tuned"]["bins"] == pytest.approx(rows["xfeat_mnv2 (frozen)"]["bins"], abs=0.02, nan_ok=True)
     scored = [v for r in rows.values() for v in r["bins"].values() if v == v]  # not NaN
     assert scored and all(0.0 <= v <= 1.0 for v in scored)
     assert out.is_file() and out.with_suffix(".md").read_text().startswith("| feature |")

@@ -163,17 +163,21 @@ class PoseEstimator:
         return sample
 
     def _refine_winner(self, batch: dict, chosen, views, caches, iters: int | None):
-        """The fine phase once more from each pair's winner; its pose replaces the winner where it scores higher."""
+        """The fine phase once more from each pair's winner; its pose replaces the winner where it scores higher
+        (not for pairs whose search ended early, ``post.early_exit``)."""
         R_rq, t_rq, scores, info = chosen
+        todo = [b for b in range(len(R_rq)) if not info[b].get("plan_stage", {}).get("exit", False)]
+        if not todo:
+            return chosen
         with self._autocast():
             out2 = self.model(batch, refine_iters=iters, init=(R_rq, t_rq))
         out2["start"] = {"R_mm": R_rq, "t_mm": t_rq}
         R_ref, t_ref, s_ref, info_ref = self.postprocessor.from_pose(out2, batch, views, caches)
-        for b in range(len(R_rq)):
+        for b in todo:
             if float(s_ref[b]) > float(scores[b]):
                 R_rq[b], t_rq[b], scores[b] = R_ref[b], t_ref[b], s_ref[b]
-                info[b] = {**info_ref[b], "hypothesis": f"{info[b]['hypothesis']}>{info_ref[b]['hypothesis']}",
-                           "alternatives": info[b]["alternatives"]}  # the first pass's (its winner is replaced)
+                keep = {k: info[b][k] for k in ("alternatives", "plan_stage") if k in info[b]}  # the first pass's
+                info[b] = {**info_ref[b], "hypothesis": f"{info[b]['hypothesis']}>{info_ref[b]['hypothesis']}", **keep}
         return R_rq, t_rq, scores, info
 
     @torch.inference_mode()

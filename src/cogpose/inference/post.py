@@ -48,6 +48,10 @@ class PostConfig:
     polish_top: int = 3  #: hypotheses polished; the best after polishing wins
     polish_dense_check: bool = True  #: also take a polish that lowers the score when it fits the dense clouds better
     refine_winner: bool = True  #: run the fine phase once more from the winner; keep it when it scores higher
+    #: staged search: the plans' hypotheses are verified and polished first; a winner scoring at least this ends the
+    #: search (no FPFH hypotheses, no second fine pass), else the FPFH hypotheses join and all are ranked again, as
+    #: without staging (0: one stage; > 1: always both stages, the first stage only recorded, ``extra["plan_stage"]``)
+    early_exit: float = 0.0
     icp_iters: int = 15  #: ICP steps of the polish
     dense_points: int = 1024  #: points per view for the polish (a fresh sample of the masked depth)
     tau: float = 0.03  #: inlier distance of the verification, x object size (the reference cloud's extent)
@@ -221,6 +225,15 @@ def _merge(a: tuple, b: tuple) -> tuple:
     return R[order], t[order], sc[order], [src[int(i)] for i in order]
 
 
+def _rt_to_T(R: torch.Tensor, t: torch.Tensor) -> np.ndarray:
+    """A query -> reference pose ``R [3, 3]``, ``t [3]`` as the reference -> query ``T [4, 4]`` (float64 numpy) that
+    a :class:`~cogpose.inference.result.PoseResult` reports."""
+    Rq = R.double().cpu().numpy()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rq.T, -Rq.T @ t.double().cpu().numpy()
+    return T
+
+
 def _in_mm(stage: Mapping[str, Any], norm: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
     """A phase's normalised points -> ``P [B, N, 3]``, ``Q [B, M, 3]`` in mm."""
     sc = norm["scale"][:, None, None].float()
@@ -310,10 +323,11 @@ class PostProcessor:
         cands_R = [out["R"][b].float()[None], start["R_mm"][b].float()[None]]
         cands_t = [out["t"][b].float()[None], start["t_mm"][b].float()[None]]
         source = ["network", "coarse" if from_plans else "init"]
-        if from_plans and self.config.hypotheses:
+        o = self.config
+        staged = from_plans and o.hypotheses and o.geo_hypotheses > 0 and o.early_exit > 0
+        if from_plans and o.hypotheses:
             self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,
-                            cands_R, cands_t, source)  # fmt: skip
-        Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
+                            cands_R, cands_t, source, geo=not staged)  # fmt: skip
         F_p, F_q, vis = self._evidence(batch, b, views, caches[b], size)
         pts = _Points(P[b][vp], q, fine["c_p"][b].float()[vp], fine["c_q"][b].float()[vq],
                       None if F_p is None else F_p[vp], None if F_q is None else F_q[vq])  # fmt: skip
@@ -323,41 +337,62 @@ class PostProcessor:
             first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
                             None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp],
                             None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip
-        tau = self.config.tau * size
-        order, s2 = self.verify(Rc, tc, pts, tau, vis, first)
-        best_R, best_t, best_s, won = Rc[order[0]], tc[order[0]], float(s2.max()), source[int(order[0])]
-        if self.config.polish:
-            polished = self.polish(Rc, tc, order, (best_R, best_t, best_s), pts, tau, vis, caches[b], size)
-            if polished is not None:
-                best_R, best_t, best_s, j = polished
-                won = source[int(order[j])] + "+icp"
+        tau = o.tau * size
+        Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
+        order, s2, (best_R, best_t, best_s, won) = self._rank(Rc, tc, source, pts, tau, vis, first, caches[b], size)
+        stage: dict[str, Any] = {}
+        if staged:  # the plans' winner is known; the FPFH hypotheses join only when it does not end the search
+            stage = {"score": best_s, "T": _rt_to_T(best_R, best_t),
+                     "exit": o.early_exit <= 1.0 and best_s >= o.early_exit}  # fmt: skip
+            if not stage["exit"]:
+                self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,
+                                cands_R, cands_t, source, plans=False)  # fmt: skip
+                Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
+                order, s2, (best_R, best_t, best_s, won) = self._rank(Rc, tc, source, pts, tau, vis, first, caches[b],
+                                                                      size)  # fmt: skip
         pool = (Rc[order], tc[order], s2.sort(descending=True).values, [source[int(i)] for i in order])
         if from_plans and self.config.n_alternatives > 1 and self.config.turned_copies:
             pool = _merge(pool, self.turned_copies(best_R, best_t, pts, tau, vis, cache=caches[b], size=size))
         alts = self.alternatives(*pool, (best_R, best_t, best_s, won))
         info = {"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s, "alternatives": alts}
+        if stage:
+            info["plan_stage"] = stage
         return best_R, best_t, best_s, info
+
+    def _rank(self, Rc, tc, source, pts, tau, vis, first, cache, size):
+        """Verify candidates ``Rc [H, 3, 3]``, ``tc [H, 3]`` (:meth:`verify`) and polish the best (:meth:`polish`):
+        ``(order, scores, (R, t, score, source) of the winner)``."""
+        order, s2 = self.verify(Rc, tc, pts, tau, vis, first)
+        best_R, best_t, best_s, won = Rc[order[0]], tc[order[0]], float(s2.max()), source[int(order[0])]
+        if self.config.polish:
+            polished = self.polish(Rc, tc, order, (best_R, best_t, best_s), pts, tau, vis, cache, size)
+            if polished is not None:
+                best_R, best_t, best_s, j = polished
+                won = source[int(order[j])] + "+icp"
+        return order, s2, (best_R, best_t, best_s, won)
 
     def hypotheses(self, fine: Mapping[str, Any], coarse: Mapping[str, Any], points: tuple[torch.Tensor, ...],
                    b: int, size: torch.Tensor, cache: PairCache, gen: torch.Generator,
-                   cands_R: list, cands_t: list, source: list) -> None:
+                   cands_R: list, cands_t: list, source: list, plans: bool = True, geo: bool = True) -> None:
         """Append pair ``b``'s hypotheses (``R [H, 3, 3]``, ``t [H, 3]``) and their sources to the candidate lists:
-        from the fine and the coarse plan, from FPFH matches, from the rotation grid (as configured).
-        ``points``: the pair's fine and coarse points in mm ``(P [N, 3], Q [M, 3], Pc, Qc)``."""
+        from the fine and the coarse plan (``plans``), from FPFH matches and the rotation grid (``geo``; as
+        configured). ``points``: the pair's fine and coarse points in mm ``(P [N, 3], Q [M, 3], Pc, Qc)``. Drawn from
+        ``gen`` in that order, so plans then geo in two calls give the hypotheses of one call."""
         from cogpose.matching.hypotheses import fpfh_hypotheses, grid_hypotheses, plan_hypotheses
 
         o = self.config
         P, Q, Pc, Qc = points
         refit_tol = o.refit_tol * size if o.refit else None
-        for st, pp, qq, nh, name in ((fine, P, Q, o.n_hypotheses, "ransac_fine"),
-                                     (coarse, Pc, Qc, max(o.n_hypotheses // 4, 1), "ransac_coarse")):  # fmt: skip
+        plan_sets = ((fine, P, Q, o.n_hypotheses, "ransac_fine"),
+                     (coarse, Pc, Qc, max(o.n_hypotheses // 4, 1), "ransac_coarse")) if plans else ()  # fmt: skip
+        for st, pp, qq, nh, name in plan_sets:
             got = plan_hypotheses(pp, qq, st["M_pq"][b], st["c_p"][b], st["valid_p"][b], st["valid_q"][b], nh, size,
                                   generator=gen, refit_tol=refit_tol)  # fmt: skip
             if got is not None:
                 cands_R.append(got[0])
                 cands_t.append(got[1])
                 source += [name] * nh
-        if o.geo_hypotheses > 0:
+        if o.geo_hypotheses > 0 and geo:
             (dp, dpv), (dq, dqv) = cache.dense("q"), cache.dense("r")
             got = fpfh_hypotheses(dp, dpv, cache.normals("q"), dq, dqv, cache.normals("r"), size, o.geo_hypotheses,
                                   generator=gen)  # fmt: skip
@@ -365,7 +400,7 @@ class PostProcessor:
                 cands_R.append(got[0])
                 cands_t.append(got[1])
                 source += ["fpfh"] * len(got[0])
-        if o.grid_hypotheses > 0:
+        if o.grid_hypotheses > 0 and geo:
             (dp, dpv), (dq, dqv) = cache.dense("q"), cache.dense("r")
             Rg, tg = grid_hypotheses(dp[0], dpv[0], dq, dqv, cache.normals("r"), size, o.grid_hypotheses)
             cands_R.append(Rg)

@@ -176,14 +176,18 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
     from cogpose.features import build_backbone
     from cogpose.model import COG, default_conf, small_conf
 
+    import yaml
+
+    name, _, rest = config.partition(":")  # "shipped:early_exit=0,polish=false": post-processing overrides
+    post = {k: yaml.safe_load(v) for k, _, v in (item.partition("=") for item in filter(None, rest.split(",")))}
     try:
-        if config == "shipped":
-            est = PoseEstimator.from_pretrained(device=device, pipeline=opts["pipeline"])
+        if name == "shipped":
+            est = PoseEstimator.from_pretrained(device=device, pipeline=opts["pipeline"], post=post)
         else:
             bb = build_backbone(opts["backbone"])
-            conf = dict(default_conf if config == "default" else small_conf, feat_dim=bb.dim)
+            conf = dict(default_conf if name == "default" else small_conf, feat_dim=bb.dim)
             torch.manual_seed(0)
-            est = PoseEstimator(COG(conf), bb, device=device, pipeline=opts["pipeline"])
+            est = PoseEstimator(COG(conf), bb, device=device, pipeline=opts["pipeline"], post=post)
         q, r = _views(opts["views"], opts.get("bop_pair"))
         n_params = sum(p.numel() for p in est.model.parameters())
         base = _rss_mib()
@@ -217,7 +221,9 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--configs", nargs="+", default=["small", "default", "shipped"])
+    ap.add_argument("--configs", nargs="+", default=["small", "default", "shipped"],
+                    help="small, default (random weights), shipped; NAME:KEY=VALUE,... adds post-processing options "
+                         "(e.g. shipped:early_exit=0)")
     ap.add_argument("--devices", "--device", nargs="+", default=None, help="default: cpu, plus cuda when available")
     ap.add_argument("--backbone", default="xfeat_mnv2")
     ap.add_argument("--repeats", type=int, default=10)

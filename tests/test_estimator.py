@@ -353,7 +353,7 @@ def test_geometric_hypotheses_and_refined_winner(views):
     q, r = views
     torch.manual_seed(0)
     model = COG({**TINY, "feat_dim": 0})
-    base = {"geo_hypotheses": 0, "refine_winner": False}
+    base = {"geo_hypotheses": 0, "refine_winner": False, "early_exit": 0.0}  # one stage: every option runs
     a = PoseEstimator(model, n_fine=256, n_coarse=64, post=base).estimate(q, r)
     b = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "geo_hypotheses": 48}).estimate(q, r)
     assert b.extra["n_hypotheses"] == a.extra["n_hypotheses"] + 48
@@ -374,7 +374,7 @@ def test_staged_search_ends_early_or_gives_the_one_stage_answer(views):
     torch.manual_seed(0)
     model = COG({**TINY, "feat_dim": 0})
     base = {"geo_hypotheses": 48, "refine_winner": True}
-    one = PoseEstimator(model, n_fine=256, n_coarse=64, post=base).estimate(q, r)
+    one = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "early_exit": 0.0}).estimate(q, r)
     rec = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "early_exit": 2.0}).estimate(q, r)
     assert "plan_stage" not in one.extra
     np.testing.assert_allclose(rec.T, one.T, atol=1e-9)

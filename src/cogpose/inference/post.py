@@ -50,8 +50,10 @@ class PostConfig:
     refine_winner: bool = True  #: run the fine phase once more from the winner; keep it when it scores higher
     #: staged search: the plans' hypotheses are verified and polished first; a winner scoring at least this ends the
     #: search (no FPFH hypotheses, no second fine pass), else the FPFH hypotheses join and all are ranked again, as
-    #: without staging (0: one stage; > 1: always both stages, the first stage only recorded, ``extra["plan_stage"]``)
-    early_exit: float = 0.0
+    #: without staging (0: one stage; > 1: always both stages, the first stage only recorded, ``extra["plan_stage"]``).
+    #: Calibrated 2026-12-18 on the yardstick's seeds 1 and 2 (benchmarks/calibrate_early_exit.py: 0.28 is the lowest
+    #: threshold that loses no pair under 10 deg there; one grid step above it for margin), checked on seed 0
+    early_exit: float = 0.30
     icp_iters: int = 15  #: ICP steps of the polish
     dense_points: int = 1024  #: points per view for the polish (a fresh sample of the masked depth)
     tau: float = 0.03  #: inlier distance of the verification, x object size (the reference cloud's extent)

@@ -363,7 +363,9 @@ class Trainer:
             self._pseudo = PoseEstimator(
                 model, self.backbone, device=self.device, backbone_name=bname,
                 post={"polish": bool(pp["polish"]), "n_hypotheses": int(pp["n_hypotheses"]),
-                      "geo_hypotheses": int(pp["geo_hypotheses"])}, seed=seed,
+                      "geo_hypotheses": int(pp["geo_hypotheses"]),
+                      "early_exit": 0.0},  # one stage, as the recipes' pseudo poses were made and measured
+                seed=seed,
             )  # fmt: skip
             self._pseudo_min = float(pp["min_score"])
             self._pseudo_max_angle = float(pp["max_angle_deg"])

@@ -35,6 +35,10 @@ def test_late_of_early_is_extract_and_late_modules_are_the_rest():
                                              "mnv2.features.0.", "mnv2.features.1.", "mnv2.features.2.",
                                              "mnv2.features.3.", "mnv2.features.4.", "mnv2.features.5.",
                                              "mnv2.features.6.")) for n in early_names)  # fmt: skip
+    only_x = {id(p) for m in bb.late_modules(["xfeat"]) for p in m.parameters()}
+    assert only_x < late and not any(id(p) in only_x for p in bb.mnv2.parameters())
+    with pytest.raises(InputError, match="parts"):
+        bb.late_modules(["dino"])
     # changing a late weight changes the output, changing nothing early keeps the activations
     with torch.no_grad():
         bb.xfeat.block_fusion[2].weight.mul_(-1.0)

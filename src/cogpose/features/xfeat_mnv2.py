@@ -297,13 +297,16 @@ class XFeatMNv2Backbone(FeatureBackbone):
                 strict_load(net, obj[part], source=f"finetuned {part} weights {path}")
         self.weight_files["finetuned"] = str(path)
 
-    def late_modules(self) -> list[nn.Module]:
-        """The modules that fine-tuning trains (:meth:`late`): XFeat's block4 / block5 / fusion, MobileNetV2's
-        blocks after :data:`MNV2_SPLIT`."""
+    def late_modules(self, parts: Sequence[str] = ("xfeat", "mnv2")) -> list[nn.Module]:
+        """The modules that fine-tuning trains (:meth:`late`) of the parts ``parts``: XFeat's block4 / block5 /
+        fusion, MobileNetV2's blocks after :data:`MNV2_SPLIT`."""
+        unknown = sorted(set(parts) - {"xfeat", "mnv2"})
+        if unknown or not parts:
+            raise InputError(f"parts: expected a non-empty subset of ['xfeat', 'mnv2'], got {list(parts)}")
         mods: list[nn.Module] = []
-        if self.xfeat is not None:
+        if self.xfeat is not None and "xfeat" in parts:
             mods += [getattr(self.xfeat, n) for n in XFEAT_LATE]
-        if self.mnv2 is not None:
+        if self.mnv2 is not None and "mnv2" in parts:
             mods += list(self.mnv2.features[MNV2_SPLIT + 1 :])
         return mods
 

@@ -157,6 +157,7 @@ class BackboneTuneConfig(InfoNCERecipe):
     lr: float = 1e-4
     warmup: int = 50
     val_every: int = 100
+    parts: Sequence[str] = ("xfeat", "mnv2")  # whose late layers train; the others stay frozen
 
 
 def _shards_caches(shards: str | Path) -> tuple[Path, Path]:
@@ -219,10 +220,10 @@ def train_backbone(cfg: BackboneTuneConfig, progress: bool = True) -> Path:
     for shards in [*cfg.train_shards, cfg.val_shards]:
         vc, ac = _shards_caches(shards)
         build_activation_cache(shards, vc, backbone, ac, progress=progress)
-    params = [p for m in backbone.late_modules() for p in m.parameters()]
+    late = torch.nn.ModuleList(backbone.late_modules(list(cfg.parts)))
+    params = list(late.parameters())
     for p in params:
         p.requires_grad_(True)
-    late = torch.nn.ModuleList(backbone.late_modules())
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     state_path = out / "state.pt"
     step, best = resume_state(state_path, late, opt, key="late")

@@ -73,18 +73,18 @@ def _timed(fn, cache: dict, views: list[int]) -> float:
 
 def parse_backbone_spec(spec: str) -> tuple[str, str, dict]:
     """``[LABEL=]NAME[:KEY=VALUE,...]`` -> ``(label, name, options)``; the label defaults to the spec itself."""
+    from cogpose.commands.eval import parse_options
+    from cogpose.errors import InputError
+
     eq, colon = spec.find("="), spec.find(":")
     label = spec
     if eq >= 0 and (colon < 0 or eq < colon):
         label, spec = spec[:eq], spec[eq + 1 :]
     name, _, rest = spec.partition(":")
-    opts = {}
-    for item in filter(None, rest.split(",")):
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--backbones {spec}: option {item!r} is not KEY=VALUE")
-        opts[key] = value
-    return label, name, opts
+    try:
+        return label, name, parse_options([item for item in rest.split(",") if item])
+    except InputError as exc:
+        raise SystemExit(f"--backbones {spec}: {exc}") from exc
 
 
 def _backbone_ms(name: str = "xfeat_mnv2", **opts) -> float:

@@ -176,10 +176,10 @@ def _child(config: str, device: str, opts: dict, queue) -> None:
     from cogpose.features import build_backbone
     from cogpose.model import COG, default_conf, small_conf
 
-    import yaml
+    from cogpose.commands.eval import parse_options
 
     name, _, rest = config.partition(":")  # "shipped:early_exit=0,polish=false": post-processing overrides
-    post = {k: yaml.safe_load(v) for k, _, v in (item.partition("=") for item in filter(None, rest.split(",")))}
+    post = parse_options([item for item in rest.split(",") if item])
     try:
         if name == "shipped":
             est = PoseEstimator.from_pretrained(device=device, pipeline=opts["pipeline"], post=post)

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from cogpose.errors import InputError
+from cogpose.geometry.transforms import invert_rt, make_transform
 
 __all__ = ["PostConfig", "PostProcessor", "PostOutput", "PairCache", "appearance_columns", "dense_clouds"]
 
@@ -227,15 +228,6 @@ def _merge(a: tuple, b: tuple) -> tuple:
     return R[order], t[order], sc[order], [src[int(i)] for i in order]
 
 
-def _rt_to_T(R: torch.Tensor, t: torch.Tensor) -> np.ndarray:
-    """A query -> reference pose ``R [3, 3]``, ``t [3]`` as the reference -> query ``T [4, 4]`` (float64 numpy) that
-    a :class:`~cogpose.inference.result.PoseResult` reports."""
-    Rq = R.double().cpu().numpy()
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = Rq.T, -Rq.T @ t.double().cpu().numpy()
-    return T
-
-
 def _in_mm(stage: Mapping[str, Any], norm: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
     """A phase's normalised points -> ``P [B, N, 3]``, ``Q [B, M, 3]`` in mm."""
     sc = norm["scale"][:, None, None].float()
@@ -344,7 +336,9 @@ class PostProcessor:
         order, s2, (best_R, best_t, best_s, won) = self._rank(Rc, tc, source, pts, tau, vis, first, caches[b], size)
         stage: dict[str, Any] = {}
         if staged:  # the plans' winner is known; the FPFH hypotheses join only when it does not end the search
-            stage = {"score": best_s, "T": _rt_to_T(best_R, best_t),
+            # reported as a PoseResult's T: reference -> query, float64
+            T = make_transform(*invert_rt(best_R.double(), best_t.double())).cpu().numpy()
+            stage = {"score": best_s, "T": T,
                      "exit": o.early_exit <= 1.0 and best_s >= o.early_exit}  # fmt: skip
             if not stage["exit"]:
                 self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,

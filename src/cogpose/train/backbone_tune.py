@@ -56,8 +56,8 @@ def build_activation_cache(
     ``mnv2 [V, 32, s, s]`` float16, ``uv [V, n_store, 2]`` crop pixels of the cached points, ``name``), written
     atomically; shards already written are skipped (resume). The views are read again from the shards with the
     cache's own sampling; a view whose points differ from the cache's is an error (another render or sampling)."""
-    from cogpose.data.shards import decode_sample, decoded_view, iter_shard_samples, parse_meta
     from cogpose.data.view_cache import _missing_targets, view_crop
+    from cogpose.eval.feature_match import cache_shard_views
     from cogpose.train.descriptor import save_state
 
     shard_dir, view_cache = Path(shard_dir), Path(view_cache)
@@ -86,27 +86,13 @@ def build_activation_cache(
         if not tar.is_file():
             raise InputError(f"activation cache: shard {tar} of the view cache {f} not found")
         rec = torch.load(f, map_location="cpu", weights_only=False)
-        want: dict[str, list[tuple[int, int]]] = {}
-        for i, name in enumerate(rec["name"]):
-            key, inst = str(name).rsplit("/", 1)
-            want.setdefault(key, []).append((int(inst), i))
         crops: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        for sample in iter_shard_samples([str(tar)]):
-            if sample.get("__key__") not in want:
-                continue
-            d = decode_sample(sample, parse_meta(sample))
-            for inst, i in want[sample["__key__"]]:
-                view = decoded_view(d, inst, 1)
-                if view is None:
-                    continue
-                sub, crop, uv = view_crop(view, rec["name"][i], meta["n_store"], meta["image_size"], meta["seed"])
-                if not torch.equal(sub.points.float(), rec["points"][i]):
-                    raise InputError(f"activation cache: view {rec['name'][i]} of {tar} has other points than the view "
-                                     f"cache {f} (another render or sampling); rebuild the view cache")  # fmt: skip
-                crops[i] = (crop, uv)
-        missing = [rec["name"][i] for i in range(len(rec["name"])) if i not in crops]
-        if missing:
-            raise InputError(f"activation cache: {len(missing)} view(s) of {f} not found in {tar}, e.g. {missing[0]}")
+        for i, view in cache_shard_views(rec, range(len(rec["name"])), tar).items():
+            sub, crop, uv = view_crop(view, rec["name"][i], meta["n_store"], meta["image_size"], meta["seed"])
+            if not torch.equal(sub.points.float(), rec["points"][i]):
+                raise InputError(f"activation cache: view {rec['name'][i]} of {tar} has other points than the view "
+                                 f"cache {f} (another render or sampling); rebuild the view cache")  # fmt: skip
+            crops[i] = (crop, uv)
         xs, ms, uvs = [], [], []
         with torch.inference_mode():
             for s in range(0, len(crops), batch_size):

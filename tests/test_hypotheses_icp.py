@@ -141,3 +141,67 @@ def test_nearest_neighbours_gpu_path_agrees_with_the_tree():
     with pytest.raises(ValueError, match="backend"):
         NearestNeighbours(y, valid, backend="faiss")
 
+
+
+def _law_without_replacement(w: list[float]) -> dict[tuple[int, int, int], float]:
+    """P(a, b, c) of drawing three indices one after another, each proportional to its weight among the rest."""
+    W, law = sum(w), {}
+    for a in range(len(w)):
+        for b in range(len(w)):
+            for c in range(len(w)):
+                if len({a, b, c}) == 3:
+                    law[(a, b, c)] = w[a] / W * w[b] / (W - w[a]) * w[c] / (W - w[a] - w[b])
+    return law
+
+
+@pytest.mark.parametrize("tries", [8, 1])
+def test_draw_triples_follows_the_law_of_drawing_without_replacement(tries):
+    """draw_triples draws what torch.multinomial(w, 3, replacement=False) draws: three distinct indices, each
+    proportional to its weight among the indices not yet drawn (tries=1 sends most repeats through the fallback)."""
+    from cogpose.matching.hypotheses import draw_triples
+
+    w = [5.0, 3.0, 1.0, 1.0, 0.5]
+    n = 60_000
+    g = torch.Generator().manual_seed(0)
+    d = draw_triples(torch.tensor([w, w[::-1]]), n, generator=g, tries=tries)
+    assert d.shape == (2, n, 3) and d.dtype == torch.long
+    assert bool((d[..., 0] != d[..., 1]).all() & (d[..., 0] != d[..., 2]).all() & (d[..., 1] != d[..., 2]).all())
+    for row, ww in ((0, w), (1, w[::-1])):
+        law = _law_without_replacement(ww)
+        keys = (d[row, :, 0] * 25 + d[row, :, 1] * 5 + d[row, :, 2]).bincount(minlength=125).double() / n
+        worst = max(abs(float(keys[a * 25 + b * 5 + c]) - p) for (a, b, c), p in law.items())
+        assert worst < 0.006  # the largest cell's standard error is ~0.0015
+        assert float(sum(keys[a * 25 + b * 5 + c] for (a, b, c) in law)) == pytest.approx(1.0)
+
+
+def test_draw_triples_with_the_weight_on_two_indices():
+    """Two heavy indices and one light one: the third place must go to the light one (the fallback path)."""
+    from cogpose.matching.hypotheses import draw_triples
+
+    w = torch.tensor([[1e6, 1e6, 1.0, 1e-12, 1e-12]])
+    d = draw_triples(w, 500, generator=torch.Generator().manual_seed(1))[0]
+    assert sorted(set(d[:, 0].tolist()) | set(d[:, 1].tolist())) == [0, 1]
+    assert bool((d[:, 2] == 2).all())
+    with pytest.raises(ValueError, match="at least 3"):
+        draw_triples(torch.ones(1, 2), 4)
+
+
+def test_normals_from_the_tree_equal_the_brute_force_ones():
+    """The k-d tree's neighbours (CPU) and the distance matrix's (GPU path) give the same normals, with a mask."""
+    pytest.importorskip("scipy")
+    from cogpose.geometry.icp import NearestNeighbours, _knn_tree
+
+    P = torch.stack([_surface(600, 3), _surface(600, 4)]).double()
+    valid = torch.rand(2, 600, generator=torch.Generator().manual_seed(2)) > 0.2
+    idx = _knn_tree(P, valid, 12)
+    d = torch.cdist(P, P).masked_fill(~valid[:, None, :], float("inf"))
+    assert torch.equal(idx, d.topk(12, dim=-1, largest=False).indices)
+    n_tree = estimate_normals(P, valid)
+    old = NearestNeighbours.default_backend
+    try:
+        NearestNeighbours.default_backend = "torch"
+        n_brute = estimate_normals(P, valid)
+    finally:
+        NearestNeighbours.default_backend = old
+    assert torch.allclose(n_tree, n_brute, atol=1e-12)
+    assert _knn_tree(P, torch.zeros(2, 600, dtype=torch.bool).index_fill_(1, torch.arange(5), True), 12) is None

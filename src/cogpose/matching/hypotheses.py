@@ -32,6 +32,7 @@ from cogpose.geometry.alignment import weighted_umeyama
 
 __all__ = [
     "sample_hypotheses",
+    "draw_triples",
     "plan_hypotheses",
     "fpfh_hypotheses",
     "grid_hypotheses",
@@ -40,6 +41,44 @@ __all__ = [
     "free_space_violation",
     "nearest_surface",
 ]
+
+
+def draw_triples(w: torch.Tensor, k: int, generator: torch.Generator | None = None, tries: int = 8) -> torch.Tensor:
+    """``k`` triples of distinct indices per row of the weights ``w [B, N]`` (> 0): ``[B, k, 3]``, drawn as
+    ``torch.multinomial(w, 3, replacement=False)`` draws them (each index with probability proportional to its
+    weight among the indices not drawn yet), but without repeating the row ``k`` times.
+
+    Each place is drawn with replacement by inverse CDF (one ``searchsorted`` into the row's cumulative weights)
+    and redrawn while it repeats an earlier place (up to ``tries`` candidates); rejection keeps exactly the
+    conditional law of a draw without replacement. The rare places without a fresh candidate among ``tries``
+    (weight concentrated on one or two indices) are drawn from that law directly by ``torch.multinomial``.
+    ``torch.multinomial`` on ``[B * k, N]`` rows costs ~9 ms at ``k = N = 1024`` on one CPU thread (it draws
+    ``k * N`` exponentials); this costs ~0.3 ms.
+    """
+    B, N = w.shape
+    if N < 3:
+        raise ValueError(f"w: need at least 3 indices to draw a triple, got {N}")
+    dev = w.device
+    gen_dev = generator.device if generator is not None else dev  # the draws follow the generator's device
+    cdf = w.double().cumsum(-1)  # [B, N]
+    u = torch.rand(B, k * 3 * tries, generator=generator, dtype=torch.float64, device=gen_dev).to(dev)
+    cand = torch.searchsorted(cdf, (u * cdf[:, -1:]).contiguous()).clamp_max(N - 1).view(B, k, 3, tries)
+    out = torch.empty(B, k, 3, dtype=torch.long, device=dev)
+    for place in range(3):
+        c = cand[:, :, place]  # [B, k, tries]
+        fresh = torch.ones_like(c, dtype=torch.bool)
+        for before in range(place):
+            fresh &= c != out[:, :, before, None]
+        first = fresh.float().argmax(-1)  # the first fresh candidate (0 if none)
+        out[:, :, place] = torch.gather(c, -1, first[..., None])[..., 0]
+        miss = ~fresh.any(-1)  # [B, k]
+        if bool(miss.any()):
+            bi, ki = torch.nonzero(miss, as_tuple=True)
+            ww = w[bi].clone()
+            for before in range(place):
+                ww.scatter_(1, out[bi, ki, before, None], 0.0)
+            out[bi, ki, place] = torch.multinomial(ww.to(gen_dev), 1, generator=generator)[:, 0].to(dev)
+    return out
 
 
 def sample_hypotheses(
@@ -52,6 +91,7 @@ def sample_hypotheses(
     generator: torch.Generator | None = None,
     rigidity: float = 0.1,
     oversample: int = 4,
+    sampler: str = "multinomial",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``n`` pose hypotheses per pair from minimal sets of 3 matches.
 
@@ -61,6 +101,9 @@ def sample_hypotheses(
             (0 for invalid points).
         n: hypotheses per pair. size: ``[B]`` object size (mm) for the rigidity test.
         oversample: triples drawn per kept hypothesis (the most rigid ``n`` are kept).
+        sampler: how the triples are drawn, by the same law: ``"multinomial"`` (``torch.multinomial`` without
+            replacement on the repeated weights) or ``"inverse_cdf"`` (:func:`draw_triples`, ~9 ms less per call
+            at 1024 matches and 256 hypotheses on one CPU thread; other draws, so other hypotheses per pair).
 
     Returns:
         ``R [B, n, 3, 3]``, ``t [B, n, 3]`` and ``ok [B, n]`` (False where no rigid triple was found; those
@@ -69,8 +112,12 @@ def sample_hypotheses(
     B, N, _ = P.shape
     K = n * oversample
     w = match_w.float().clamp_min(0) + 1e-12
-    draws = torch.multinomial(w.repeat_interleave(K, 0), 3, replacement=False, generator=generator)  # [B*K, 3]
-    draws = draws.view(B, K, 3)
+    if sampler == "inverse_cdf":
+        draws = draw_triples(w, K, generator=generator)  # [B, K, 3]
+    elif sampler == "multinomial":
+        draws = torch.multinomial(w.repeat_interleave(K, 0), 3, replacement=False, generator=generator).view(B, K, 3)
+    else:
+        raise ValueError(f"sampler: expected 'multinomial' or 'inverse_cdf', got {sampler!r}")
     bi = torch.arange(B, device=P.device)[:, None, None]
     p3 = P[bi, draws]  # [B, K, 3, 3]
     q3 = Q[bi, torch.gather(match_idx, 1, draws.view(B, -1)).view(B, K, 3)]
@@ -100,6 +147,7 @@ def plan_hypotheses(
     size: torch.Tensor,
     generator: torch.Generator | None = None,
     refit_tol: torch.Tensor | None = None,
+    sampler: str = "multinomial",
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``n`` hypotheses ``R [n, 3, 3], t [n, 3]`` (query -> reference, mm) of ONE pair from its plan ``M_pq [N, M]``:
     each valid query point's most likely valid reference point is a match, drawn by ``max_j M_pq * c_p``
@@ -114,7 +162,8 @@ def plan_hypotheses(
     w = (mv * c_p.float()) * valid_p
     if int((w > 0).sum()) < 3:
         return None
-    Rh, th, _ = sample_hypotheses(P[None], Q[None], mj[None], w[None], n, size[None], generator=generator)
+    Rh, th, _ = sample_hypotheses(P[None], Q[None], mj[None], w[None], n, size[None], generator=generator,
+                                  sampler=sampler)  # fmt: skip
     Rh, th = Rh[0], th[0]
     if refit_tol is not None:
         Rh, th, _ = refine_hypotheses(Rh, th, P[valid_p], Q[mj[valid_p]], w[valid_p], refit_tol)
@@ -131,6 +180,7 @@ def fpfh_hypotheses(
     size: torch.Tensor,
     n: int,
     generator: torch.Generator | None = None,
+    sampler: str = "multinomial",
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``n`` hypotheses (query -> reference, mm) from mutual FPFH matches of ONE pair's dense clouds
     ``P [1, N, 3]``, ``Q [1, M, 3]`` (with validity ``[1, N]`` / ``[1, M]`` and normals ``[1, N, 3]`` / ``[1, M, 3]``).
@@ -146,7 +196,7 @@ def fpfh_hypotheses(
     idx, mutual = mutual_matches(fp, fq, P_valid, Q_valid)
     if int(mutual.sum()) < 3:
         return None
-    Rh, th, _ = sample_hypotheses(P, Q, idx, mutual.float(), n, size[None], generator=generator)
+    Rh, th, _ = sample_hypotheses(P, Q, idx, mutual.float(), n, size[None], generator=generator, sampler=sampler)
     return Rh[0], th[0]
 
 
@@ -245,12 +295,13 @@ def nearest_surface(depth: Any, window: int, device: torch.device | str) -> torc
     d = torch.as_tensor(np.asarray(depth), dtype=torch.float32, device=device)
     if window <= 1:
         return d
-    big = torch.where(d > 0, d, torch.full_like(d, float("inf")))[None, None]
-    p = window // 2  # a min filter is separable: rows, then columns (the same values, fewer comparisons)
-    m = -torch.nn.functional.max_pool2d(-big, (1, window), stride=1, padding=(0, p))
-    m = -torch.nn.functional.max_pool2d(-m, (window, 1), stride=1, padding=(p, 0))
-    m = m[0, 0, : d.shape[0], : d.shape[1]]
-    return torch.where(torch.isfinite(m), m, torch.zeros_like(m))
+    # the min filter as a max filter of the negated depth (missing depth: -inf, never the max of a window holding
+    # a measurement); separable: rows, then columns (the same values, fewer comparisons)
+    neg = torch.where(d > 0, -d, torch.full_like(d, float("-inf")))[None, None]
+    p = window // 2
+    m = torch.nn.functional.max_pool2d(neg, (1, window), stride=1, padding=(0, p))
+    m = torch.nn.functional.max_pool2d(m, (window, 1), stride=1, padding=(p, 0))[0, 0, : d.shape[0], : d.shape[1]]
+    return torch.where(torch.isfinite(m), -m, torch.zeros_like(m))
 
 
 def score_hypotheses(

@@ -553,27 +553,6 @@ def test_alternatives_are_distinct_poses_best_first(views):
     assert PoseEstimator(model, n_fine=256, n_coarse=64, pipeline="paper").estimate(q, r).alternatives == []
 
 
-def test_prefetch_in_a_helper_thread_changes_nothing(views, monkeypatch):
-    """With two torch threads the normals and free-space maps are computed in a helper thread while the hypotheses
-    are drawn (PairCache.prefetch); the answer is the one computed without it, bit for bit."""
-    from cogpose.inference import post as post_mod
-
-    q, r = views
-    torch.manual_seed(0)
-    model = COG({**TINY, "feat_dim": 0})
-    est = PoseEstimator(model, n_fine=256, n_coarse=64, post={"geo_hypotheses": 48, "early_exit": 0.0})
-    torch.set_num_threads(2)  # the fixture restores the count
-    calls = []
-    real = post_mod.PairCache.prefetch
-    monkeypatch.setattr(post_mod.PairCache, "prefetch", lambda self, *a, **k: (calls.append(1), real(self, *a, **k)))
-    a = est.estimate(q, r)
-    assert calls  # it ran
-    monkeypatch.setattr(post_mod.PairCache, "prefetch", lambda self, *a, **k: None)
-    b = est.estimate(q, r)
-    assert np.array_equal(a.T, b.T) and a.score == b.score
-    assert [x["score"] for x in a.alternatives] == [x["score"] for x in b.alternatives]
-
-
 def test_sampler_option_is_checked_and_used(views):
     """post.sampler: "inverse_cdf" draws other minimal sets (the same law), anything else is refused."""
     q, r = views

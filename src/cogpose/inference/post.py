@@ -55,10 +55,12 @@ class PostConfig:
     #: Calibrated 2026-12-18 on the yardstick's seeds 1 and 2 (benchmarks/calibrate_early_exit.py: 0.28 is the lowest
     #: threshold that loses no pair under 10 deg there; one grid step above it for margin), checked on seed 0
     early_exit: float = 0.30
-    #: how the hypotheses' minimal sets are drawn (cogpose.matching.hypotheses.sample_hypotheses): "multinomial"
-    #: or "inverse_cdf" (the same law, ~17 ms less per pair on one thread; measured 2026-12-24 over five yardstick
-    #: draws: 582 vs 593 of 735 pairs under 10 deg, sign test p 0.20, so not the default; docs/RESULTS.md)
-    sampler: str = "multinomial"
+    #: how the hypotheses' minimal sets are drawn (cogpose.matching.hypotheses.sample_hypotheses): "inverse_cdf"
+    #: (draw_triples) or "multinomial" (torch.multinomial): the same law; inverse_cdf is ~17 ms faster per pair on
+    #: one thread. Chosen 2026-12-24: other draws change single pairs as much as another estimator seed does, and
+    #: over five yardstick draws x two estimator seeds 1319 vs 1317 of 1672 pairs under 10 deg, ycbv_real AR over
+    #: seeds 0-5 92.63 vs 92.62 (docs/RESULTS.md, speed)
+    sampler: str = "inverse_cdf"
     icp_iters: int = 15  #: ICP steps of the polish
     dense_points: int = 1024  #: points per view for the polish (a fresh sample of the masked depth)
     tau: float = 0.03  #: inlier distance of the verification, x object size (the reference cloud's extent)
@@ -171,36 +173,14 @@ class PairCache:
     """What the post-processing computes once per pair and reuses across passes (the ``refine_winner`` pass uses
     the same maps as the first): the dense clouds' normals and the nearest-surface depth maps.
 
-    :meth:`prefetch` computes them in a helper thread while the hypotheses are drawn (the same computations, so
-    the same values; torch releases the GIL in its kernels, and the hypotheses' small operations leave the second
-    core idle); every accessor waits for it first."""
+    (Computing them in a helper thread while the hypotheses are drawn was measured 2026-12-24 and is not done: with
+    torch's two threads on two cores the third thread made `cogpose bench` on ycbv_real slower, 0.227-0.240 instead
+    of 0.211-0.213 s per pair.)"""
 
     def __init__(self, batch: Mapping[str, Any], b: int):
         self.batch, self.b = batch, b
         self._normals: dict[str, torch.Tensor] = {}
         self._surface: dict[tuple[str, int], torch.Tensor] = {}
-        self._pending: Any = None  # the prefetch's Future
-
-    def prefetch(self, views: tuple[Any, Any] | None, window: int, device: torch.device, normals: bool) -> None:
-        """Start computing the normals of both dense clouds (``normals``) and the nearest-surface maps of both
-        ``views = (query, reference)`` (None: none) in a helper thread; no-op on one torch thread."""
-        if self._pending is not None or torch.get_num_threads() < 2 or (views is None and not normals):
-            return
-
-        def work() -> None:
-            if normals:
-                for side in ("q", "r"):
-                    self._normal(side)
-            if views is not None:
-                for side, view in zip(("q", "r"), views):
-                    self._nearest(side, view.depth, window, device)
-
-        self._pending = _helper_pool().submit(work)
-
-    def _wait(self) -> None:
-        if self._pending is not None:
-            pending, self._pending = self._pending, None
-            pending.result()  # re-raises the helper's error here
 
     @classmethod
     def for_batch(cls, batch: Mapping[str, Any], size: int) -> list["PairCache"]:
@@ -214,40 +194,19 @@ class PairCache:
 
     def normals(self, side: str) -> torch.Tensor:
         """Normals ``[1, M, 3]`` of the dense cloud of ``side``."""
-        self._wait()
-        return self._normal(side)
-
-    def nearest_surface(self, side: str, depth: Any, window: int, device: torch.device) -> torch.Tensor:
-        """:func:`~cogpose.matching.hypotheses.nearest_surface` of the ``side`` view's depth."""
-        self._wait()
-        return self._nearest(side, depth, window, device)
-
-    def _normal(self, side: str) -> torch.Tensor:
         if side not in self._normals:
             from cogpose.geometry.icp import estimate_normals
 
             self._normals[side] = estimate_normals(*self.dense(side))
         return self._normals[side]
 
-    def _nearest(self, side: str, depth: Any, window: int, device: torch.device) -> torch.Tensor:
+    def nearest_surface(self, side: str, depth: Any, window: int, device: torch.device) -> torch.Tensor:
+        """:func:`~cogpose.matching.hypotheses.nearest_surface` of the ``side`` view's depth."""
         if (side, window) not in self._surface:
             from cogpose.matching.hypotheses import nearest_surface
 
             self._surface[(side, window)] = nearest_surface(depth, window, device)
         return self._surface[(side, window)]
-
-
-_HELPER: Any = None
-
-
-def _helper_pool() -> Any:
-    """One helper thread for :meth:`PairCache.prefetch`, made on first use."""
-    global _HELPER
-    if _HELPER is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _HELPER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cogpose-prefetch")
-    return _HELPER
 
 
 class PostOutput(NamedTuple):
@@ -372,9 +331,6 @@ class PostProcessor:
         source = ["network", "coarse" if from_plans else "init"]
         o = self.config
         staged = from_plans and o.hypotheses and o.geo_hypotheses > 0 and o.early_exit > 0
-        if o.verify or o.polish:  # the free-space maps and normals in a helper thread while the hypotheses are drawn
-            caches[b].prefetch(views[b] if (o.verify and views is not None) else None, o.visibility_window,
-                               self.device, normals=o.needs_dense)  # fmt: skip
         if from_plans and o.hypotheses:
             self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,
                             cands_R, cands_t, source, geo=not staged)  # fmt: skip

@@ -102,8 +102,9 @@ def sample_hypotheses(
         n: hypotheses per pair. size: ``[B]`` object size (mm) for the rigidity test.
         oversample: triples drawn per kept hypothesis (the most rigid ``n`` are kept).
         sampler: how the triples are drawn, by the same law: ``"multinomial"`` (``torch.multinomial`` without
-            replacement on the repeated weights) or ``"inverse_cdf"`` (:func:`draw_triples`, ~9 ms less per call
-            at 1024 matches and 256 hypotheses on one CPU thread; other draws, so other hypotheses per pair).
+            replacement on the repeated weights; this function's default, the earlier behaviour) or
+            ``"inverse_cdf"`` (:func:`draw_triples`, ~9 ms less per call at 1024 matches and 256 hypotheses on one
+            CPU thread; other draws, so other hypotheses per pair; the estimator's default, ``PostConfig.sampler``).
 
     Returns:
         ``R [B, n, 3, 3]``, ``t [B, n, 3]`` and ``ok [B, n]`` (False where no rigid triple was found; those

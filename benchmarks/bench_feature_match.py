@@ -265,7 +265,7 @@ def main() -> None:
                  beside=f"{label} + xfeat_mnv2")
 
     if args.rectified:
-        from cogpose.eval.feature_match import cache_shard_views
+        from cogpose.data.view_cache import cache_shard_views
 
         found = cache_shard_views(cache, pair_views, args.shards)
         real_views = None

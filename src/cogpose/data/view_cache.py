@@ -35,8 +35,8 @@ from torch.utils.data import IterableDataset, get_worker_info
 from cogpose.errors import InputError
 from cogpose.geometry.transforms import rotation_angle_deg
 
-__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop", "CachedPairDataset",
-           "cache_dir_for"]
+__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop",
+           "cache_shard_views", "CachedPairDataset", "cache_dir_for"]
 
 CACHE_VERSION = 1
 #: GT relative rotation bins (deg, [lo, hi)) of the pair sampler; the wide-baseline yardstick uses the same ones
@@ -288,6 +288,32 @@ def load_view_cache(cache: str | Path | Sequence[str | Path]) -> dict:
     out["name"] = [n for p in parts for n in p["name"]]
     out["meta"] = meta
     return out
+
+
+def cache_shard_views(cache: dict, views: Sequence[int], shards: str | Path) -> dict[int, Any]:
+    """The RGB-D views behind ``views`` (indices into ``cache``, a :func:`cogpose.data.view_cache.load_view_cache` of
+    the synth folder ``shards``), read again from the shards: ``{cache index: view}`` (InputError when one is
+    missing)."""
+    from cogpose.data.shards import decode_sample, decoded_view, expand_shards, iter_shard_samples, parse_meta
+
+    by_key: dict[str, list[tuple[int, int]]] = {}  # sample key -> [(instance, cache index)]
+    for v in views:
+        key, inst = str(cache["name"][v]).rsplit("/", 1)
+        by_key.setdefault(key, []).append((int(inst), int(v)))
+    found: dict[int, Any] = {}
+    for sample in iter_shard_samples(expand_shards(shards)):
+        if sample.get("__key__") not in by_key:
+            continue
+        d = decode_sample(sample, parse_meta(sample))
+        for inst, v in by_key[sample["__key__"]]:
+            view = decoded_view(d, inst, 1)
+            if view is not None:
+                found[v] = view
+    missing = sorted({int(v) for v in views} - set(found))
+    if missing:
+        raise InputError(f"cache_shard_views: {len(missing)} view(s) of the cache not found in {shards}, e.g. "
+                         f"{cache['name'][missing[0]]}")
+    return found
 
 
 class CachedPairDataset(IterableDataset):

@@ -16,16 +16,13 @@ so any extractor that maps ``(points, valid, feats)`` to descriptors is measured
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
 
-from cogpose.data.view_cache import ROTATION_BINS
+from cogpose.data.view_cache import ROTATION_BINS, cache_shard_views
 from cogpose.errors import InputError
-
-if TYPE_CHECKING:
-    from cogpose.data.views import RGBDView
 
 __all__ = ["Extractor", "bin_label", "views_cache", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares"]
 
@@ -55,32 +52,6 @@ def views_cache(pairs: Sequence[dict], backbone: torch.nn.Module, n_store: int =
         out_pairs.append((2 * i, 2 * i + 1, labels.index(p["bin"])))
     cache = view_records(items, backbone, n_store=n_store, seed=seed)
     return cache, out_pairs
-
-
-def cache_shard_views(cache: dict, views: Sequence[int], shards: str | Path) -> dict[int, "RGBDView"]:
-    """The RGB-D views behind ``views`` (indices into ``cache``, a :func:`cogpose.data.view_cache.load_view_cache` of
-    the synth folder ``shards``), read again from the shards: ``{cache index: view}`` (InputError when one is
-    missing)."""
-    from cogpose.data.shards import decode_sample, decoded_view, expand_shards, iter_shard_samples, parse_meta
-
-    by_key: dict[str, list[tuple[int, int]]] = {}  # sample key -> [(instance, cache index)]
-    for v in views:
-        key, inst = str(cache["name"][v]).rsplit("/", 1)
-        by_key.setdefault(key, []).append((int(inst), int(v)))
-    found: dict[int, "RGBDView"] = {}
-    for sample in iter_shard_samples(expand_shards(shards)):
-        if sample.get("__key__") not in by_key:
-            continue
-        d = decode_sample(sample, parse_meta(sample))
-        for inst, v in by_key[sample["__key__"]]:
-            view = decoded_view(d, inst, 1)
-            if view is not None:
-                found[v] = view
-    missing = sorted({int(v) for v in views} - set(found))
-    if missing:
-        raise InputError(f"cache_shard_views: {len(missing)} view(s) of the cache not found in {shards}, e.g. "
-                         f"{cache['name'][missing[0]]}")
-    return found
 
 
 def cache_views_with(cache: dict, views: Sequence[int], shards: str | Path,

@@ -57,7 +57,7 @@ def build_activation_cache(
     atomically; shards already written are skipped (resume). The views are read again from the shards with the
     cache's own sampling; a view whose points differ from the cache's is an error (another render or sampling)."""
     from cogpose.data.view_cache import _missing_targets, view_crop
-    from cogpose.eval.feature_match import cache_shard_views
+    from cogpose.data.view_cache import cache_shard_views
     from cogpose.train.descriptor import save_state
 
     shard_dir, view_cache = Path(shard_dir), Path(view_cache)
@@ -199,7 +199,7 @@ def train_backbone(cfg: BackboneTuneConfig, progress: bool = True) -> Path:
     from cogpose.eval.wide import synth_symmetries
     from cogpose.features import build_backbone
     from cogpose.train.descriptor import (RunLog, infonce_loss, open_run, optimizer_step, resume_state, save_state,
-                                         val_line, warmup_cosine)
+                                         warmup_cosine)
 
     out = open_run(cfg)
     backbone = build_backbone("xfeat_mnv2")  # eval mode throughout (module docstring)
@@ -266,12 +266,8 @@ def train_backbone(cfg: BackboneTuneConfig, progress: bool = True) -> Path:
                 bar.set_postfix(loss=f"{row['loss']:.3f}", inl=f"{row['nn_inlier']:.2f}")
             if step % cfg.val_every == 0 or step == cfg.steps:
                 row = validate_backbone(backbone, val, val_acts, val_pairs, step)
-                runlog.write(row)
-                bar.write(val_line(row))
-                if row["wide"] > best:
-                    best = row["wide"]
-                    save_backbone_weights(backbone, out / "backbone.pt",
-                                          {"step": step, "val": row, "config": dataclasses.asdict(cfg)})  # fmt: skip
+                best = runlog.validation(row, best, bar, lambda: save_backbone_weights(
+                    backbone, out / "backbone.pt", {"step": step, "val": row, "config": dataclasses.asdict(cfg)}))
             if step >= cfg.steps:
                 break
         save_state({"late": late.state_dict(), "opt": opt.state_dict(), "step": step, "best": best}, state_path)

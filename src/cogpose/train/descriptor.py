@@ -25,7 +25,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -152,6 +152,16 @@ class RunLog:
         self.write(row)
         return row
 
+    def validation(self, row: dict, best: float, bar: Any, save: Callable[[], None]) -> float:
+        """Write a validation ``row``, print its line on the progress ``bar`` and ``save()`` the weights when its
+        ``"wide"`` share beats ``best``; returns the best so far."""
+        self.write(row)
+        bar.write(val_line(row))
+        if row["wide"] > best:
+            save()
+            return float(row["wide"])
+        return best
+
     def close(self) -> None:
         self.f.close()
 
@@ -255,11 +265,8 @@ def train_descriptor(cfg: DescriptorTrainConfig, progress: bool = True) -> Path:
                 bar.set_postfix(loss=f"{row['loss']:.3f}", inl=f"{row['nn_inlier']:.2f}")
             if step % cfg.val_every == 0 or step == cfg.steps:
                 row = _validate(model, val, val_pairs, step)
-                runlog.write(row)
-                bar.write(val_line(row))
-                if row["wide"] > best:
-                    best = row["wide"]
-                    save_descriptor(model, out / "descriptor.pt", meta={"step": step, "val": row, "config": dataclasses.asdict(cfg)})
+                best = runlog.validation(row, best, bar, lambda: save_descriptor(
+                    model, out / "descriptor.pt", meta={"step": step, "val": row, "config": dataclasses.asdict(cfg)}))
             if step >= cfg.steps:
                 break
         save_state({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best}, state_path)

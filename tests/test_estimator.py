@@ -562,3 +562,18 @@ def test_sampler_option_is_checked_and_used(views):
         PoseEstimator(model, n_fine=256, n_coarse=64, post={"sampler": "gumbel"})
     a = PoseEstimator(model, n_fine=256, n_coarse=64, post={"sampler": "inverse_cdf"}).estimate(q, r)
     assert np.isfinite(a.T).all() and 0.0 <= a.score <= 1.0
+
+
+def test_first_pass_on_a_prefix_of_the_coarse_points(views):
+    """post.first_points: the verification's first pass on the first K coarse points (FPS order); K at least the
+    coarse count is the full pass exactly, a small K still gives a verified answer; a negative K is refused."""
+    q, r = views
+    torch.manual_seed(0)
+    model = COG({**TINY, "feat_dim": 0})
+    full = PoseEstimator(model, n_fine=256, n_coarse=64, post={"first_points": 0}).estimate(q, r)
+    same = PoseEstimator(model, n_fine=256, n_coarse=64, post={"first_points": 64}).estimate(q, r)
+    assert np.array_equal(full.T, same.T) and full.score == same.score
+    part = PoseEstimator(model, n_fine=256, n_coarse=64, post={"first_points": 16}).estimate(q, r)
+    assert np.isfinite(part.T).all() and 0.0 <= part.score <= 1.0
+    with pytest.raises(InputError, match="post.first_points"):
+        PoseEstimator(model, n_fine=256, n_coarse=64, post={"first_points": -1})

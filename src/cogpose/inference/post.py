@@ -46,6 +46,10 @@ class PostConfig:
     refit: bool = False  #: re-fit each hypothesis on the matches it explains (LO-RANSAC)
     refit_tol: float = 0.08  #: consensus distance of the re-fit, x object size
     verify_top: int = 16  #: hypotheses re-scored on all fine points (after a first pass on the coarse points)
+    #: the first pass on the first this many coarse points of each view (0: all of them; FPS order, so a prefix is
+    #: spread over the cloud). 128 of 256 since 2026-12-24: five yardstick draws x seeds 0 / 1, 650 vs 648 and 670
+    #: vs 671 of 836 pairs under 10 deg, no bin losing more than one pair on a draw (64: 647 vs 648, a bin losing 2)
+    first_points: int = 128
     polish_top: int = 3  #: hypotheses polished; the best after polishing wins
     polish_dense_check: bool = True  #: also take a polish that lowers the score when it fits the dense clouds better
     refine_winner: bool = True  #: run the fine phase once more from the winner; keep it when it scores higher
@@ -95,6 +99,8 @@ class PostConfig:
             object.__setattr__(self, f.name, value)
         if self.sampler not in ("multinomial", "inverse_cdf"):
             raise InputError(f"post.sampler: expected 'multinomial' or 'inverse_cdf', got {self.sampler!r}")
+        if self.first_points < 0:
+            raise InputError(f"post.first_points: expected >= 0 (0: all coarse points), got {self.first_points}")
         if self.workers < 0:
             raise InputError(f"post.workers: expected >= 0 (0: torch's CPU threads), got {self.workers}")
 
@@ -340,6 +346,9 @@ class PostProcessor:
         first = None
         if from_plans:
             vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
+            if o.first_points > 0:  # the coarse points are in FPS order: a prefix is spread over the cloud
+                vcp = vcp & (torch.arange(len(vcp), device=vcp.device) < o.first_points)
+                vcq = vcq & (torch.arange(len(vcq), device=vcq.device) < o.first_points)
             first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
                             None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp],
                             None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip

@@ -126,14 +126,15 @@ class GeometricStructureEmbedding(nn.Module):
         s_d = self.embedding(dist / self.sigma_d)
         nn_idx = _masked_knn_self(points, self.angle_k, valid)  # [B, N, k]
         k = nn_idx.shape[-1]
-        s_a = torch.zeros_like(s_d)
+        s_a = None
         for l in range(k):  # accumulate one neighbour at a time: never [B, N, N, k, d]
             anchor = torch.gather(points, 1, nn_idx[..., l, None].expand(B, N, 3)) - points  # [B, N, 3]
             a = anchor.unsqueeze(2).expand_as(ref)
             cross = torch.linalg.cross(a, ref, dim=-1).norm(dim=-1)
             dot = (a * ref).sum(-1)
             angle = torch.atan2(cross, dot)  # [B, N, N] in [0, pi]
-            s_a += self.embedding(angle * self.factor_a)
+            term = self.embedding(angle * self.factor_a)
+            s_a = term if s_a is None else s_a.add_(term)  # the first term as the sum's start: one pass fewer
         s_a /= k
         # built contiguous and joined once (writing the sinusoids into strided halves is ~2x slower on CPU)
         return torch.cat([s_d, s_a], dim=-1)

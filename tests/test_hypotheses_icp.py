@@ -189,11 +189,11 @@ def test_draw_triples_with_the_weight_on_two_indices():
 def test_normals_from_the_tree_equal_the_brute_force_ones():
     """The k-d tree's neighbours (CPU) and the distance matrix's (GPU path) give the same normals, with a mask."""
     pytest.importorskip("scipy")
-    from cogpose.geometry.icp import NearestNeighbours, _knn_tree
+    from cogpose.geometry.icp import NearestNeighbours
 
     P = torch.stack([_surface(600, 3), _surface(600, 4)]).double()
     valid = torch.rand(2, 600, generator=torch.Generator().manual_seed(2)) > 0.2
-    idx = _knn_tree(P, valid, 12)
+    idx = NearestNeighbours(P, valid).knn(P, 12)
     d = torch.cdist(P, P).masked_fill(~valid[:, None, :], float("inf"))
     assert torch.equal(idx, d.topk(12, dim=-1, largest=False).indices)
     n_tree = estimate_normals(P, valid)
@@ -204,4 +204,5 @@ def test_normals_from_the_tree_equal_the_brute_force_ones():
     finally:
         NearestNeighbours.default_backend = old
     assert torch.allclose(n_tree, n_brute, atol=1e-12)
-    assert _knn_tree(P, torch.zeros(2, 600, dtype=torch.bool).index_fill_(1, torch.arange(5), True), 12) is None
+    few = torch.zeros(2, 600, dtype=torch.bool).index_fill_(1, torch.arange(5), True)
+    assert NearestNeighbours(P, few).knn(P, 12) is None

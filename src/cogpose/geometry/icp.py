@@ -88,27 +88,18 @@ class NearestNeighbours:
             ids.append(i)
         return torch.cat(ds, 1), torch.cat(ids, 1)
 
-
-def _knn_tree(points: torch.Tensor, valid: torch.Tensor | None, k: int) -> torch.Tensor | None:
-    """Indices ``[B, M, k]`` of the ``k`` nearest valid points of every point of ``points [B, M, 3]`` (itself
-    included), nearest first, from a k-d tree per cloud: the neighbours of the brute-force ``cdist`` + ``topk``
-    (up to ties) at a fraction of its cost (~1 ms instead of ~7 ms at 1024 points). None where that path does not
-    apply (not on the CPU, no scipy, a cloud with fewer than ``k`` valid points)."""
-    if points.device.type != "cpu" or NearestNeighbours.default_backend == "torch":
-        return None
-    try:
-        from scipy.spatial import cKDTree
-    except ImportError:
-        return None
-    out = []
-    for b in range(points.shape[0]):
-        keep = torch.arange(points.shape[1]) if valid is None else torch.nonzero(valid[b]).flatten()
-        if len(keep) < k:
+    def knn(self, x: torch.Tensor, k: int) -> torch.Tensor | None:
+        """Indices ``[B, N, k]`` into y of the ``k`` nearest valid targets of ``x [B, N, 3]``, nearest first, from the
+        k-d trees: the neighbours of a brute-force ``cdist`` + ``topk`` (up to ties) at a fraction of its cost
+        (~1 ms instead of ~7 ms at 1024 points, with exact distances). None without trees (GPU, no scipy, the
+        ``"torch"`` backend) or when a target cloud has fewer than ``k`` valid points."""
+        if self.trees is None or any(tree.n < k for tree in self.trees):
             return None
-        x = points[b].detach().double().numpy()
-        _, i = cKDTree(x[keep.numpy()]).query(x, k=k)
-        out.append(keep[torch.from_numpy(np.asarray(i).reshape(len(x), k)).long()])
-    return torch.stack(out)
+        out = []
+        for b, tree in enumerate(self.trees):
+            _, i = tree.query(x[b].detach().double().numpy(), k=k)
+            out.append(self.maps[b][torch.from_numpy(np.asarray(i).reshape(x.shape[1], k)).long()])
+        return torch.stack(out)
 
 
 def estimate_normals(points: torch.Tensor, valid: torch.Tensor | None = None, k: int = 12) -> torch.Tensor:
@@ -116,7 +107,7 @@ def estimate_normals(points: torch.Tensor, valid: torch.Tensor | None = None, k:
     oriented towards the camera (``n . p < 0``)."""
     B, M, _ = points.shape
     k = min(k, M)
-    idx = _knn_tree(points, valid, k)
+    idx = NearestNeighbours(points, valid).knn(points, k)
     if idx is None:  # GPU, no scipy, or fewer than k valid points: the brute-force distance matrix
         d = torch.cdist(points, points)
         if valid is not None:

@@ -97,8 +97,10 @@ class PostConfig:
                 except (TypeError, ValueError) as exc:
                     raise InputError(f"post.{f.name}: expected a {kind.__name__}, got {value!r}") from exc
             object.__setattr__(self, f.name, value)
-        if self.sampler not in ("multinomial", "inverse_cdf"):
-            raise InputError(f"post.sampler: expected 'multinomial' or 'inverse_cdf', got {self.sampler!r}")
+        from cogpose.matching.hypotheses import SAMPLERS
+
+        if self.sampler not in SAMPLERS:
+            raise InputError(f"post.sampler: expected one of {SAMPLERS}, got {self.sampler!r}")
         if self.first_points < 0:
             raise InputError(f"post.first_points: expected >= 0 (0: all coarse points), got {self.first_points}")
         if self.workers < 0:

@@ -31,6 +31,7 @@ import torch
 from cogpose.geometry.alignment import weighted_umeyama
 
 __all__ = [
+    "SAMPLERS",
     "sample_hypotheses",
     "draw_triples",
     "plan_hypotheses",
@@ -41,6 +42,10 @@ __all__ = [
     "free_space_violation",
     "nearest_surface",
 ]
+
+#: the ways :func:`sample_hypotheses` draws its minimal sets, by the same law: ``torch.multinomial`` or
+#: :func:`draw_triples`
+SAMPLERS = ("multinomial", "inverse_cdf")
 
 
 def draw_triples(w: torch.Tensor, k: int, generator: torch.Generator | None = None, tries: int = 8) -> torch.Tensor:
@@ -118,7 +123,7 @@ def sample_hypotheses(
     elif sampler == "multinomial":
         draws = torch.multinomial(w.repeat_interleave(K, 0), 3, replacement=False, generator=generator).view(B, K, 3)
     else:
-        raise ValueError(f"sampler: expected 'multinomial' or 'inverse_cdf', got {sampler!r}")
+        raise ValueError(f"sampler: expected one of {SAMPLERS}, got {sampler!r}")
     bi = torch.arange(B, device=P.device)[:, None, None]
     p3 = P[bi, draws]  # [B, K, 3, 3]
     q3 = Q[bi, torch.gather(match_idx, 1, draws.view(B, -1)).view(B, K, 3)]

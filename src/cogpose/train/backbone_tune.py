@@ -56,8 +56,7 @@ def build_activation_cache(
     ``mnv2 [V, 32, s, s]`` float16, ``uv [V, n_store, 2]`` crop pixels of the cached points, ``name``), written
     atomically; shards already written are skipped (resume). The views are read again from the shards with the
     cache's own sampling; a view whose points differ from the cache's is an error (another render or sampling)."""
-    from cogpose.data.view_cache import _missing_targets, view_crop
-    from cogpose.data.view_cache import cache_shard_views
+    from cogpose.data.view_cache import _missing_targets, cache_shard_views, view_crop
     from cogpose.train.descriptor import save_state
 
     shard_dir, view_cache = Path(shard_dir), Path(view_cache)

@@ -244,3 +244,28 @@ def test_feature_yardstick_script_runs_with_other_rows(shards, cache, tmp_path):
     scored = [v for r in rows.values() for v in r["bins"].values() if v == v]  # not NaN
     assert scored and all(0.0 <= v <= 1.0 for v in scored)
     assert out.is_file() and out.with_suffix(".md").read_text().startswith("| feature |")
+
+
+def test_widest_gt_bin_is_drawn_at_180_deg():
+    """max_rotation_deg 180 (the curricula's end) draws the 120-180 deg bin too (its upper edge is 180.01)."""
+    from cogpose.data.view_cache import CachedPairDataset
+
+    from cogpose.geometry.transforms import axis_angle_to_matrix
+
+    g = torch.Generator().manual_seed(0)
+    n = 6
+    pose = torch.eye(4).repeat(n, 1, 1)
+    # rotations about z by 0, 30, ..., 150 deg: pairs (0, 5), (0, 4), (1, 5) are >= 120 deg apart
+    pose[:, :3, :3] = axis_angle_to_matrix(torch.tensor([[0.0, 0.0, math.radians(30.0 * i)] for i in range(n)]))
+    data = {"points": torch.randn(n, 64, 3, generator=g) * 50, "valid": torch.ones(n, 64, dtype=torch.bool),
+            "feats": torch.randn(n, 64, 8, generator=g), "pose": pose, "obj_id": torch.ones(n, dtype=torch.int64),
+            "name": [f"000000_{i:06d}/0" for i in range(n)]}  # fmt: skip
+    rng = np.random.default_rng(0)
+    ds = CachedPairDataset(data, n_fine=32, n_coarse=8, bin_weights=(0, 0, 0, 0, 1), max_rotation_deg=180.0)
+    P = data["pose"].double()
+    for _ in range(10):
+        q, r = ds.draw(rng, 0)
+        c = (torch.trace(P[q, :3, :3] @ P[r, :3, :3].T) - 1) / 2
+        assert math.degrees(math.acos(float(c.clamp(-1, 1)))) >= 120.0 - 1e-3
+    with pytest.raises(InputError, match="no pair"):
+        CachedPairDataset(data, n_fine=32, n_coarse=8, bin_weights=(0, 0, 0, 0, 1), max_rotation_deg=150.0).draw(rng, 0)

@@ -431,7 +431,9 @@ class CachedPairDataset(IterableDataset):
     def draw(self, rng: np.random.Generator, index: int) -> tuple[int, int]:
         """One pair ``(query view, reference view)`` of the stream, for pair index ``index`` (its curriculum)."""
         max_deg = self.max_deg_at(index)
-        allowed = np.array([hi <= max_deg + 1e-6 or lo == 0.0 for lo, hi in ROTATION_BINS])
+        # the last bin's upper edge is 180.01 (so that exactly 180 deg falls in it): it counts as 180 here, else
+        # max_deg 180 (the curricula's end) would never draw the 120-180 deg bin
+        allowed = np.array([min(hi, 180.0) <= max_deg + 1e-6 or lo == 0.0 for lo, hi in ROTATION_BINS])
         for _ in range(100):
             o = self.objects[int(rng.integers(len(self.objects)))]
             lists = self.by_obj_bin[o]

@@ -316,6 +316,25 @@ def cache_shard_views(cache: dict, views: Sequence[int], shards: str | Path) -> 
     return found
 
 
+def _load_targets(targets: Any, data: dict) -> dict[tuple[int, int], torch.Tensor]:
+    """``{(q, r): T_q_r [4, 4] float64}`` of pose-graph targets, both directions, checked against the cache's views."""
+    from cogpose.train.pose_graph import PoseGraphTargets
+
+    t = targets if isinstance(targets, PoseGraphTargets) else PoseGraphTargets.load(targets)
+    names = list(data["name"])
+    if t.names and (len(t.names) != len(names) or t.names != names):
+        raise InputError("targets: the pose-graph targets were built on another view cache (its view names differ); "
+                         "rebuild them with `python -m cogpose.train.pose_graph` on this cache")
+    if len(t.pairs) and int(t.pairs.max()) >= len(names):
+        raise InputError(f"targets: view index {int(t.pairs.max())} beyond the cache's {len(names)} views")
+    out = {}
+    for (q, r), T in zip(t.pairs.tolist(), t.T):
+        Tq = torch.from_numpy(np.asarray(T, dtype=np.float64))
+        out[(q, r)] = Tq
+        out.setdefault((r, q), torch.linalg.inv(Tq))
+    return out
+
+
 class CachedPairDataset(IterableDataset):
     """Training pairs from a view cache (see the module docstring); the same dict keys as
     :func:`cogpose.data.sampling.make_pair_sample` minus the images, plus ``{s}_feats [n_fine, D]`` float32.
@@ -336,6 +355,10 @@ class CachedPairDataset(IterableDataset):
         max_index_gap: with ``ignore_poses``, > 0 pairs only views at most this many places apart in the
             object's view order (the capture order: sorted view folder names, or the image order of shards),
             the label-free prior of a video: nearby frames see the object from nearby viewpoints. 0: any two.
+        targets: with ``ignore_poses``, label-free pose targets (:class:`cogpose.train.pose_graph.PoseGraphTargets`
+            or its file): only their pairs are drawn, by the bins of the *target's* rotation (``bin_weights``,
+            ``curriculum`` act on those: no GT read), and each sample carries its target as ``T_q_r``
+            (``has_gt`` True: the supervised terms train towards it).
     """
 
     def __init__(
@@ -355,6 +378,7 @@ class CachedPairDataset(IterableDataset):
         min_valid: int = 32,
         ignore_poses: bool = False,
         max_index_gap: int = 0,
+        targets: Any = None,
     ):
         super().__init__()
         self.data = cache if isinstance(cache, dict) else load_view_cache(cache)
@@ -381,12 +405,26 @@ class CachedPairDataset(IterableDataset):
         if not self.ignore_poses and not bool(torch.isfinite(self.data["pose"]).all()):
             raise InputError("view cache: some views have no pose (an unlabeled collection); use ignore_poses=True "
                              "(data.cache.ignore_poses, as `cogpose adapt` does)")
+        self.targets: dict[tuple[int, int], torch.Tensor] | None = None
+        if targets is not None:
+            if not self.ignore_poses:
+                raise InputError("targets: pose-graph targets are for label-free pairs (ignore_poses=True)")
+            self.targets = _load_targets(targets, self.data)
         nvalid = self.data["valid"].sum(1)
         ok = (nvalid >= min_valid).numpy()
         # pairs of views of one object, by GT-rotation bin
         R = self.data["pose"][:, :3, :3].numpy()
         obj = self.data["obj_id"].numpy()
         self.by_obj_bin: dict[int, list[np.ndarray]] = {}
+        if self.targets is not None:  # pairs and bins from the targets (their own rotation)
+            tp = np.array([k for k in self.targets if k[0] < k[1] and ok[k[0]] and ok[k[1]]], dtype=np.int64).reshape(-1, 2)
+            Rt = torch.stack([self.targets[(int(q), int(r))][:3, :3] for q, r in tp]) if len(tp) else torch.eye(3)[None]
+            tang = rotation_angle_deg(Rt.double()).numpy()[: len(tp)]
+            for o in np.unique(obj[tp[:, 0]]) if len(tp) else []:
+                m = obj[tp[:, 0]] == o
+                lists = [tp[m & (tang >= lo) & (tang < hi)] for lo, hi in ROTATION_BINS]
+                self.by_obj_bin[int(o)] = lists
+            obj = obj[:0]  # no other pairs
         for o in np.unique(obj):
             idx = np.nonzero((obj == o) & ok)[0]
             if len(idx) < 2:
@@ -473,9 +511,11 @@ class CachedPairDataset(IterableDataset):
             for s, j in (("q", 2 * k), ("r", 2 * k + 1)):
                 o[f"{s}_points"], o[f"{s}_valid"], o[f"{s}_feats"] = parts[j]
                 o[f"{s}_coarse_idx"] = fps[j]
-            if not self.ignore_poses:
+            if self.targets is not None:
+                o["T_q_r"] = self.targets[(int(q), int(r))].float()
+            elif not self.ignore_poses:
                 o["T_q_r"] = (d["pose"][q] @ torch.linalg.inv(d["pose"][r])).float()
-            o["has_gt"] = torch.tensor(not self.ignore_poses)
+            o["has_gt"] = torch.tensor(not self.ignore_poses or self.targets is not None)
             o["obj_id"] = d["obj_id"][q].clone()
             out.append(o)
         return out

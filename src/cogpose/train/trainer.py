@@ -82,6 +82,10 @@ TRAIN_DEFAULTS: dict[str, Any] = {
             # with ignore_poses: > 0 pairs only views at most this many places apart in capture order (a video's
             # nearby frames; CachedPairDataset.max_index_gap); 0 = any two views of the object
             "max_index_gap": 0,
+            # with ignore_poses: label-free pose targets composed along captures (a file of
+            # `python -m cogpose.train.pose_graph`): only their pairs, binned by the targets' own rotation, with
+            # the target as T_q_r; "" = none
+            "pose_graph": "",
         },
     },
     "backbone": {"name": "xfeat_mnv2"},  # cogpose.features.build_backbone(name, **rest)

@@ -318,7 +318,7 @@ def cache_shard_views(cache: dict, views: Sequence[int], shards: str | Path) -> 
 
 def _load_targets(targets: Any, data: dict) -> dict[tuple[int, int], torch.Tensor]:
     """``{(q, r): T_q_r [4, 4] float64}`` of pose-graph targets, both directions, checked against the cache's views."""
-    from cogpose.train.pose_graph import PoseGraphTargets
+    from cogpose.data.pose_targets import PoseGraphTargets
 
     t = targets if isinstance(targets, PoseGraphTargets) else PoseGraphTargets.load(targets)
     names = list(data["name"])
@@ -355,8 +355,8 @@ class CachedPairDataset(IterableDataset):
         max_index_gap: with ``ignore_poses``, > 0 pairs only views at most this many places apart in the
             object's view order (the capture order: sorted view folder names, or the image order of shards),
             the label-free prior of a video: nearby frames see the object from nearby viewpoints. 0: any two.
-        targets: with ``ignore_poses``, label-free pose targets (:class:`cogpose.train.pose_graph.PoseGraphTargets`
-            or its file): only their pairs are drawn, by the bins of the *target's* rotation (``bin_weights``,
+        targets: with ``ignore_poses``, label-free pose targets (:class:`cogpose.data.pose_targets.PoseGraphTargets`,
+            or its file, e.g. from :mod:`cogpose.train.pose_graph`): only their pairs are drawn, by the bins of the *target's* rotation (``bin_weights``,
             ``curriculum`` act on those: no GT read), and each sample carries its target as ``T_q_r``
             (``has_gt`` True: the supervised terms train towards it).
     """

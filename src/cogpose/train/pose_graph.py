@@ -31,14 +31,14 @@ Pose convention (``cogpose.geometry.transforms``): ``T_b_a`` maps points of view
 from __future__ import annotations
 
 import json
-from collections import deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
 
+from cogpose.data.pose_targets import PoseGraphTargets
 from cogpose.errors import InputError
 
 __all__ = ["PoseGraphConfig", "PoseGraphTargets", "captures", "near_pairs", "average_capture", "compose_captures",
@@ -61,45 +61,6 @@ class PoseGraphConfig:
     n_hypotheses: int = 128  # the trainer's pseudo-pose estimator
     batch_size: int = 8
     seed: int = 0
-
-
-@dataclass
-class PoseGraphTargets:
-    """Composed targets: ``pairs [P, 2]`` view indices ``(q, r)`` of one capture and ``T [P, 4, 4]`` float64
-    ``T_q_r``; ``hops [P]`` edges on the path; ``edges`` the estimated edges with their scores and kept flags."""
-
-    pairs: np.ndarray
-    T: np.ndarray
-    hops: np.ndarray
-    edges: dict[str, np.ndarray] = field(default_factory=dict)
-    config: dict[str, Any] = field(default_factory=dict)
-    names: list[str] = field(default_factory=list)  # the cache's view names (checked by the dataset)
-
-    def as_dict(self) -> dict[tuple[int, int], np.ndarray]:
-        """``{(q, r): T_q_r}``."""
-        return {(int(q), int(r)): self.T[k] for k, (q, r) in enumerate(self.pairs)}
-
-    def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save({"pairs": torch.from_numpy(self.pairs), "T": torch.from_numpy(self.T),
-                    "hops": torch.from_numpy(self.hops), "edges": {k: torch.from_numpy(v) for k, v in self.edges.items()},
-                    "config": self.config, "names": list(self.names), "version": 1}, tmp)  # fmt: skip
-        tmp.replace(path)
-        return path
-
-    @classmethod
-    def load(cls, path: str | Path) -> "PoseGraphTargets":
-        path = Path(path)
-        if not path.is_file():
-            raise InputError(f"pose graph targets: no file {path} (build it with `python -m cogpose.train.pose_graph`)")
-        d = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(d, dict) or d.get("version") != 1 or "pairs" not in d:
-            raise InputError(f"pose graph targets: {path} is not a pose-graph file of version 1")
-        return cls(d["pairs"].numpy(), d["T"].numpy(), d["hops"].numpy(),
-                   {k: v.numpy() for k, v in d["edges"].items()}, dict(d.get("config") or {}),
-                   list(d.get("names") or []))  # fmt: skip
 
 
 def captures(names: Sequence[str], obj_id: Sequence[int] | np.ndarray, min_frames: int = 3,

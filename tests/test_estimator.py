@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -314,18 +315,34 @@ def test_shipped_checkpoints_load_by_name():
 
 
 def test_unsupervised_checkpoint_is_shipped_label_free():
-    """cog_unsupervised loads by name; its recorded recipe trained from random weights with GT in no loss."""
+    """cog_unsupervised loads by name; its recorded recipe read no pose: the pairs and batches carry none
+    (data.cache.ignore_poses), the pose terms read pseudo poses or pose-graph targets, and a warm start is itself
+    such a checkpoint, back to random weights."""
     from cogpose.estimator import load_checkpoint, resolve_checkpoint, shipped_checkpoints
 
     if "cog_unsupervised" not in shipped_checkpoints():
         pytest.skip("no cog_unsupervised checkpoint in this installation")
     path = resolve_checkpoint("cog_unsupervised")
     meta = load_checkpoint(path)["meta"]
-    assert not meta["train"].get("init_from")  # no warm start from a GT-trained checkpoint
-    assert meta["train"]["pseudo_pose"]["enabled"]  # the pose-reading loss terms read the estimator's poses
-    assert meta["loss"]["gamma_match"] > 0 and meta["loss"]["conf_label"] == "gt_overlap"
+    root = Path(__file__).resolve().parents[1]
+    chain = 0
+    while True:
+        cache = meta["data"]["cache"]
+        assert cache["ignore_poses"]  # no pose chooses a pair or reaches a batch
+        assert meta["train"]["pseudo_pose"]["enabled"] or cache.get("pose_graph")
+        assert meta["loss"]["gamma_match"] > 0 and meta["loss"]["conf_label"] == "gt_overlap"
+        init = meta["train"].get("init_from")
+        if not init:
+            break
+        if not (root / init).is_file():
+            pytest.skip(f"the warm start {init} is in a source checkout only")
+        meta = load_checkpoint(root / init)["meta"]
+        chain += 1
+        assert chain < 5
     est = PoseEstimator.from_pretrained("cog_unsupervised", device="cpu")
-    assert est.checkpoint.endswith("cog_unsupervised.pt") and est.n_fine == meta["n_fine"]
+    top = load_checkpoint(path)["meta"]
+    assert est.checkpoint.endswith("cog_unsupervised.pt")
+    assert est.n_fine == (top.get("inference") or {}).get("n_fine", top["n_fine"])
 
 
 def test_appearance_term_selects_backbone_parts():

@@ -201,7 +201,7 @@ def export_for_inference(
         "image_size": int(reader.get("image_size", 224)),
         "loss": cfg.get("loss"),
         "train": cfg.get("train"),
-        "data": {k: v for k, v in (cfg.get("data") or {}).items() if k in ("train", "val", "fraction")},
+        "data": {k: v for k, v in (cfg.get("data") or {}).items() if k in ("train", "val", "fraction", "cache")},
     }
     if inference:
         meta["inference"] = inference

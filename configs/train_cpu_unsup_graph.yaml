@@ -50,3 +50,5 @@ export:
 # ycbv_real AR 88.6 (the supervised default 91.8; the label-free checkpoint before, trained with GT-binned pairs, 87.6);
 # its cross-scene pairs under 15 deg over sampling seeds 0-4 22 of 40 (untrained 5, the checkpoint before 1).
 # Exported as src/cogpose/assets/cog_unsupervised.pt (0.1.0.dev7); resumable state state/cpu_unsup_graph/last.pt.
+# ycbv_real AR over estimator seeds 0-4 (--option cog.seed=E): 88.6 / 90.8 / 90.7 / 91.7 / 92.8, mean 90.9; the
+# supervised default 91.8 / 90.5 / 91.1 / 91.3 / 89.2, mean 90.8.

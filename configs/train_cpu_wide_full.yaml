@@ -34,3 +34,5 @@ train:
 # 121, p 0.04; 120-180 124 vs 113, p 0.02) and 681 vs 640 for the untrained copy (p < 0.001). The real check
 # (ycbv_real, seen after the choice): AR 91.8 vs 92.2; its 8 cross-scene pairs (all one object, the mustard
 # bottle) under 15 deg over sampling seeds 0-4 22 vs 28 of 40 (several now end at 10-11 deg instead of 3-5).
+# ycbv_real AR over estimator seeds 0-4: 91.8 / 90.5 / 91.1 / 91.3 / 89.2 (mean 90.8) against 92.2 / 92.5 / 92.3 / 93.1 /
+# 92.0 (mean 92.4) for cog_1024_800.

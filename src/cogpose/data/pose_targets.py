@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from cogpose.errors import InputError
+from cogpose.io import atomic_torch_save
 
 __all__ = ["PoseGraphTargets"]
 
@@ -33,14 +34,12 @@ class PoseGraphTargets:
         return {(int(q), int(r)): self.T[k] for k, (q, r) in enumerate(self.pairs)}
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        torch.save({"pairs": torch.from_numpy(self.pairs), "T": torch.from_numpy(self.T),
-                    "hops": torch.from_numpy(self.hops), "edges": {k: torch.from_numpy(v) for k, v in self.edges.items()},
-                    "config": self.config, "names": list(self.names), "version": 1}, tmp)  # fmt: skip
-        tmp.replace(path)
-        return path
+        """Written atomically (:func:`cogpose.io.atomic_torch_save`)."""
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        return atomic_torch_save({"pairs": torch.from_numpy(self.pairs), "T": torch.from_numpy(self.T),
+                                  "hops": torch.from_numpy(self.hops),
+                                  "edges": {k: torch.from_numpy(v) for k, v in self.edges.items()},
+                                  "config": self.config, "names": list(self.names), "version": 1}, path)  # fmt: skip
 
     @classmethod
     def load(cls, path: str | Path) -> "PoseGraphTargets":

@@ -33,7 +33,7 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from cogpose.errors import InputError
-from cogpose.geometry.transforms import rotation_angle_deg
+from cogpose.geometry.transforms import invert, rotation_angle_deg
 
 __all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop",
            "cache_shard_views", "CachedPairDataset", "cache_dir_for"]
@@ -327,12 +327,16 @@ def _load_targets(targets: Any, data: dict) -> dict[tuple[int, int], torch.Tenso
                          "rebuild them with `python -m cogpose.train.pose_graph` on this cache")
     if len(t.pairs) and int(t.pairs.max()) >= len(names):
         raise InputError(f"targets: view index {int(t.pairs.max())} beyond the cache's {len(names)} views")
-    out = {}
-    for (q, r), T in zip(t.pairs.tolist(), t.T):
-        Tq = torch.from_numpy(np.asarray(T, dtype=np.float64))
-        out[(q, r)] = Tq
-        out.setdefault((r, q), torch.linalg.inv(Tq))
+    out = {(q, r): torch.from_numpy(np.asarray(T, dtype=np.float64)) for (q, r), T in zip(t.pairs.tolist(), t.T)}
+    for (q, r), T in list(out.items()):  # the reverse direction where the file has only one
+        if (r, q) not in out:
+            out[(r, q)] = invert(T)
     return out
+
+
+def _by_bin(pairs: np.ndarray, angles: np.ndarray) -> list[np.ndarray]:
+    """``pairs [P, 2]`` split by the :data:`ROTATION_BINS` of their rotation ``angles [P]`` (deg), order kept."""
+    return [pairs[(angles >= lo) & (angles < hi)] for lo, hi in ROTATION_BINS]
 
 
 class CachedPairDataset(IterableDataset):
@@ -416,16 +420,14 @@ class CachedPairDataset(IterableDataset):
         R = self.data["pose"][:, :3, :3].numpy()
         obj = self.data["obj_id"].numpy()
         self.by_obj_bin: dict[int, list[np.ndarray]] = {}
-        if self.targets is not None:  # pairs and bins from the targets (their own rotation)
+        if self.targets is not None:  # only the targets' pairs, binned by the targets' own rotation
             tp = np.array([k for k in self.targets if k[0] < k[1] and ok[k[0]] and ok[k[1]]], dtype=np.int64).reshape(-1, 2)
-            Rt = torch.stack([self.targets[(int(q), int(r))][:3, :3] for q, r in tp]) if len(tp) else torch.eye(3)[None]
-            tang = rotation_angle_deg(Rt.double()).numpy()[: len(tp)]
-            for o in np.unique(obj[tp[:, 0]]) if len(tp) else []:
-                m = obj[tp[:, 0]] == o
-                lists = [tp[m & (tang >= lo) & (tang < hi)] for lo, hi in ROTATION_BINS]
-                self.by_obj_bin[int(o)] = lists
-            obj = obj[:0]  # no other pairs
-        for o in np.unique(obj):
+            if len(tp):
+                tang = rotation_angle_deg(torch.stack([self.targets[(int(q), int(r))][:3, :3] for q, r in tp])).numpy()
+                for o in np.unique(obj[tp[:, 0]]):
+                    m = obj[tp[:, 0]] == o
+                    self.by_obj_bin[int(o)] = _by_bin(tp[m], tang[m])
+        for o in np.unique(obj) if self.targets is None else []:
             idx = np.nonzero((obj == o) & ok)[0]
             if len(idx) < 2:
                 continue
@@ -440,11 +442,7 @@ class CachedPairDataset(IterableDataset):
                 continue
             Ro = R[idx]
             ang = rotation_angle_deg(np.einsum("aik,bjk->abij", Ro, Ro))  # angle of R_a R_b^T
-            lists = []
-            for lo, hi in ROTATION_BINS:
-                sel = (ang[a, b] >= lo) & (ang[a, b] < hi)
-                lists.append(np.stack([idx[a[sel]], idx[b[sel]]], 1))
-            self.by_obj_bin[int(o)] = lists
+            self.by_obj_bin[int(o)] = _by_bin(np.stack([idx[a], idx[b]], 1), ang[a, b])
         if not self.by_obj_bin:
             raise InputError("view cache: no object has two usable views")
         self.objects = sorted(self.by_obj_bin)

@@ -40,6 +40,7 @@ import torch
 
 from cogpose.data.pose_targets import PoseGraphTargets
 from cogpose.errors import InputError
+from cogpose.geometry.transforms import invert, rotation_angle_deg
 
 __all__ = ["PoseGraphConfig", "PoseGraphTargets", "captures", "near_pairs", "average_capture", "compose_captures",
            "estimate_edges", "frames_per_capture_of", "build_pose_graph", "target_errors"]
@@ -98,20 +99,6 @@ def near_pairs(groups: Sequence[np.ndarray], max_gap: int) -> np.ndarray:
     return np.array(e, dtype=np.int64).reshape(-1, 2)
 
 
-def _rot_deg(R: np.ndarray) -> np.ndarray:
-    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(T)
-    R = T[..., :3, :3]
-    out[..., :3, :3] = np.swapaxes(R, -1, -2)
-    out[..., :3, 3] = -np.einsum("...ji,...j->...i", R, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
 def _proj_so3(M: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(M)
     D = np.eye(3)
@@ -150,7 +137,7 @@ def average_capture(n: int, edges: np.ndarray, T: np.ndarray, weight: np.ndarray
     for k in use:
         a, b = int(edges[k, 0]), int(edges[k, 1])
         adj.setdefault(a, []).append((float(weight[k]), b, T[k]))
-        adj.setdefault(b, []).append((float(weight[k]), a, _inv(T[k][None])[0]))
+        adj.setdefault(b, []).append((float(weight[k]), a, invert(T[k])))
     T_abs[root] = np.eye(4)
     reached = {root}
     while True:
@@ -170,8 +157,8 @@ def average_capture(n: int, edges: np.ndarray, T: np.ndarray, weight: np.ndarray
     w0 = weight[ue]
 
     def residuals(Ta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        pred = Ta[b] @ _inv(Ta[a])  # T_b T_a^-1
-        rr = _rot_deg(np.swapaxes(pred[:, :3, :3], -1, -2) @ Rab)
+        pred = Ta[b] @ invert(Ta[a])  # T_b T_a^-1
+        rr = rotation_angle_deg(np.swapaxes(pred[:, :3, :3], -1, -2) @ Rab)
         rt = np.linalg.norm(pred[:, :3, 3] - tab, axis=1)
         return rr, rt
 
@@ -264,7 +251,7 @@ def compose_captures(groups: Sequence[np.ndarray], edges: np.ndarray, T: np.ndar
             for j in conf:
                 if i != j:
                     pairs.append((int(g[i]), int(g[j])))
-                    Ts.append(T_abs[i] @ _inv(T_abs[j][None])[0])
+                    Ts.append(T_abs[i] @ invert(T_abs[j]))
                     hops.append(int(np.ceil(abs(int(i) - int(j)) / max(int(gap.max()), 1))))
     out = PoseGraphTargets(np.array(pairs, dtype=np.int64).reshape(-1, 2),
                            np.array(Ts, dtype=np.float64).reshape(-1, 4, 4), np.array(hops, dtype=np.int64))
@@ -407,9 +394,9 @@ def target_errors(targets: PoseGraphTargets, cache: dict) -> np.ndarray:
     """``[P, 2]`` rotation error (deg) of each target against GT, and the GT rotation (deg): monitoring only."""
     pose = cache["pose"].double().numpy()
     q, r = targets.pairs[:, 0], targets.pairs[:, 1]
-    gt = pose[q] @ _inv(pose[r])
-    err = _rot_deg(np.swapaxes(targets.T[:, :3, :3], -1, -2) @ gt[:, :3, :3])
-    return np.stack([err, _rot_deg(gt[:, :3, :3])], 1)
+    gt = pose[q] @ invert(pose[r])
+    err = rotation_angle_deg(np.swapaxes(targets.T[:, :3, :3], -1, -2) @ gt[:, :3, :3])
+    return np.stack([err, rotation_angle_deg(gt[:, :3, :3])], 1)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -197,7 +197,7 @@ def _targets(data: dict) -> PoseGraphTargets:
     P = data["pose"].double().numpy()
     pairs = [(q, r) for grp in ((0, 1, 2, 3), (6, 7)) for q in grp for r in grp if q != r]
     T = np.stack([P[q] @ np.linalg.inv(P[r]) for q, r in pairs])
-    return PoseGraphTargets(np.array(pairs), T, np.ones(len(pairs), dtype=np.int64), names=list(data["name"]))
+    return PoseGraphTargets(np.array(pairs), T, names=list(data["name"]))
 
 
 def test_cached_pairs_with_targets_carry_them_and_read_no_pose(tmp_path):

@@ -20,11 +20,10 @@ __all__ = ["PoseGraphTargets"]
 @dataclass
 class PoseGraphTargets:
     """Composed targets: ``pairs [P, 2]`` view indices ``(q, r)`` of one capture and ``T [P, 4, 4]`` float64
-    ``T_q_r``; ``hops [P]`` edges on the path; ``edges`` the estimated edges with their scores and kept flags."""
+    ``T_q_r``; ``edges`` the estimated edges with their scores and kept flags."""
 
     pairs: np.ndarray
     T: np.ndarray
-    hops: np.ndarray
     edges: dict[str, np.ndarray] = field(default_factory=dict)
     config: dict[str, Any] = field(default_factory=dict)
     names: list[str] = field(default_factory=list)  # the cache's view names (checked by the dataset)
@@ -37,7 +36,6 @@ class PoseGraphTargets:
         """Written atomically (:func:`cogpose.io.atomic_torch_save`)."""
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         return atomic_torch_save({"pairs": torch.from_numpy(self.pairs), "T": torch.from_numpy(self.T),
-                                  "hops": torch.from_numpy(self.hops),
                                   "edges": {k: torch.from_numpy(v) for k, v in self.edges.items()},
                                   "config": self.config, "names": list(self.names), "version": 1}, path)  # fmt: skip
 
@@ -49,6 +47,6 @@ class PoseGraphTargets:
         d = torch.load(path, map_location="cpu", weights_only=True)
         if not isinstance(d, dict) or d.get("version") != 1 or "pairs" not in d:
             raise InputError(f"pose graph targets: {path} is not a pose-graph file of version 1")
-        return cls(d["pairs"].numpy(), d["T"].numpy(), d["hops"].numpy(),
+        return cls(d["pairs"].numpy(), d["T"].numpy(),
                    {k: v.numpy() for k, v in d["edges"].items()}, dict(d.get("config") or {}),
                    list(d.get("names") or []))  # fmt: skip

@@ -233,7 +233,7 @@ def compose_captures(groups: Sequence[np.ndarray], edges: np.ndarray, T: np.ndar
             raise InputError(f"compose_captures: edge ({a}, {b}) joins two captures")
         by_group.setdefault(ga, []).append(e)
     inlier = np.zeros(len(edges), dtype=bool)
-    pairs, Ts, hops = [], [], []
+    pairs, Ts = [], []
     for k, g in enumerate(groups):
         es = np.array(by_group.get(k, []), dtype=np.int64)
         if len(es) == 0:
@@ -246,15 +246,12 @@ def compose_captures(groups: Sequence[np.ndarray], edges: np.ndarray, T: np.ndar
         inlier[es] = good
         support = np.bincount(loc[good].ravel(), minlength=len(g))
         conf = np.nonzero((support >= cfg.min_support) & np.isfinite(T_abs[:, 0, 0]))[0]
-        gap = np.abs(loc[:, 0] - loc[:, 1])
         for i in conf:
             for j in conf:
                 if i != j:
                     pairs.append((int(g[i]), int(g[j])))
                     Ts.append(T_abs[i] @ invert(T_abs[j]))
-                    hops.append(int(np.ceil(abs(int(i) - int(j)) / max(int(gap.max()), 1))))
-    out = PoseGraphTargets(np.array(pairs, dtype=np.int64).reshape(-1, 2),
-                           np.array(Ts, dtype=np.float64).reshape(-1, 4, 4), np.array(hops, dtype=np.int64))
+    out = PoseGraphTargets(np.array(pairs, dtype=np.int64).reshape(-1, 2), np.array(Ts, dtype=np.float64).reshape(-1, 4, 4))
     return out, inlier
 
 
@@ -441,7 +438,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     path = out.save(args.out)
     e = out.edges
     print(f"{len(e['pairs'])} edges, {int(e['verified'].sum())} verified, {int(e['kept'].sum())} confirmed; "
-          f"{len(out.pairs)} targets (hops median {np.median(out.hops) if len(out.hops) else 0:.0f}); wrote {path}")
+          f"{len(out.pairs)} targets; wrote {path}")
     if args.report and len(out.pairs):
         err = target_errors(out, cache)
         from cogpose.data.view_cache import ROTATION_BINS
@@ -454,7 +451,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 print(f"| {lo:.0f}-{hi:.0f} | {int(m.sum())} | {np.median(err[m, 0]):.1f} | {(err[m, 0] < 10).mean():.2f} |")
         ke = out.edges["kept"]
         if ke.any():
-            tmp = PoseGraphTargets(e["pairs"][ke][:, ::-1].copy(), e["T"][ke], np.ones(int(ke.sum()), dtype=np.int64))
+            tmp = PoseGraphTargets(e["pairs"][ke][:, ::-1].copy(), e["T"][ke])
             ee = target_errors(tmp, cache)
             print(f"confirmed edges: median error {np.median(ee[:, 0]):.1f} deg, {(ee[:, 0] < 10).mean():.2f} under 10 deg")
 

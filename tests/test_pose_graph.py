@@ -177,6 +177,12 @@ def test_build_pose_graph_reads_no_pose_and_resumes(tmp_path):
     c = build_pose_graph(data, again, cfg, journal=tmp_path / "a.jsonl")
     assert sum(again.calls) == 0
     np.testing.assert_allclose(a.T, c.T)
+    # a build killed mid-write leaves a torn last line: the resume ignores it
+    with open(tmp_path / "a.jsonl", "a") as fh:
+        fh.write('{"k": 0, "a": 0, "b"')
+    torn = _StubEstimator()
+    np.testing.assert_allclose(build_pose_graph(data, torn, cfg, journal=tmp_path / "a.jsonl").T, a.T)
+    assert sum(torn.calls) == 0
     # two parts, then the composition from their journals
     for i in range(2):
         assert build_pose_graph(data, _StubEstimator(), cfg, journal=tmp_path / f"p{i}.jsonl", part=(i, 2)) is None

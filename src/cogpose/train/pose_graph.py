@@ -336,6 +336,8 @@ def build_pose_graph(cache: dict, estimator: Any, cfg: PoseGraphConfig | None = 
         part: ``(i, n)``: estimate only the edges ``k`` with ``k % n == i`` (one of ``n`` processes) and return
             None; a last call without ``part`` reading every part's journal composes the targets.
     """
+    from cogpose.eval.runner import read_jsonl  # a torn last line (a kill mid-write) is ignored
+
     cfg = cfg or PoseGraphConfig()
     groups = captures(cache["name"], cache["obj_id"].numpy(), cfg.min_frames, cfg.frames_per_capture)
     if not groups:
@@ -343,13 +345,7 @@ def build_pose_graph(cache: dict, estimator: Any, cfg: PoseGraphConfig | None = 
     edges = near_pairs(groups, cfg.max_gap)
     done: dict[int, tuple[np.ndarray, float]] = {}
     for path in [*read, *([journal] if journal is not None else [])]:
-        path = Path(path)
-        if not path.is_file():
-            continue
-        for line in path.read_text().splitlines():
-            if not line.strip():
-                continue
-            r = json.loads(line)
+        for r in read_jsonl(path):
             k = int(r["k"])
             if k < len(edges) and [int(r["a"]), int(r["b"])] == edges[k].tolist():
                 done[k] = (np.array(r["T"], dtype=np.float64), float(r["score"]))

@@ -52,6 +52,8 @@ from cogpose.eval.wide import (
     symmetric_rotation_error,
     synth_symmetries,
 )
+from cogpose.eval.runner import read_jsonl
+from cogpose.io import open_append
 from cogpose.methods import get_method
 
 
@@ -84,13 +86,8 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
     """Per-pair records, appended to ``rec_path`` as they are made; pairs already there are reused."""
     from tqdm import tqdm
 
-    done: dict[str, dict] = {}
-    if rec_path.is_file():
-        for line in rec_path.read_text().splitlines():
-            if line.strip():
-                r = json.loads(line)
-                done[r["id"]] = r
-    with rec_path.open("a") as fh:
+    done = {r["id"]: r for r in read_jsonl(rec_path)}  # a torn last line (a kill mid-write) is re-run
+    with open_append(rec_path) as fh:
         for p in tqdm(pairs, desc=desc, unit="pair", leave=False, disable=None):
             if p["id"] in done:
                 continue

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench_inference import render_view, rot
+from cogpose.io import open_append
 
 
 def rss_mib() -> float:
@@ -69,7 +70,7 @@ class Sampler:
         self.rows.append(row)
         print(f"{phase:9} {n:6d} calls  RSS {row['rss_mib']:8.1f} MiB  {row['s']:8.1f} s", flush=True)
         if self.out is not None:
-            with open(self.out, "a", encoding="utf-8") as fh:
+            with open_append(self.out) as fh:
                 fh.write(json.dumps(row) + "\n")
 
     def growth(self, phase: str, warmup: int) -> float | None:

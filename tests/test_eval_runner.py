@@ -258,6 +258,13 @@ def test_eval_resume_does_not_redo_and_checks_method(ycbv_root, ycbv_pairs, tmp_
     assert len(read_results(r2.csv_path)) == r2.n_pairs and r2.scores["AR_MSSD"] == pytest.approx(1.0)
     r3 = runner.evaluate(ycbv_root, "oracle", out, pairs=ycbv_pairs, limit=8, progress=False, metrics=["mssd"])
     assert r3.n_estimated_now == 0 and len(log.read_text().split()) == len(calls)
+    # a kill mid-write tears the journal's last line: the resume re-estimates that pair and every line parses
+    journal = out / runner.JOURNAL
+    text = journal.read_text()
+    journal.write_text(text[: text.rstrip("\n").rfind("\n") + 1] + text.rstrip("\n").rsplit("\n", 1)[1][:20])
+    r4 = runner.evaluate(ycbv_root, "oracle", out, pairs=ycbv_pairs, limit=8, progress=False, metrics=["mssd"])
+    assert r4.n_estimated_now == 1 and r4.scores["AR_MSSD"] == pytest.approx(1.0)
+    assert len([json.loads(line) for line in journal.read_text().splitlines()]) == r2.n_pairs
     from cogpose.errors import InputError
 
     with pytest.raises(InputError, match="method"):

@@ -11,7 +11,7 @@ import torch
 
 from cogpose.errors import DeviceError
 from cogpose.io import (atomic_torch_save, atomic_write_bytes, atomic_write_json, atomic_write_jsonl,
-                        atomic_write_text, to_jsonable)
+                        atomic_write_text, cut_torn_tail, open_append, to_jsonable)
 
 
 def test_to_jsonable_converts_numpy_torch_and_paths():
@@ -65,3 +65,18 @@ def test_cli_maps_parameter_names_to_flags():
     assert flag_message("dataset /x: not a directory", p) == "--dataset /x: not a directory"
     assert flag_message("models_dir /m: no models_info.json there", p) == "--models-dir /m: no models_info.json there"
     assert flag_message("limit: must be >= 1", p) == "limit: must be >= 1"  # the command has no such flag
+
+
+def test_open_append_cuts_a_torn_last_line_before_appending(tmp_path):
+    path = tmp_path / "j.jsonl"
+    path.write_text('{"k": 0}\n{"k": 1}\n{"k": 2, "T": [0.1')  # killed mid-write
+    with open_append(path) as fh:
+        fh.write(json.dumps({"k": 2}) + "\n")
+    assert [json.loads(line) for line in path.read_text().splitlines()] == [{"k": 0}, {"k": 1}, {"k": 2}]
+    assert cut_torn_tail(path) == 0  # a whole file is left alone
+    path.write_text('{"k": 0')  # nothing whole survived
+    assert cut_torn_tail(path) == len('{"k": 0') and path.read_text() == ""
+    assert cut_torn_tail(tmp_path / "missing.jsonl") == 0
+    with open_append(tmp_path / "new.jsonl") as fh:  # a new file is created
+        fh.write("x\n")
+    assert (tmp_path / "new.jsonl").read_text() == "x\n"

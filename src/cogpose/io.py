@@ -16,6 +16,8 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_jsonl",
     "atomic_torch_save",
+    "cut_torn_tail",
+    "open_append",
     "to_jsonable",
     "FolderLock",
 ]
@@ -77,6 +79,31 @@ def atomic_torch_save(obj: Any, path: str | Path) -> Path:
     buf = io.BytesIO()
     torch.save(obj, buf)
     return atomic_write_bytes(buf.getvalue(), path)
+
+
+def cut_torn_tail(path: str | Path) -> int:
+    """Cut a torn last line (a kill mid-write: the file does not end with a newline) off a line-based file, so the
+    next append starts a line of its own instead of gluing its record to the torn one. Returns the bytes cut (0 for
+    a missing, empty or whole file)."""
+    path = Path(path)
+    if not path.is_file() or path.stat().st_size == 0:
+        return 0
+    with open(path, "rb+") as f:
+        f.seek(-1, os.SEEK_END)
+        if f.read(1) == b"\n":
+            return 0
+        f.seek(0)
+        data = f.read()
+        cut = data.rfind(b"\n") + 1
+        f.truncate(cut)
+        return len(data) - cut
+
+
+def open_append(path: str | Path, newline: str | None = None):
+    """Open a line-based journal (JSON lines, CSV) for appending, after :func:`cut_torn_tail`: the one way the
+    package's resumable jobs append, so a run killed mid-line and resumed never writes a corrupt line."""
+    cut_torn_tail(path)
+    return open(path, "a", encoding="utf-8", newline=newline)
 
 
 def to_jsonable(x: Any) -> Any:

@@ -25,7 +25,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from cogpose.errors import InputError
-from cogpose.io import atomic_write_text
+from cogpose.io import atomic_write_text, cut_torn_tail
 
 __all__ = [
     "to_bop_estimates",
@@ -158,13 +158,8 @@ class ResultsWriter:
 
     def _repair(self) -> None:
         """Cut a torn last line (a kill mid-write) so the file ends with a complete row."""
-        with open(self.path, "rb+") as f:
-            data = f.read()
-            if data.endswith(b"\n"):
-                return
-            cut = data.rfind(b"\n") + 1
-            f.truncate(cut)
-        if cut == 0:  # not even the header survived
+        cut_torn_tail(self.path)
+        if self.path.stat().st_size == 0:  # not even the header survived
             with open(self.path, "w", encoding="utf-8") as f:
                 f.write(HEADER + "\n")
 

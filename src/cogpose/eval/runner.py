@@ -53,7 +53,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from cogpose.errors import CheckpointError, DependencyError, InputError
-from cogpose.io import atomic_write_bytes, atomic_write_json, atomic_write_jsonl, atomic_write_text, to_jsonable
+from cogpose.io import (atomic_write_bytes, atomic_write_json, atomic_write_jsonl, atomic_write_text, open_append,
+                        to_jsonable)
 
 __all__ = [
     "JOURNAL",
@@ -565,7 +566,7 @@ class _PairRun:
 
                 bar = tqdm(total=len(self.selected), initial=len(self.selected) - len(pending), desc=f"eval {name}",
                            unit="pair")  # fmt: skip
-            with open(self.out_dir / JOURNAL, "a", encoding="utf-8") as jf:
+            with open_append(self.out_dir / JOURNAL) as jf:
                 for s in range(0, len(pending), self.batch_size):
                     chunk = pending[s : s + self.batch_size]
                     for p, rec in zip(chunk, self._estimate_chunk(ctx, method_obj, chunk, predicts_conf, points_dir)):
@@ -616,7 +617,7 @@ class _PairRun:
                    "obj_id": p.reference.obj_id, "time": 0.0, "error": f"{type(exc).__name__}: {exc}",
                    "traceback": traceback.format_exc(limit=4)[-2000:],
                    "gt_rotation_deg": p.rotation_deg, "overlap": p.overlap}  # fmt: skip
-            with open(self.out_dir / FAILURES, "a", encoding="utf-8") as ff:
+            with open_append(self.out_dir / FAILURES) as ff:
                 _append_jsonl(ff, {k: rec[k] for k in ("key", "query", "reference", "obj_id", "error", "traceback")})
             return rec
 

@@ -133,7 +133,9 @@ class RunLog:
     row with the means of what :meth:`train` collected since the last one."""
 
     def __init__(self, out: Path, log_every: int) -> None:
-        self.f = open(Path(out) / "metrics.jsonl", "a")
+        from cogpose.io import open_append
+
+        self.f = open_append(Path(out) / "metrics.jsonl")
         self.log_every, self.acc, self.t0 = int(log_every), {}, time.time()
 
     def write(self, row: dict) -> None:

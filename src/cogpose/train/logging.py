@@ -14,7 +14,7 @@ import math
 from pathlib import Path
 from typing import Any, Mapping
 
-from cogpose.io import atomic_write_text
+from cogpose.io import atomic_write_text, open_append
 
 METRICS_CSV = "metrics.csv"
 VAL_CSV = "val_metrics.csv"
@@ -68,7 +68,7 @@ class CsvLog:
             rows = read_csv(self.path) if self.path.is_file() else []
             self._rewrite(fields, rows)
         if self._fh is None:
-            self._fh = open(self.path, "a", newline="")
+            self._fh = open_append(self.path, newline="")
             self._writer = csv.DictWriter(self._fh, fieldnames=self.fields, extrasaction="ignore")
         assert self._writer is not None
         self._writer.writerow(row)

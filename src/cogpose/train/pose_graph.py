@@ -41,6 +41,7 @@ import torch
 from cogpose.data.pose_targets import PoseGraphTargets
 from cogpose.errors import InputError
 from cogpose.geometry.transforms import invert, rotation_angle_deg
+from cogpose.io import open_append
 
 __all__ = ["PoseGraphConfig", "PoseGraphTargets", "captures", "near_pairs", "average_capture", "compose_captures",
            "estimate_edges", "frames_per_capture_of", "build_pose_graph", "target_errors"]
@@ -358,7 +359,7 @@ def build_pose_graph(cache: dict, estimator: Any, cfg: PoseGraphConfig | None = 
     fh = None
     if journal is not None:
         Path(journal).parent.mkdir(parents=True, exist_ok=True)
-        fh = Path(journal).open("a")
+        fh = open_append(journal)
 
     def write(new: Mapping[int, tuple[np.ndarray, float]]) -> None:
         if fh is None:

@@ -57,7 +57,10 @@ class PostConfig:
     #: search (no FPFH hypotheses, no second fine pass), else the FPFH hypotheses join and all are ranked again, as
     #: without staging (0: one stage; > 1: always both stages, the first stage only recorded, ``extra["plan_stage"]``).
     #: Calibrated 2026-12-18 on the yardstick's seeds 1 and 2 (benchmarks/calibrate_early_exit.py: 0.28 is the lowest
-    #: threshold that loses no pair under 10 deg there; one grid step above it for margin), checked on seed 0
+    #: threshold that loses no pair under 10 deg there; one grid step above it for margin), checked on seed 0.
+    #: Recalibrated 2026-12-24 for the checkpoint of 0.1.0.dev7: lowest 0.22 on seeds 1 and 2, but the check draw
+    #: (seed 0) loses a 60-90 deg pair at every threshold from 0.22 to 0.28 and none at 0.30, the lowest threshold
+    #: that loses no pair on any of the three draws: kept (docs/RESULTS.md, speed)
     early_exit: float = 0.30
     #: how the hypotheses' minimal sets are drawn (cogpose.matching.hypotheses.sample_hypotheses): "inverse_cdf"
     #: (draw_triples) or "multinomial" (torch.multinomial): the same law; inverse_cdf is ~17 ms faster per pair on

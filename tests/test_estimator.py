@@ -406,6 +406,32 @@ def test_staged_search_ends_early_or_gives_the_one_stage_answer(views):
     assert early.score == pytest.approx(early.extra["plan_stage"]["score"])
 
 
+def test_staged_search_scores_each_candidate_once(views, monkeypatch):
+    """The second stage reuses the first stage's scores (its candidates are the first stage's and the FPFH
+    hypotheses): running both stages scores hardly more hypotheses than one stage does - not the plans' hundreds
+    again - and returns the same pose and alternatives."""
+    import cogpose.matching.hypotheses as hyp
+
+    q, r = views
+    torch.manual_seed(0)
+    model = COG({**TINY, "feat_dim": 0})
+    real, rows = hyp.score_hypotheses, []
+
+    def counting(R, *args, **kwargs):
+        rows.append(int(R.shape[0]))
+        return real(R, *args, **kwargs)
+
+    monkeypatch.setattr(hyp, "score_hypotheses", counting)
+    base = {"geo_hypotheses": 48, "refine_winner": True}
+    one = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "early_exit": 0.0}).estimate(q, r)
+    n_one, rows[:] = sum(rows), []
+    both = PoseEstimator(model, n_fine=256, n_coarse=64, post={**base, "early_exit": 2.0}).estimate(q, r)
+    n_first = one.extra["n_hypotheses"] - 48  # the first stage's candidates
+    assert sum(rows) - n_one <= 16 + 3 + 2 < n_first, (sum(rows), n_one, n_first)  # its fine scores and polish at most
+    np.testing.assert_array_equal(both.T, one.T)
+    assert [a["score"] for a in both.alternatives] == [a["score"] for a in one.alternatives]
+
+
 class _OffOracleCOG(COG):
     """A COG whose final pose is the GT query -> reference pose turned by 10 deg about the x axis through the
     query cloud's centroid."""

@@ -243,6 +243,18 @@ class _Points:
     F_q: torch.Tensor | None  # [M, D]
 
 
+@dataclass
+class _Scored:
+    """What the staged search's first stage computed for its candidates, reused by the second stage, whose
+    candidates are the first stage's followed by the FPFH hypotheses (every score is per candidate, so a reused
+    value is the one a fresh computation gives): the scores on the first points of candidates ``[0, len(first))``,
+    the fine-point scores by candidate index, and the polish by the candidates it started from."""
+
+    first: torch.Tensor | None = None  # [n] scores on the first (coarse) points
+    fine: dict[int, torch.Tensor] = dataclasses.field(default_factory=dict)
+    polish: dict[tuple[int, ...], tuple] = dataclasses.field(default_factory=dict)
+
+
 def _merge(a: tuple, b: tuple) -> tuple:
     """Two candidate pools ``(R [K, 3, 3], t [K, 3], scores [K], sources)`` -> one, best score first."""
     R, t, sc = torch.cat([a[0], b[0].to(a[0])]), torch.cat([a[1], b[1].to(a[1])]), torch.cat([a[2], b[2].to(a[2])])
@@ -359,7 +371,9 @@ class PostProcessor:
                             None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip
         tau = o.tau * size
         Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
-        order, s2, (best_R, best_t, best_s, won) = self._rank(Rc, tc, source, pts, tau, vis, first, caches[b], size)
+        memo = _Scored() if staged else None
+        order, s2, (best_R, best_t, best_s, won) = self._rank(Rc, tc, source, pts, tau, vis, first, caches[b], size,
+                                                              memo)  # fmt: skip
         stage: dict[str, Any] = {}
         if staged:  # the plans' winner is known; the FPFH hypotheses join only when it does not end the search
             # reported as a PoseResult's T: reference -> query, float64
@@ -371,7 +385,7 @@ class PostProcessor:
                                 cands_R, cands_t, source, plans=False)  # fmt: skip
                 Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
                 order, s2, (best_R, best_t, best_s, won) = self._rank(Rc, tc, source, pts, tau, vis, first, caches[b],
-                                                                      size)  # fmt: skip
+                                                                      size, memo)  # fmt: skip
         pool = (Rc[order], tc[order], s2.sort(descending=True).values, [source[int(i)] for i in order])
         if from_plans and self.config.n_alternatives > 1 and self.config.turned_copies:
             pool = _merge(pool, self.turned_copies(best_R, best_t, pts, tau, vis, cache=caches[b], size=size))
@@ -381,13 +395,14 @@ class PostProcessor:
             info["plan_stage"] = stage
         return best_R, best_t, best_s, info
 
-    def _rank(self, Rc, tc, source, pts, tau, vis, first, cache, size):
+    def _rank(self, Rc, tc, source, pts, tau, vis, first, cache, size, memo: _Scored | None = None):
         """Verify candidates ``Rc [H, 3, 3]``, ``tc [H, 3]`` (:meth:`verify`) and polish the best (:meth:`polish`):
-        ``(order, scores, (R, t, score, source) of the winner)``."""
-        order, s2 = self.verify(Rc, tc, pts, tau, vis, first)
+        ``(order, scores, (R, t, score, source) of the winner)``. ``memo``: scores and polishes of a previous call
+        on a prefix of these candidates (read and extended)."""
+        order, s2 = self.verify(Rc, tc, pts, tau, vis, first, memo)
         best_R, best_t, best_s, won = Rc[order[0]], tc[order[0]], float(s2.max()), source[int(order[0])]
         if self.config.polish:
-            polished = self.polish(Rc, tc, order, (best_R, best_t, best_s), pts, tau, vis, cache, size)
+            polished = self.polish(Rc, tc, order, (best_R, best_t, best_s), pts, tau, vis, cache, size, memo)
             if polished is not None:
                 best_R, best_t, best_s, j = polished
                 won = source[int(order[j])] + "+icp"
@@ -453,19 +468,35 @@ class PostProcessor:
         return F_p, F_q, vis
 
     def verify(self, R: torch.Tensor, t: torch.Tensor, pts: _Points, tau: torch.Tensor, vis: dict | None,
-               first: _Points | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+               first: _Points | None = None, memo: _Scored | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Rank candidates ``R [H, 3, 3]``, ``t [H, 3]``: with ``first`` (the coarse points) every candidate is
         scored there and the ``verify_top`` best again on the fine points ``pts``; without, all on ``pts``.
+        ``memo``: scores of a previous call whose candidates were a prefix of these; only the others are scored.
 
         Returns the candidate indices best first ``[K]`` and their fine-point scores ``[K]`` (in candidate order)."""
         from cogpose.matching.hypotheses import score_hypotheses
 
         if first is not None:
-            s1 = score_hypotheses(R, t, first.p, first.q, first.c_p, first.c_q, first.F_p, first.F_q, tau, vis)
+            n0 = 0 if memo is None or memo.first is None else len(memo.first)
+            s1 = score_hypotheses(R[n0:], t[n0:], first.p, first.q, first.c_p, first.c_q, first.F_p, first.F_q, tau,
+                                  vis)  # fmt: skip
+            if n0:
+                s1 = torch.cat([memo.first, s1])
+            if memo is not None:
+                memo.first = s1
             top = s1.topk(min(self.config.verify_top, len(s1))).indices
         else:
             top = torch.arange(len(R), device=R.device)
-        s2 = score_hypotheses(R[top], t[top], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
+        if memo is None:
+            s2 = score_hypotheses(R[top], t[top], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
+        else:
+            ids = [int(i) for i in top]
+            new = [k for k, i in enumerate(ids) if i not in memo.fine]
+            if new:
+                sel = top[new]
+                got = score_hypotheses(R[sel], t[sel], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
+                memo.fine.update({ids[k]: v for k, v in zip(new, got)})
+            s2 = torch.stack([memo.fine[i] for i in ids])
         return top[s2.argsort(descending=True)], s2
 
     def alternatives(self, R: torch.Tensor, t: torch.Tensor, scores: torch.Tensor, source: Sequence[str],
@@ -522,10 +553,12 @@ class PostProcessor:
         return res.R.to(R.dtype), res.t.to(R.dtype), sc, ["turned"] * 3
 
     def polish(self, R: torch.Tensor, t: torch.Tensor, order: torch.Tensor, best: tuple, pts: _Points,
-               tau: torch.Tensor, vis: dict | None, cache: PairCache, size: torch.Tensor):
+               tau: torch.Tensor, vis: dict | None, cache: PairCache, size: torch.Tensor, memo: _Scored | None = None):
         """ICP (point-to-plane, dense clouds) from the ``polish_top`` best candidates; the best polished pose by
         score is taken when it keeps the score within 80 % of the winner's ``best = (R, t, score)`` or, with
         ``polish_dense_check``, when it fits the dense clouds better.
+
+        ``memo``: polishes of a previous call; one from the same candidates is reused.
 
         Returns ``(R, t, score, j)`` of the taken polish (``j``: its rank in ``order``) or None."""
         from cogpose.geometry.icp import icp_point_to_plane
@@ -535,12 +568,19 @@ class PostProcessor:
         k = min(o.polish_top, len(order))
         ids = order[:k]
         (dp, dpv), (dq, dqv) = cache.dense("q"), cache.dense("r")
-        res = icp_point_to_plane(
-            dp.expand(k, -1, -1), dq.expand(k, -1, -1), cache.normals("r").expand(k, -1, -1), R[ids], t[ids],
-            max_dist=0.1 * size, min_dist=torch.clamp(0.01 * size, min=2.0), iters=o.icp_iters,
-            src_valid=dpv.expand(k, -1), dst_valid=dqv.expand(k, -1),
-        )  # fmt: skip
-        s3 = score_hypotheses(res.R, res.t, pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
+        key = tuple(int(i) for i in ids)
+        if memo is not None and key in memo.polish:
+            res_R, res_t, s3 = memo.polish[key]
+        else:
+            res = icp_point_to_plane(
+                dp.expand(k, -1, -1), dq.expand(k, -1, -1), cache.normals("r").expand(k, -1, -1), R[ids], t[ids],
+                max_dist=0.1 * size, min_dist=torch.clamp(0.01 * size, min=2.0), iters=o.icp_iters,
+                src_valid=dpv.expand(k, -1), dst_valid=dqv.expand(k, -1),
+            )  # fmt: skip
+            res_R, res_t = res.R, res.t
+            s3 = score_hypotheses(res_R, res_t, pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
+            if memo is not None:
+                memo.polish[key] = (res_R, res_t, s3)
         j = int(s3.argmax())
         best_R, best_t, best_s = best
         # a polish that clearly lowers the score is not taken (ICP slides away at small overlaps); one that keeps it
@@ -552,9 +592,9 @@ class PostProcessor:
             # by geometry and free space only, what ICP optimises
             dp0, dq0 = dp[0][dpv[0]], dq[0][dqv[0]]
             one_p, one_q = dp0.new_ones(len(dp0)), dq0.new_ones(len(dq0))
-            g = score_hypotheses(torch.stack([best_R, res.R[j]]), torch.stack([best_t, res.t[j]]), dp0, dq0,
+            g = score_hypotheses(torch.stack([best_R, res_R[j]]), torch.stack([best_t, res_t[j]]), dp0, dq0,
                                  one_p, one_q, None, None, tau, vis)  # fmt: skip
             take = bool(g[1] > g[0])
         if not take:
             return None
-        return res.R[j], res.t[j], float(s3[j]), j
+        return res_R[j], res_t[j], float(s3[j]), j

@@ -478,10 +478,12 @@ class PostProcessor:
 
         if first is not None:
             n0 = 0 if memo is None or memo.first is None else len(memo.first)
-            s1 = score_hypotheses(R[n0:], t[n0:], first.p, first.q, first.c_p, first.c_q, first.F_p, first.F_q, tau,
-                                  vis)  # fmt: skip
-            if n0:
-                s1 = torch.cat([memo.first, s1])
+            if n0 < len(R):
+                s1 = score_hypotheses(R[n0:], t[n0:], first.p, first.q, first.c_p, first.c_q, first.F_p, first.F_q,
+                                      tau, vis)  # fmt: skip
+                s1 = torch.cat([memo.first, s1]) if n0 else s1
+            else:  # no new candidates (no FPFH hypothesis could be drawn)
+                s1 = memo.first
             if memo is not None:
                 memo.first = s1
             top = s1.topk(min(self.config.verify_top, len(s1))).indices

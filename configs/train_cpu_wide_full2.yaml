@@ -18,4 +18,6 @@ train:
 # trainer's validation (200 pairs: under 10 deg 0.145 at the start, 0.115 at step 3000; median 85.9 -> 88.1 deg).
 # The default pipeline, five yardstick draws pooled (bench_wide.py --seed S --ycbv '' --methods
 # "cog@CKPT:n_fine=1024+n_coarse=256", compare_wide.py against the shipped cog_default): 687 vs 681 of 836 pairs
-# under 10 deg (29 / 23, sign test p 0.49; 90-120 deg 139 vs 132, p 0.14): not shipped.
+# under 10 deg (29 / 23, sign test p 0.49; 90-120 deg 139 vs 132, p 0.14): not shipped. Its plan's match inlier share
+# at 90-120 / 120-180 deg 0.45 / 0.34 against 0.45 / 0.33 (diag_confidence_overlap.py --per-bin 16 --ycbv ''), the
+# confidences' overlap AUC there 0.73 / 0.63 against 0.71 / 0.59.

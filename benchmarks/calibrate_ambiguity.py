@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 from pathlib import Path
 
+from cogpose.eval.runner import read_jsonl
 from cogpose.eval.wide import overlap_summary
 from cogpose.inference.ambiguity import assess
 from cogpose.inference.post import PostConfig
@@ -56,10 +56,11 @@ def main() -> None:
     args = ap.parse_args()
     recs = []
     for path in args.records:
-        for line in Path(path).read_text().splitlines():
-            r = json.loads(line) if line.strip() else None
-            if r and not r["id"].startswith("ycbv:") and r.get("ambiguity") and r.get("gt_overlap") is not None:
-                recs.append(r)
+        if not Path(path).is_file():
+            raise SystemExit(f"{path}: no such records file (bench_wide.py writes OUT/records/<method>.jsonl)")
+        # the journal reader: a torn last line (a bench_wide.py run killed mid-write) is left out
+        recs += [r for r in read_jsonl(path)
+                 if not r["id"].startswith("ycbv:") and r.get("ambiguity") and r.get("gt_overlap") is not None]
     if not recs:
         raise SystemExit(f"{args.records}: no synthetic records with gt_overlap and ambiguity evidence")
     best = None

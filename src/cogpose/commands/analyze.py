@@ -60,7 +60,13 @@ def run(args: argparse.Namespace) -> int:
     if args.analysis == "confidence" and args.records:
         from cogpose.eval.wide import plot_score_calibration, score_calibration
 
-        recs = [json.loads(line) for f in args.records for line in Path(f).read_text().splitlines() if line.strip()]
+        from cogpose.errors import InputError
+        from cogpose.eval.runner import read_jsonl
+
+        missing = [f for f in args.records if not Path(f).is_file()]
+        if missing:
+            raise InputError(f"--records: no such file: {', '.join(map(str, missing))}")
+        recs = [r for f in args.records for r in read_jsonl(f)]  # a torn last line (a killed run) is left out
         cal = score_calibration(recs, n_bins=args.bins)
         png = plot_score_calibration(cal, args.out)
         Path(png).with_suffix(".json").write_text(json.dumps(cal, indent=2) + "\n", encoding="utf-8")

@@ -60,6 +60,7 @@ def main() -> None:
     from tqdm import tqdm
 
     from cogpose.estimator import PoseEstimator
+    from cogpose.features.common import backbone_features
     from cogpose.eval.overlap import gt_overlap_masks, match_inlier_share, roc_auc
     from cogpose.eval.wide import cross_scene_pairs, load_shard_views, select_binned_pairs, synth_symmetries
     from cogpose.geometry.fpfh import fpfh
@@ -94,8 +95,10 @@ def main() -> None:
             plan, n_partner = match_inlier_share(pq_, pr, res.extra["matches"], T_q_r, 0.1 * size)
             sample = est.prepare(q, r)  # the points the network saw (same seed)
             with torch.inference_mode():
-                f = est.backbone(torch.stack([sample["q_image"], sample["r_image"]]),
-                                 torch.stack([sample["q_uv"], sample["r_uv"]]))  # fmt: skip
+                f = backbone_features(est.backbone, torch.stack([sample["q_image"], sample["r_image"]]),
+                                      torch.stack([sample["q_uv"], sample["r_uv"]]),
+                                      torch.stack([sample["q_points"], sample["r_points"]]),
+                                      torch.stack([sample["q_valid"], sample["r_valid"]]))  # fmt: skip
             vq, vr = sample["q_valid"].numpy().astype(bool), sample["r_valid"].numpy().astype(bool)
             fq = torch.nn.functional.normalize(f[0].float(), dim=-1)[torch.from_numpy(vq)]
             fr = torch.nn.functional.normalize(f[1].float(), dim=-1)[torch.from_numpy(vr)]

@@ -269,3 +269,47 @@ def test_widest_gt_bin_is_drawn_at_180_deg():
         assert math.degrees(math.acos(float(c.clamp(-1, 1)))) >= 120.0 - 1e-3
     with pytest.raises(InputError, match="no pair"):
         CachedPairDataset(data, n_fine=32, n_coarse=8, bin_weights=(0, 0, 0, 0, 1), max_rotation_deg=150.0).draw(rng, 0)
+
+
+def test_described_cache_is_what_the_described_backbone_computes(shards, cache, xfeat, tmp_path):
+    """`cogpose cache-views --point-descriptor`: the cached features are the base cache's followed by the point
+    descriptor of the same points, equal to what the estimator's point-described backbone computes on them; the
+    copy resumes, and a training run reads it with the widened network."""
+    from cogpose.data.view_cache import describe_view_cache, load_view_cache
+    from cogpose.eval.feature_match import cache_views_with
+    from cogpose.features.described import PointDescribedBackbone, build_point_described
+    from cogpose.features.point_descriptor import PointDescriptor, save_descriptor
+
+    torch.manual_seed(0)
+    weights = save_descriptor(PointDescriptor({"d_in": 0, "width": 8, "d_out": 6}), tmp_path / "desc.pt")
+    out = describe_view_cache(cache, weights, out=tmp_path / "cache_d", progress=False)
+    base, desc = load_view_cache(cache), load_view_cache(out)
+    assert desc["meta"]["backbone"] == "xfeat_mnv2+geom" and desc["feats"].shape[-1] == base["feats"].shape[-1] + 6
+    assert torch.equal(desc["feats"][..., :192], base["feats"]) and torch.equal(desc["points"], base["points"])
+    wrapped = build_point_described(xfeat, weights)
+    assert isinstance(wrapped, PointDescribedBackbone) and wrapped.dim == 198 and wrapped.parts[-1] == ("geom", 6)
+    views = [0, len(desc["name"]) - 1]
+    sub, index = cache_views_with(base, views, shards, wrapped)
+    order = list(index)
+    torch.testing.assert_close(sub["feats"].float(), desc["feats"][order].float(), atol=2e-3, rtol=0)
+    # the appended part has the weight of one of xfeat_mnv2's three parts
+    norms = desc["feats"][..., 192:].float().norm(dim=-1)[desc["valid"]]
+    torch.testing.assert_close(norms, torch.full_like(norms, 3 ** -0.5), atol=2e-3, rtol=0)
+    stamp = {p.name: p.stat().st_mtime_ns for p in out.glob("shard-*.pt")}
+    describe_view_cache(cache, weights, out=out, progress=False)
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("shard-*.pt")} == stamp
+    with pytest.raises(InputError, match="needs the points"):
+        wrapped(torch.zeros(1, 112, 112, 3, dtype=torch.uint8), torch.zeros(1, 4, 2))
+
+    from cogpose.train.trainer import load_run_config, train
+
+    repo = Path(__file__).resolve().parents[1]
+    cfg = load_run_config(repo / "configs" / "train_cpu_small.yaml", [
+        f"data.train=[{out}]", f"data.val=[{out}]", "data.num_workers=0",
+        "data.cache={enabled: true, pairs_per_epoch: 4, val_pairs: 2}", f"backbone={{name: xfeat_mnv2, point_descriptor: {weights}}}",
+        "data.reader={n_fine: 128, n_coarse: 32}", "model.hidden_dim=16", "model.embedding.dim=16",
+        "model.local_k=8", "model.coarse.num_blocks=1", "model.fine.num_blocks=1", "model.semantic.dim=8",
+        "train.threads=1", "train.batch_size=2", "train.progress=false", "train.max_steps=2", "train.val_every=2",
+        "train.val_pairs=2", "train.val_batch_size=2", f"run.dir={tmp_path / 'run'}",
+    ])  # fmt: skip
+    assert train(cfg, tmp_path / "run")["step"] == 2

@@ -29,6 +29,7 @@ import torch
 from cogpose.data.validation import check_view
 from cogpose.device import resolve_device
 from cogpose.errors import InputError
+from cogpose.features.common import backbone_features
 from cogpose.inference.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION,  # noqa: F401 (re-exported)
                                          DEFAULT_CHECKPOINT, SAMPLING_KEYS, checkpoint_sampling, load_checkpoint,
                                          load_model, read_checkpoint_info, resolve_checkpoint, save_checkpoint,
@@ -196,8 +197,10 @@ class PoseEstimator:
 
         timer("start")
         with self._autocast():
-            feats = self.backbone(torch.cat([batch["q_image"], batch["r_image"]], 0),
-                                  torch.cat([batch["q_uv"], batch["r_uv"]], 0))  # fmt: skip
+            feats = backbone_features(self.backbone, torch.cat([batch["q_image"], batch["r_image"]], 0),
+                                      torch.cat([batch["q_uv"], batch["r_uv"]], 0),
+                                      torch.cat([batch["q_points"], batch["r_points"]], 0),
+                                      torch.cat([batch["q_valid"], batch["r_valid"]], 0))  # fmt: skip
             batch["q_feats"], batch["r_feats"] = feats[:B].float(), feats[B:].float()
             timer("features")
             # fine passes when starting from a given pose (init, refine_winner): at least one

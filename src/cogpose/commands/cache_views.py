@@ -15,13 +15,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    parser.add_argument("--point-descriptor", default="", metavar="PATH",
+                        help="also write SHARDS/cache_<backbone>+geom/: the features with this learned point "
+                             "descriptor appended (the cache of a backbone built with point_descriptor=PATH)")
     parser.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from cogpose.data.view_cache import build_view_cache
+    from cogpose.data.view_cache import build_view_cache, describe_view_cache
     from cogpose.features import build_backbone
 
     if args.threads:
@@ -30,6 +33,8 @@ def run(args: argparse.Namespace) -> int:
     for shards in args.shards:
         out = build_view_cache(shards, backbone, args.backbone, n_store=args.n_store, image_size=args.image_size,
                                progress=not args.no_progress)
+        if args.point_descriptor:
+            out = describe_view_cache(out, args.point_descriptor, progress=not args.no_progress)
         n = sum(1 for _ in out.glob("shard-*.pt"))
         print(json.dumps({"shards": shards, "cache": str(out), "files": n}))
     return 0

@@ -42,7 +42,8 @@ def mask_query(estimator: Any, query: Any, reference: Any, detector: Detector | 
     if detector is None:
         backbone = None
         if estimator is not None and getattr(estimator, "backbone_name", None) == default_conf["backbone"]:
-            backbone = estimator.backbone
+            # the image backbone itself (a point-described backbone's base: the detector has no points)
+            backbone = getattr(estimator.backbone, "base", estimator.backbone)
         detector = Detector(backbone=backbone)
     name = f"{getattr(query, 'name', '') or 'query'} (no object mask given)"
     mask, best = detector.best_mask(query, reference, name=name)

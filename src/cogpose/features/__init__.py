@@ -48,7 +48,9 @@ def build_backbone(name: str = DEFAULT_BACKBONE, **opts: Any) -> FeatureBackbone
         name: ``"xfeat_mnv2"`` (options of :class:`cogpose.features.xfeat_mnv2.XFeatMNv2Backbone`),
             ``"dinov2"`` (options of :class:`cogpose.features.dinov2.DINOv2Backbone`) or ``"none"``.
             ``None`` / ``""`` mean ``"none"``.
-        **opts: backbone options; ``device`` (str or torch.device) moves the built module there.
+        **opts: backbone options; ``device`` (str or torch.device) moves the built module there;
+            ``point_descriptor`` (a descriptor weights file) appends a learned point descriptor
+            (:class:`cogpose.features.described.PointDescribedBackbone`, whose forward also takes the points).
 
     Returns:
         an ``nn.Module`` with ``.dim`` and ``forward(images [B, S, S, 3] uint8, uv [B, N, 2]) -> [B, N, dim]``.
@@ -58,6 +60,7 @@ def build_backbone(name: str = DEFAULT_BACKBONE, **opts: Any) -> FeatureBackbone
         DependencyError / CheckpointError: missing weights packages or DINOv2 weights.
     """
     device = opts.pop("device", None)
+    point_descriptor = opts.pop("point_descriptor", None)
     key = "none" if name in (None, "") else str(name).strip().lower().replace("-", "_")
     if key == "xfeat_mnv2":
         from cogpose.features.xfeat_mnv2 import XFeatMNv2Backbone as cls
@@ -74,6 +77,10 @@ def build_backbone(name: str = DEFAULT_BACKBONE, **opts: Any) -> FeatureBackbone
     if unknown:
         raise InputError(f"backbone {key!r}: unknown option(s) {unknown} (allowed: {allowed or 'none'})")
     backbone: FeatureBackbone = cls(**opts)
+    if point_descriptor:
+        from cogpose.features.described import build_point_described
+
+        backbone = build_point_described(backbone, point_descriptor)
     if device is not None:
         backbone = backbone.to(device)
     return backbone

@@ -245,3 +245,13 @@ class FeatureBackbone(nn.Module):
             raise InputError("uv: contains non-finite coordinates")
         dev = self.device
         return images_t.to(dev), uv_t.to(dev), batched
+
+
+def backbone_features(backbone: torch.nn.Module, images: torch.Tensor, uv: torch.Tensor,
+                      points: torch.Tensor | None = None, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """``backbone(images, uv)``, or with ``points`` / ``valid`` for a backbone that also describes the 3D points
+    (``needs_points``: :class:`cogpose.features.described.PointDescribedBackbone`). Shapes: ``images [B, S, S, 3]``
+    uint8, ``uv [B, N, 2]``, ``points [B, N, 3]`` mm, ``valid [B, N]`` -> ``[B, N, backbone.dim]``."""
+    if getattr(backbone, "needs_points", False):
+        return backbone(images, uv, points=points, valid=valid)
+    return backbone(images, uv)

@@ -88,7 +88,9 @@ default_conf: dict[str, Any] = {
     "local_k": 16,  # neighbours of the per-point invariant descriptor
     "coarse": {"num_blocks": 3},  # (geometric self, cross) pairs (GeoTransformer / SAM-6D coarse: 3)
     "fine": {"num_blocks": 3, "sparse_self": "geo_self"},  # SAM-6D sparse-to-dense blocks
-    "semantic": {"enabled": True, "dim": 64, "detach": True},
+    # hidden: the semantic head's MLP width (0: max(dim, feat_dim // 2), STEGO-like); set when the feature input is
+    # widened from a trained network (cogpose.features.described.widen_feature_input) to keep its old width
+    "semantic": {"enabled": True, "dim": 64, "detach": True, "hidden": 0},
     "matching": {
         "mode": "confidence_ot",  # argmax | softmax | uniform_ot | confidence_ot | dustbin_ot
         "sinkhorn_iters": 2,  # paper T = 2
@@ -242,7 +244,9 @@ class COG(nn.Module):
         self.conf_dict = make_conf(conf)
         self.conf = conf_ns = to_namespace(self.conf_dict)
         self.use_semantic = bool(conf_ns.semantic.enabled and conf_ns.feat_dim > 0)
-        self.semantic_head = SemanticHead(conf_ns.feat_dim, conf_ns.semantic.dim) if self.use_semantic else None
+        self.semantic_head = SemanticHead(
+            conf_ns.feat_dim, conf_ns.semantic.dim, int(getattr(conf_ns.semantic, "hidden", 0) or 0) or None
+        ) if self.use_semantic else None
         self.coarse = CoarsePhase(conf_ns)
         self.fine = FinePhase(conf_ns)
 

@@ -21,6 +21,7 @@ from typing import Any, Callable, Iterable, Mapping
 import numpy as np
 import torch
 
+from cogpose.features.common import backbone_features
 from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 
@@ -118,7 +119,7 @@ def add_features(batch: dict[str, Any], backbone: torch.nn.Module | None, sides:
         if f"{s}_feats" in batch and f"{s}_image" not in batch:
             continue
         img, uv = batch[f"{s}_image"], batch[f"{s}_uv"]
-        feats = backbone(img, uv)
+        feats = backbone_features(backbone, img, uv, batch.get(f"{s}_points"), batch.get(f"{s}_valid"))
         batch[f"{s}_feats"] = feats.float()
     return batch
 

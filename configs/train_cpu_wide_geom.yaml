@@ -1,0 +1,23 @@
+# The feature candidate `geom + xfeat_mnv2` (docs/FEATURES.md) as the network's input: the frozen image features
+# followed by the learned rotation-invariant point descriptor `geom_all` (state/descriptor/geom_all), 192 + 64 = 256
+# columns. Starts from the shipped cog_default.pt widened with zero weights on the 64 new columns (the same outputs
+# at step 0), then exactly the recipe of train_cpu_wide_full2.yaml (same seed, steps, bin weights): that run is this
+# one's control, so the difference between the two is the descriptor's.
+#   .venv/bin/python -c "from cogpose.features.described import widen_checkpoint; widen_checkpoint('cog_default', \
+#       'state/descriptor/geom_all/descriptor.pt', 'runs/geom_init.pt')"
+#   cogpose cache-views data/wide/train data/wide/val --point-descriptor state/descriptor/geom_all/descriptor.pt
+#   cogpose train --config configs/train_cpu_wide_geom.yaml                  # add --resume after a stop
+base: train_cpu_wide_full2.yaml
+run:
+  dir: runs/cpu_wide_geom
+  seed: 5
+data:
+  train: [data/wide/train/cache_xfeat_mnv2+geom]
+  val: [data/wide/val/cache_xfeat_mnv2+geom]
+backbone:
+  name: xfeat_mnv2
+  point_descriptor: state/descriptor/geom_all/descriptor.pt
+model:
+  semantic: {hidden: 96}   # the widened network keeps its semantic head's width (max(32, 192 // 2))
+train:
+  init_from: runs/geom_init.pt

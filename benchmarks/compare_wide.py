@@ -10,7 +10,8 @@ each, one file per draw (``--seed N``). The draws share pairs; each pair is coun
 per GT-rotation bin, the pairs, how many each method solves (rotation error under ``--threshold`` deg), how many
 only one of them solves and the two-sided exact sign test's p on those (:func:`cogpose.eval.wide.paired_comparison`):
 "A beats B in a bin" is evidence only where p is small. The cross-scene ``ycbv:`` records are left out unless
-``--ycbv`` (they use their own threshold, 15 deg, in the yardstick).
+``--ycbv`` (they use their own threshold, 15 deg, in the yardstick). ``--expect A,B`` fails unless the pooled counts are those
+(the README's and docs' stated comparisons are re-measured so).
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--names", nargs=2, default=["A", "B"], help="the two methods' names in the table")
     ap.add_argument("--threshold", type=float, default=10.0, help="rotation error (deg) under which a pair is solved")
     ap.add_argument("--ycbv", action="store_true", help="only the cross-scene ycbv: records instead of the synthetic ones")
+    ap.add_argument("--expect", default=None, metavar="A,B",
+                    help="fail (exit 1) unless the pooled counts of solved pairs are these: guards a stated result")
     args = ap.parse_args(argv)
 
     def load(files: list[str]) -> list[dict]:
@@ -56,6 +59,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['bin']} | {r['pairs']} | {r['a']} | {r['b']} | {r['only_a']} | {r['only_b']} | {r['p']:.3f} |")
+    if args.expect:
+        try:
+            want = tuple(int(v) for v in args.expect.split(","))
+        except ValueError:
+            raise SystemExit(f"--expect {args.expect!r}: expected two integers A,B") from None
+        total = next(r for r in rows if r["bin"] == "all")
+        if len(want) != 2 or (total["a"], total["b"]) != want:
+            raise SystemExit(f"--expect {args.expect}: solved {total['a']},{total['b']} (the stated result drifted)")
     return rows
 
 

@@ -21,3 +21,10 @@ model:
   semantic: {hidden: 96}   # the widened network keeps its semantic head's width (max(32, 192 // 2))
 train:
   init_from: runs/geom_init.pt
+#
+# Measured (2026-12-24): 3000 steps in 40 minutes on one thread beside one other job; exported as the named
+# checkpoint checkpoints/cog_geom.pt (`--checkpoint cog_geom`; the descriptor's weights inside it). Against its
+# control (train_cpu_wide_full2.yaml, the same batches) the training loss is lower on 91-100 % of the steps, but
+# the network's plan barely moves (inlier share 0.46 / 0.34 at 90-120 / 120-180 deg vs 0.45 / 0.34) and the network
+# alone does not (0.110 vs 0.115 under 10 deg). The default pipeline, five yardstick draws pooled: 695 vs 681 of
+# 836 for the shipped cog_default (35 / 21, sign test p 0.081), 687 for the control; not shipped (docs/FEATURES.md).

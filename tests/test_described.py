@@ -44,7 +44,7 @@ def test_widened_network_computes_what_the_trained_one_did():
 
 def test_widened_checkpoint_estimates_as_the_shipped_one(tmp_path, one_thread):
     """A shipped checkpoint widened for a point-described backbone (`widen_checkpoint`) loads with that backbone
-    (its options carry the descriptor) and, with zero weights on the new columns, returns the shipped pose."""
+    (its options embed the descriptor's weights) and, with zero weights on the new columns, returns the shipped pose."""
     from cogpose.demo_scene import make_demo_pair
     from cogpose.estimator import PoseEstimator
     from cogpose.features.described import PointDescribedBackbone, widen_checkpoint
@@ -53,6 +53,10 @@ def test_widened_checkpoint_estimates_as_the_shipped_one(tmp_path, one_thread):
     torch.manual_seed(0)
     weights = save_descriptor(PointDescriptor({"d_in": 0, "width": 8, "d_out": 6}), tmp_path / "desc.pt")
     out = widen_checkpoint("cog_default", weights, tmp_path / "wide.pt")
+    weights.unlink()  # the checkpoint carries the descriptor's weights: it loads without the file
+    from cogpose.inference.checkpoint import read_checkpoint_info
+
+    assert read_checkpoint_info(out)["backbone_opts"]["point_descriptor"]["conf"]["d_out"] == 6
     pair = make_demo_pair(seed=0)
     base = PoseEstimator.from_pretrained("cog_default", seed=0).estimate(pair.query, pair.reference)
     est = PoseEstimator.from_pretrained(out, seed=0)

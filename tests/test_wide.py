@@ -236,6 +236,10 @@ def test_compare_wide_pools_draws_and_names_a_missing_file(tmp_path):
     assert "cog: 2 file(s), 3 distinct pairs" in res.stdout
     assert "| 90-120 | 3 | 3 | 1 | 2 | 0 | 0.500 |" in res.stdout
     assert "30-60" not in res.stdout
+    ok = subprocess.run([sys.executable, str(script), "--a", *a, "--b", *b, "--expect", "3,1"], capture_output=True, text=True)
+    drift = subprocess.run([sys.executable, str(script), "--a", *a, "--b", *b, "--expect", "3,2"], capture_output=True,
+                           text=True)  # fmt: skip
+    assert ok.returncode == 0 and drift.returncode != 0 and "solved 3,1" in drift.stderr
     bad = subprocess.run([sys.executable, str(script), "--a", str(tmp_path / "nope.jsonl"), "--b", *b],
                          capture_output=True, text=True)  # fmt: skip
     assert bad.returncode != 0 and "nope.jsonl: no such records file" in bad.stderr

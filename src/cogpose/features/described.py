@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any, Mapping
 import torch
 from torch import nn
 
@@ -69,11 +70,13 @@ class PointDescribedBackbone(nn.Module):
         return torch.cat([f, (d * self.part_scale).to(f.dtype)], -1)
 
 
-def build_point_described(base: nn.Module, path: str | Path) -> PointDescribedBackbone:
-    """``base`` with the descriptor of the weights file ``path`` (:func:`~cogpose.features.point_descriptor.load_descriptor`)."""
+def build_point_described(base: nn.Module, path: str | Path | Mapping[str, Any]) -> PointDescribedBackbone:
+    """``base`` with the descriptor of the weights file ``path`` or of its embedded dict (estimator checkpoints
+    carry it: :func:`~cogpose.features.point_descriptor.descriptor_payload`)."""
     from cogpose.features.point_descriptor import load_descriptor
 
     desc = load_descriptor(path)
+    path = path if isinstance(path, (str, Path)) else "the embedded descriptor"
     d_in = int(desc.conf.get("d_in", 0)) if getattr(desc, "app", None) is not None else 0
     if d_in and d_in != int(base.dim):
         raise InputError(f"point_descriptor {path}: fuses a {d_in}-d feature, the backbone gives {int(base.dim)}")

@@ -40,7 +40,7 @@ from torch import nn
 
 from cogpose.errors import CheckpointError, InputError
 
-__all__ = ["PointDescriptor", "default_conf", "edge_ppf", "knn_dilated", "nearest", "dilated", "pca_normals", "save_descriptor", "load_descriptor"]
+__all__ = ["PointDescriptor", "default_conf", "edge_ppf", "knn_dilated", "nearest", "dilated", "pca_normals", "save_descriptor", "load_descriptor", "descriptor_payload"]
 
 default_conf: dict[str, Any] = {
     "d_in": 192,  # width of the backbone feature fused at the input (0: geometry only)
@@ -215,17 +215,28 @@ def save_descriptor(model: PointDescriptor, path: str | Path, meta: Mapping[str,
     return atomic_write_bytes(buf.getvalue(), path)
 
 
-def load_descriptor(path: str | Path, map_location: str | torch.device = "cpu") -> PointDescriptor:
-    """A :class:`PointDescriptor` from a file written by :func:`save_descriptor` (or a training state that holds
-    one under ``"descriptor"``), in eval mode."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"descriptor weights {path}: no such file")
-    obj = torch.load(path, map_location=map_location, weights_only=False)
-    if isinstance(obj, dict) and "descriptor" in obj:
-        obj = obj["descriptor"]
+def descriptor_payload(source: str | Path | Mapping[str, Any], map_location: str | torch.device = "cpu") -> dict:
+    """The ``{"format", "conf", "model", "meta"}`` dict of a descriptor: read from a file written by
+    :func:`save_descriptor` (or a training state that holds one under ``"descriptor"``), or ``source`` itself when it
+    is such a dict already (as estimator checkpoints embed it)."""
+    if isinstance(source, Mapping):
+        obj, where = dict(source), "descriptor payload"
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise CheckpointError(f"descriptor weights {path}: no such file")
+        obj, where = torch.load(path, map_location=map_location, weights_only=False), f"descriptor weights {path}"
+        if isinstance(obj, dict) and "descriptor" in obj:
+            obj = obj["descriptor"]
     if not isinstance(obj, dict) or obj.get("format") != DESCRIPTOR_FORMAT:
-        raise CheckpointError(f"descriptor weights {path}: not a {DESCRIPTOR_FORMAT} file")
+        raise CheckpointError(f"{where}: not a {DESCRIPTOR_FORMAT} file")
+    return obj
+
+
+def load_descriptor(source: str | Path | Mapping[str, Any], map_location: str | torch.device = "cpu") -> PointDescriptor:
+    """A :class:`PointDescriptor` from a file written by :func:`save_descriptor` (or a training state that holds
+    one under ``"descriptor"``, or the dict of :func:`descriptor_payload`), in eval mode."""
+    obj = descriptor_payload(source, map_location)
     model = PointDescriptor(obj["conf"])
     model.load_state_dict(obj["model"])
     return model.eval()

@@ -113,6 +113,11 @@ def save_checkpoint(
     if backbone is not None and not isinstance(backbone, str):
         raise InputError(f"backbone: expected a backbone name, got {type(backbone).__name__}")
     opts = {k: v for k, v in dict(backbone_opts or {}).items() if k != "device"}
+    if isinstance(opts.get("point_descriptor"), (str, Path)) and opts["point_descriptor"]:
+        from cogpose.features.point_descriptor import descriptor_payload
+
+        # the descriptor's weights go inside the checkpoint (~0.3 MB): it loads anywhere, not only beside the file
+        opts["point_descriptor"] = descriptor_payload(opts["point_descriptor"])
     if backbone is None:
         backbone = "none" if int(model.conf_dict.get("feat_dim", 0)) == 0 else "xfeat_mnv2"
     obj = {
@@ -171,7 +176,8 @@ def read_checkpoint_info(path: str | Path) -> dict:
         "format_version": obj.get("format_version"),
         "cogpose_version": obj.get("cogpose_version"),
         "backbone": obj["backbone"],
-        "backbone_opts": obj.get("backbone_opts", {}),
+        "backbone_opts": {k: ({"conf": v.get("conf"), "meta": v.get("meta")} if k == "point_descriptor" and isinstance(v, dict) else v)
+                          for k, v in (obj.get("backbone_opts") or {}).items()},  # an embedded descriptor: its conf
         "num_parameters": n_params,
         "size_bytes": Path(path).stat().st_size,
         "meta": {k: v for k, v in obj.get("meta", {}).items() if k != "train_config"},

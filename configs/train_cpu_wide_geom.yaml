@@ -3,7 +3,7 @@
 # columns. Starts from the shipped cog_default.pt widened with zero weights on the 64 new columns (the same outputs
 # at step 0), then exactly the recipe of train_cpu_wide_full2.yaml (same seed, steps, bin weights): that run is this
 # one's control, so the difference between the two is the descriptor's.
-#   .venv/bin/python -c "from cogpose.features.described import widen_checkpoint; widen_checkpoint('cog_default', \
+#   .venv/bin/python -c "from cogpose.inference.checkpoint import widen_checkpoint; widen_checkpoint('cog_default', \
 #       'state/descriptor/geom_all/descriptor.pt', 'runs/geom_init.pt')"
 #   cogpose cache-views data/wide/train data/wide/val --point-descriptor state/descriptor/geom_all/descriptor.pt
 #   cogpose train --config configs/train_cpu_wide_geom.yaml                  # add --resume after a stop

@@ -47,7 +47,8 @@ def test_widened_checkpoint_estimates_as_the_shipped_one(tmp_path, one_thread):
     (its options embed the descriptor's weights) and, with zero weights on the new columns, returns the shipped pose."""
     from cogpose.demo_scene import make_demo_pair
     from cogpose.estimator import PoseEstimator
-    from cogpose.features.described import PointDescribedBackbone, widen_checkpoint
+    from cogpose.features.described import PointDescribedBackbone
+    from cogpose.inference.checkpoint import widen_checkpoint
     from cogpose.features.point_descriptor import PointDescriptor, save_descriptor
 
     torch.manual_seed(0)

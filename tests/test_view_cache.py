@@ -275,14 +275,14 @@ def test_described_cache_is_what_the_described_backbone_computes(shards, cache, 
     """`cogpose cache-views --point-descriptor`: the cached features are the base cache's followed by the point
     descriptor of the same points, equal to what the estimator's point-described backbone computes on them; the
     copy resumes, and a training run reads it with the widened network."""
-    from cogpose.data.view_cache import describe_view_cache, load_view_cache
+    from cogpose.data.view_cache import load_view_cache
     from cogpose.eval.feature_match import cache_views_with
-    from cogpose.features.described import PointDescribedBackbone, build_point_described
+    from cogpose.features.described import PointDescribedBackbone, build_point_described, describe_view_cache
     from cogpose.features.point_descriptor import PointDescriptor, save_descriptor
 
     torch.manual_seed(0)
     weights = save_descriptor(PointDescriptor({"d_in": 0, "width": 8, "d_out": 6}), tmp_path / "desc.pt")
-    out = describe_view_cache(cache, weights, out=tmp_path / "cache_d", progress=False)
+    out = describe_view_cache(cache, weights, xfeat, out=tmp_path / "cache_d", progress=False)
     base, desc = load_view_cache(cache), load_view_cache(out)
     assert desc["meta"]["backbone"] == "xfeat_mnv2+geom" and desc["feats"].shape[-1] == base["feats"].shape[-1] + 6
     assert torch.equal(desc["feats"][..., :192], base["feats"]) and torch.equal(desc["points"], base["points"])
@@ -296,7 +296,7 @@ def test_described_cache_is_what_the_described_backbone_computes(shards, cache, 
     norms = desc["feats"][..., 192:].float().norm(dim=-1)[desc["valid"]]
     torch.testing.assert_close(norms, torch.full_like(norms, 3 ** -0.5), atol=2e-3, rtol=0)
     stamp = {p.name: p.stat().st_mtime_ns for p in out.glob("shard-*.pt")}
-    describe_view_cache(cache, weights, out=out, progress=False)
+    describe_view_cache(cache, weights, xfeat, out=out, progress=False)
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("shard-*.pt")} == stamp
     with pytest.raises(InputError, match="needs the points"):
         wrapped(torch.zeros(1, 112, 112, 3, dtype=torch.uint8), torch.zeros(1, 4, 2))

@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from cogpose.data.view_cache import build_view_cache, describe_view_cache
+    from cogpose.data.view_cache import build_view_cache
+    from cogpose.features.described import describe_view_cache
     from cogpose.features import build_backbone
 
     if args.threads:
@@ -34,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
         out = build_view_cache(shards, backbone, args.backbone, n_store=args.n_store, image_size=args.image_size,
                                progress=not args.no_progress)
         if args.point_descriptor:
-            out = describe_view_cache(out, args.point_descriptor, progress=not args.no_progress)
+            out = describe_view_cache(out, args.point_descriptor, backbone, progress=not args.no_progress)
         n = sum(1 for _ in out.glob("shard-*.pt"))
         print(json.dumps({"shards": shards, "cache": str(out), "files": n}))
     return 0

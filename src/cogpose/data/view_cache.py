@@ -33,7 +33,6 @@ import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
 from cogpose.errors import InputError
-from cogpose.features.common import backbone_features
 from cogpose.geometry.transforms import invert, rotation_angle_deg
 
 __all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop",
@@ -105,56 +104,6 @@ def build_view_cache(
     return out
 
 
-def describe_view_cache(
-    cache: str | Path, descriptor: str | Path, out: str | Path | None = None, batch_size: int = 16, progress: bool = True
-) -> Path:
-    """A copy of the view cache ``cache`` whose features have the learned point descriptor of the weights file
-    ``descriptor`` appended, as :class:`cogpose.features.described.PointDescribedBackbone` computes it at
-    inference (same points, same scale): the training cache of a network whose backbone is
-    ``build_backbone(name, point_descriptor=descriptor)``.
-
-    Returns the new folder (default ``cache`` + ``+geom``, beside it). Shard files already written are skipped
-    (resumable); each is written atomically.
-    """
-    from cogpose.features.described import PointDescribedBackbone
-    from cogpose.features.point_descriptor import load_descriptor
-    from cogpose.io import atomic_write_bytes
-
-    src = Path(cache)
-    mp = src / "cache_meta.json"
-    if not mp.is_file():
-        raise InputError(f"view cache {src}: no cache_meta.json (build it with `cogpose cache-views`)")
-    meta = json.loads(mp.read_text())
-    desc = load_descriptor(descriptor)
-    files = sorted(src.glob("shard-*.pt"))
-    if not files:
-        raise InputError(f"view cache {src}: no shard-*.pt files")
-    first = torch.load(files[0], map_location="cpu", weights_only=False)
-    d_base = int(first["feats"].shape[-1])
-    # the same part scale as the backbone wrapper: one more part beside the base backbone's
-    from cogpose.features import build_backbone
-
-    n_parts = len(getattr(build_backbone(meta["backbone"]), "parts", []) or [0]) if meta["backbone"] != "none" else 1
-    scale = PointDescribedBackbone.scale_for(n_parts)
-    out = Path(out) if out is not None else src.parent / f"{src.name}+geom"
-    _cache_meta(out, {**meta, "backbone": f"{meta['backbone']}+geom", "point_descriptor": str(descriptor),
-                      "d_base": d_base})  # fmt: skip
-    for f, target in _missing_targets([(f, out / f.name) for f in files], f"describe {src.parent.name}", "file", progress):
-        obj = torch.load(f, map_location="cpu", weights_only=False)
-        parts = []
-        with torch.no_grad():
-            for i in range(0, len(obj["name"]), batch_size):
-                pts, val = obj["points"][i : i + batch_size].float(), obj["valid"][i : i + batch_size]
-                app = obj["feats"][i : i + batch_size].float() if getattr(desc, "app", None) is not None else None
-                parts.append((desc(pts, val, app) * scale).to(torch.float16))
-        d = torch.cat(parts) if parts else torch.zeros(0, obj["feats"].shape[1], desc.d_out, dtype=torch.float16)
-        obj["feats"] = torch.cat([obj["feats"], d], -1)
-        buf = io.BytesIO()
-        torch.save(obj, buf)
-        atomic_write_bytes(buf.getvalue(), target)
-    return out
-
-
 def _missing_targets(items: list[tuple[Any, Path]], desc: str, unit: str, progress: bool) -> Iterator[tuple[Any, Path]]:
     """The ``(item, target file)`` pairs whose target does not exist yet (resume), with a progress bar over all."""
     bar = None
@@ -215,8 +164,11 @@ class _ViewRecords:
         uvs = torch.from_numpy(np.stack([p[1] for p in self.pending])).to(self.dev)
         pts = torch.stack([p[2] for p in self.pending]).to(self.dev)
         val = torch.stack([p[3] for p in self.pending]).to(self.dev)
+        # a backbone that also describes the 3D points (cogpose.features.described) is given them, as
+        # cogpose.features.common.backbone_features does (this layer does not import the features)
+        kw = {"points": pts, "valid": val} if getattr(self.backbone, "needs_points", False) else {}
         with torch.no_grad():
-            f = backbone_features(self.backbone, imgs, uvs, pts, val).float().cpu()
+            f = self.backbone(imgs, uvs, **kw).float().cpu()
         self.rec["feats"].extend(f.to(torch.float16))
         self.pending.clear()
 

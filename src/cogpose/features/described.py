@@ -27,7 +27,7 @@ from torch import nn
 
 from cogpose.errors import InputError
 
-__all__ = ["PointDescribedBackbone", "widen_feature_input"]
+__all__ = ["PointDescribedBackbone", "build_point_described", "describe_view_cache", "widen_feature_input"]
 
 
 class PointDescribedBackbone(nn.Module):
@@ -101,25 +101,55 @@ def widen_feature_input(state: dict[str, torch.Tensor], d_old: int, d_new: int) 
     return out
 
 
+def describe_view_cache(
+    cache: str | Path, descriptor: str | Path, base: nn.Module, out: str | Path | None = None, batch_size: int = 16,
+    progress: bool = True,
+) -> Path:
+    """A copy of the view cache ``cache`` whose features have the learned point descriptor of the weights file
+    ``descriptor`` appended, as :class:`cogpose.features.described.PointDescribedBackbone` computes it at
+    inference (same points, same scale): the training cache of a network whose backbone is
+    ``build_backbone(name, point_descriptor=descriptor)``; ``base``: the backbone the cache was built with (its
+    ``parts`` set the scale).
 
-def widen_checkpoint(src: str | Path, point_descriptor: str | Path, out: str | Path) -> Path:
-    """The estimator checkpoint ``src`` (a path or a shipped name) widened for the backbone ``src``'s backbone +
-    ``point_descriptor``: the same network outputs (zero weights on the new columns), written to ``out``; the
-    start of a training run on the point-described features (``train.init_from``)."""
-    from cogpose.config import deep_merge
-    from cogpose.features import build_backbone
-    from cogpose.inference.checkpoint import load_checkpoint, resolve_checkpoint, save_checkpoint
-    from cogpose.model import COG
+    Returns the new folder (default ``cache`` + ``+geom``, beside it). Shard files already written are skipped
+    (resumable); each is written atomically.
+    """
+    import io
+    import json
 
-    ckpt = load_checkpoint(resolve_checkpoint(src))
-    d_old = int(ckpt["model_conf"]["feat_dim"])
-    opts = {**dict(ckpt.get("backbone_opts") or {}), "point_descriptor": str(point_descriptor)}
-    backbone = build_backbone(ckpt["backbone"], **opts)
-    d_new = int(backbone.dim)
-    sem = ckpt["model_conf"].get("semantic", {})
-    hidden = int(sem.get("hidden", 0) or 0) or max(int(sem.get("dim", 64)), d_old // 2)
-    conf = deep_merge(ckpt["model_conf"], {"feat_dim": d_new, "semantic": {"hidden": hidden}})
-    model = COG(conf)
-    model.load_state_dict(widen_feature_input(ckpt["model"], d_old, d_new))
-    meta = {**dict(ckpt.get("meta") or {}), "widened_from": str(src), "point_descriptor": str(point_descriptor)}
-    return save_checkpoint(out, model, backbone=ckpt["backbone"], backbone_opts=opts, meta=meta)
+    from cogpose.data.view_cache import _cache_meta, _missing_targets
+    from cogpose.features.point_descriptor import load_descriptor
+    from cogpose.io import atomic_write_bytes
+
+    src = Path(cache)
+    mp = src / "cache_meta.json"
+    if not mp.is_file():
+        raise InputError(f"view cache {src}: no cache_meta.json (build it with `cogpose cache-views`)")
+    meta = json.loads(mp.read_text())
+    desc = load_descriptor(descriptor)
+    files = sorted(src.glob("shard-*.pt"))
+    if not files:
+        raise InputError(f"view cache {src}: no shard-*.pt files")
+    first = torch.load(files[0], map_location="cpu", weights_only=False)
+    d_base = int(first["feats"].shape[-1])
+    if int(getattr(base, "dim", -1)) != d_base:
+        raise InputError(f"base: a {getattr(base, 'dim', '?')}-d backbone, the cache {src} holds {d_base}-d features")
+    # the same part scale as the backbone wrapper: one more part beside the base backbone's
+    scale = PointDescribedBackbone.scale_for(len(getattr(base, "parts", []) or [0]))
+    out = Path(out) if out is not None else src.parent / f"{src.name}+geom"
+    _cache_meta(out, {**meta, "backbone": f"{meta['backbone']}+geom", "point_descriptor": str(descriptor),
+                      "d_base": d_base})  # fmt: skip
+    for f, target in _missing_targets([(f, out / f.name) for f in files], f"describe {src.parent.name}", "file", progress):
+        obj = torch.load(f, map_location="cpu", weights_only=False)
+        parts = []
+        with torch.no_grad():
+            for i in range(0, len(obj["name"]), batch_size):
+                pts, val = obj["points"][i : i + batch_size].float(), obj["valid"][i : i + batch_size]
+                app = obj["feats"][i : i + batch_size].float() if getattr(desc, "app", None) is not None else None
+                parts.append((desc(pts, val, app) * scale).to(torch.float16))
+        d = torch.cat(parts) if parts else torch.zeros(0, obj["feats"].shape[1], desc.d_out, dtype=torch.float16)
+        obj["feats"] = torch.cat([obj["feats"], d], -1)
+        buf = io.BytesIO()
+        torch.save(obj, buf)
+        atomic_write_bytes(buf.getvalue(), target)
+    return out

@@ -41,6 +41,7 @@ __all__ = [
     "checkpoint_sampling",
     "LoadedModel",
     "load_model",
+    "widen_checkpoint",
 ]
 
 _PACKAGE = Path(__file__).resolve().parents[1]
@@ -240,3 +241,26 @@ def load_model(path: str | Path | None = None, model_overrides: Mapping[str, Any
     bopts = {**dict(ckpt.get("backbone_opts") or {}), **dict(backbone_opts or {})}
     backbone = build_backbone(ckpt["backbone"], **bopts)
     return LoadedModel(model, backbone, ckpt["backbone"], path, checkpoint_sampling(ckpt.get("meta")))
+
+
+def widen_checkpoint(src: str | Path, point_descriptor: str | Path, out: str | Path) -> Path:
+    """The estimator checkpoint ``src`` (a path or a shipped name) widened for the backbone ``src``'s backbone +
+    ``point_descriptor``: the same network outputs (zero weights on the new columns), written to ``out``; the
+    start of a training run on the point-described features (``train.init_from``)."""
+    from cogpose.config import deep_merge
+    from cogpose.features import build_backbone
+    from cogpose.features.described import widen_feature_input
+    from cogpose.model import COG
+
+    ckpt = load_checkpoint(resolve_checkpoint(src))
+    d_old = int(ckpt["model_conf"]["feat_dim"])
+    opts = {**dict(ckpt.get("backbone_opts") or {}), "point_descriptor": str(point_descriptor)}
+    backbone = build_backbone(ckpt["backbone"], **opts)
+    d_new = int(backbone.dim)
+    sem = ckpt["model_conf"].get("semantic", {})
+    hidden = int(sem.get("hidden", 0) or 0) or max(int(sem.get("dim", 64)), d_old // 2)
+    conf = deep_merge(ckpt["model_conf"], {"feat_dim": d_new, "semantic": {"hidden": hidden}})
+    model = COG(conf)
+    model.load_state_dict(widen_feature_input(ckpt["model"], d_old, d_new))
+    meta = {**dict(ckpt.get("meta") or {}), "widened_from": str(src), "point_descriptor": str(point_descriptor)}
+    return save_checkpoint(out, model, backbone=ckpt["backbone"], backbone_opts=opts, meta=meta)

@@ -53,6 +53,7 @@ from cogpose.eval.wide import (
     synth_symmetries,
 )
 from cogpose.eval.runner import read_jsonl
+from cogpose.geometry.transforms import rotation_angle_deg
 from cogpose.io import open_append
 from cogpose.methods import get_method
 
@@ -109,6 +110,8 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
                 rot, pos = 180.0, float("inf")
             rec = {"id": p["id"], "bin": p["bin"], "rotation_deg": p["rotation_deg"], "rot_err_deg": rot,
                    "pos_err_mm": pos, "time_s": dt, "status": status, "obj_id": p["obj_id"], "score": score}  # fmt: skip
+            if np.isfinite(T).all():  # the relative rotation the method returned (no GT: what a flag may use)
+                rec["est_rotation_deg"] = float(rotation_angle_deg(torch.from_numpy(T[:3, :3])))
             if p.get("gt_overlap") is not None:
                 rec["gt_overlap"] = p["gt_overlap"]
             if hasattr(res, "ambiguous") and status == "ok":  # the flag and its evidence (cogpose.inference.ambiguity)

@@ -130,8 +130,14 @@ def describe_view_cache(
     files = sorted(src.glob("shard-*.pt"))
     if not files:
         raise InputError(f"view cache {src}: no shard-*.pt files")
-    first = torch.load(files[0], map_location="cpu", weights_only=False)
-    d_base = int(first["feats"].shape[-1])
+    d_base = None
+    for f in files:  # the feature width of the first file with views (a shard may hold none)
+        obj = torch.load(f, map_location="cpu", weights_only=False)
+        if len(obj["name"]):
+            d_base = int(obj["feats"].shape[-1])
+            break
+    if d_base is None:
+        raise InputError(f"view cache {src}: no views")
     if int(getattr(base, "dim", -1)) != d_base:
         raise InputError(f"base: a {getattr(base, 'dim', '?')}-d backbone, the cache {src} holds {d_base}-d features")
     # the same part scale as the backbone wrapper: one more part beside the base backbone's

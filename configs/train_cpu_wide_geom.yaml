@@ -28,3 +28,5 @@ train:
 # the network's plan barely moves (inlier share 0.46 / 0.34 at 90-120 / 120-180 deg vs 0.45 / 0.34) and the network
 # alone does not (0.110 vs 0.115 under 10 deg). The default pipeline, five yardstick draws pooled: 695 vs 681 of
 # 836 for the shipped cog_default (35 / 21, sign test p 0.081), 687 for the control; not shipped (docs/FEATURES.md).
+# Continued to 6000 steps beside the control (`--resume train.max_steps=6000`; state state/cpu_wide_geom/last.pt):
+# 689 vs 681 for cog_default (p 0.31), vs 675 for the control at 6000 steps (p 0.076): not better than step 3000.

@@ -30,3 +30,5 @@ train:
 # 836 for the shipped cog_default (35 / 21, sign test p 0.081), 687 for the control; not shipped (docs/FEATURES.md).
 # Continued to 6000 steps beside the control (`--resume train.max_steps=6000`; state state/cpu_wide_geom/last.pt):
 # 689 vs 681 for cog_default (p 0.31), vs 675 for the control at 6000 steps (p 0.076): not better than step 3000.
+# To continue it: mkdir -p runs/cpu_wide_geom/checkpoints && cp state/cpu_wide_geom/last.pt runs/cpu_wide_geom/checkpoints/
+#   && cogpose train --config configs/train_cpu_wide_geom.yaml --resume train.max_steps=N  (needs the described caches)

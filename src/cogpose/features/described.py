@@ -41,16 +41,11 @@ class PointDescribedBackbone(nn.Module):
         for p in self.descriptor.parameters():
             p.requires_grad_(False)
         base_parts = list(getattr(base, "parts", []) or [("base", int(base.dim))])
-        self.part_scale = self.scale_for(len(base_parts))
+        self.part_scale = 1.0 / math.sqrt(len(base_parts))  # one more of the base's equal-norm parts
         self.parts = base_parts + [("geom", int(descriptor.d_out))]
         self.dim = int(base.dim) + int(descriptor.d_out)
         self.source = str(source)
         self.name = f"{getattr(base, 'name', type(base).__name__)}+geom"
-
-    @staticmethod
-    def scale_for(n_base_parts: int) -> float:
-        """The factor of the descriptor's unit rows beside a backbone of ``n_base_parts`` equal-norm parts."""
-        return 1.0 / math.sqrt(max(1, int(n_base_parts)))
 
     def train(self, mode: bool = True) -> "PointDescribedBackbone":  # frozen: always eval mode
         return super().train(False)
@@ -64,10 +59,14 @@ class PointDescribedBackbone(nn.Module):
         if points.shape[:2] != uv.shape[:2]:
             raise InputError(f"points: expected [B, N, 3] with [B, N] = {tuple(uv.shape[:2])}, got {tuple(points.shape)}")
         f = self.base(images, uv)
-        with torch.no_grad():
-            app = f.float() if getattr(self.descriptor, "app", None) is not None else None
-            d = self.descriptor(points.float(), valid.bool(), app)
-        return torch.cat([f, (d * self.part_scale).to(f.dtype)], -1)
+        return torch.cat([f, self.describe(points, valid, f).to(f.dtype)], -1)
+
+    @torch.no_grad()
+    def describe(self, points: torch.Tensor, valid: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        """The appended columns ``[B, N, d_desc]`` for ``points [B, N, 3]`` (mm), ``valid [B, N]`` and the base
+        backbone's features ``feats [B, N, d_base]`` of the same points (read by a descriptor that fuses them)."""
+        app = feats.float() if getattr(self.descriptor, "app", None) is not None else None
+        return self.descriptor(points.float(), valid.bool(), app) * self.part_scale
 
 
 def build_point_described(base: nn.Module, path: str | Path | Mapping[str, Any]) -> PointDescribedBackbone:
@@ -118,7 +117,6 @@ def describe_view_cache(
     import json
 
     from cogpose.data.view_cache import _cache_meta, _missing_targets
-    from cogpose.features.point_descriptor import load_descriptor
     from cogpose.io import atomic_write_bytes
 
     src = Path(cache)
@@ -126,34 +124,23 @@ def describe_view_cache(
     if not mp.is_file():
         raise InputError(f"view cache {src}: no cache_meta.json (build it with `cogpose cache-views`)")
     meta = json.loads(mp.read_text())
-    desc = load_descriptor(descriptor)
     files = sorted(src.glob("shard-*.pt"))
     if not files:
         raise InputError(f"view cache {src}: no shard-*.pt files")
-    d_base = None
-    for f in files:  # the feature width of the first file with views (a shard may hold none)
-        obj = torch.load(f, map_location="cpu", weights_only=False)
-        if len(obj["name"]):
-            d_base = int(obj["feats"].shape[-1])
-            break
-    if d_base is None:
-        raise InputError(f"view cache {src}: no views")
-    if int(getattr(base, "dim", -1)) != d_base:
-        raise InputError(f"base: a {getattr(base, 'dim', '?')}-d backbone, the cache {src} holds {d_base}-d features")
-    # the same part scale as the backbone wrapper: one more part beside the base backbone's
-    scale = PointDescribedBackbone.scale_for(len(getattr(base, "parts", []) or [0]))
+    described = build_point_described(base, descriptor)  # the columns the estimator's backbone appends
+    d_base = int(base.dim)
     out = Path(out) if out is not None else src.parent / f"{src.name}+geom"
     _cache_meta(out, {**meta, "backbone": f"{meta['backbone']}+geom", "point_descriptor": str(descriptor),
                       "d_base": d_base})  # fmt: skip
     for f, target in _missing_targets([(f, out / f.name) for f in files], f"describe {src.parent.name}", "file", progress):
         obj = torch.load(f, map_location="cpu", weights_only=False)
-        parts = []
-        with torch.no_grad():
-            for i in range(0, len(obj["name"]), batch_size):
-                pts, val = obj["points"][i : i + batch_size].float(), obj["valid"][i : i + batch_size]
-                app = obj["feats"][i : i + batch_size].float() if getattr(desc, "app", None) is not None else None
-                parts.append((desc(pts, val, app) * scale).to(torch.float16))
-        d = torch.cat(parts) if parts else torch.zeros(0, obj["feats"].shape[1], desc.d_out, dtype=torch.float16)
+        if len(obj["name"]) and obj["feats"].shape[-1] != d_base:
+            raise InputError(f"base: a {d_base}-d backbone, the cache file {f} holds {obj['feats'].shape[-1]}-d features")
+        parts = [described.describe(obj["points"][i : i + batch_size], obj["valid"][i : i + batch_size],
+                                    obj["feats"][i : i + batch_size]).to(torch.float16)
+                 for i in range(0, len(obj["name"]), batch_size)]  # fmt: skip
+        d = torch.cat(parts) if parts else torch.zeros(0, obj["feats"].shape[1], described.dim - d_base,
+                                                       dtype=torch.float16)  # fmt: skip
         obj["feats"] = torch.cat([obj["feats"], d], -1)
         buf = io.BytesIO()
         torch.save(obj, buf)

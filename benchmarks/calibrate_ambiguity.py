@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import argparse
 import itertools
-from pathlib import Path
 
-from cogpose.eval.runner import read_jsonl
+from cogpose.errors import InputError
+from cogpose.eval.runner import read_records
 from cogpose.eval.wide import overlap_summary
 from cogpose.inference.ambiguity import assess
 from cogpose.inference.post import PostConfig
@@ -54,13 +54,11 @@ def main() -> None:
                          "when a measured one is more than --tol off (the README's numbers)")
     ap.add_argument("--tol", type=float, default=0.05)
     args = ap.parse_args()
-    recs = []
-    for path in args.records:
-        if not Path(path).is_file():
-            raise SystemExit(f"{path}: no such records file (bench_wide.py writes OUT/records/<method>.jsonl)")
-        # the journal reader: a torn last line (a bench_wide.py run killed mid-write) is left out
-        recs += [r for r in read_jsonl(path)
-                 if not r["id"].startswith("ycbv:") and r.get("ambiguity") and r.get("gt_overlap") is not None]
+    try:  # a missing file: a one-line error; a torn last line (a killed bench_wide.py run) is left out
+        recs = [r for r in read_records(args.records)
+                if not r["id"].startswith("ycbv:") and r.get("ambiguity") and r.get("gt_overlap") is not None]
+    except InputError as exc:
+        raise SystemExit(str(exc)) from None
     if not recs:
         raise SystemExit(f"{args.records}: no synthetic records with gt_overlap and ambiguity evidence")
     best = None

@@ -15,21 +15,19 @@ records (another draw) are then scored with it, never used to choose.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from cogpose.eval.runner import read_jsonl
+from cogpose.errors import InputError
+from cogpose.eval.runner import read_records
 
 GRID = [round(0.20 + 0.02 * i, 2) for i in range(31)]  # 0.20 .. 0.80
 
 
 def load(paths: list[str]) -> list[dict]:
     """Records with a recorded first stage (synthetic pairs only: ``ycbv:`` ids are a check, not a target)."""
-    recs = []
-    for p in paths:
-        if not Path(p).is_file():
-            raise SystemExit(f"{p}: no such records file (bench_wide.py writes OUT/records/<method>.jsonl)")
-        # the journal reader: a torn last line (a bench_wide.py run killed mid-write) is left out
-        recs += [r for r in read_jsonl(p) if r.get("plan_stage") and not str(r["id"]).startswith("ycbv:")]
+    try:  # a missing file: a one-line error; a torn last line (a killed bench_wide.py run) is left out
+        recs = [r for r in read_records(paths) if r.get("plan_stage") and not str(r["id"]).startswith("ycbv:")]
+    except InputError as exc:
+        raise SystemExit(str(exc)) from None
     if not recs:
         raise SystemExit(f"{paths}: no records with 'plan_stage' (run bench_wide.py with cog:post.early_exit=2)")
     return recs

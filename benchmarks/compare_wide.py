@@ -20,17 +20,14 @@ import argparse
 from pathlib import Path
 
 from cogpose.errors import InputError
-from cogpose.eval.runner import read_jsonl
+from cogpose.eval.runner import read_records as _read_records
 from cogpose.eval.wide import paired_comparison, pool_records
 
 
 def read_records(path: str | Path) -> list[dict]:
     """One records file (:func:`cogpose.eval.runner.read_jsonl`: a torn last line of a killed run is ignored)."""
-    p = Path(path)
-    if not p.is_file():
-        raise SystemExit(f"{p}: no such records file (bench_wide.py writes OUT/records/<method>.jsonl)")
     try:
-        return read_jsonl(p)
+        return _read_records(path)
     except InputError as exc:
         raise SystemExit(str(exc)) from None
 

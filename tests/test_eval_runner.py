@@ -461,3 +461,15 @@ def test_match_inlier_share_counts_right_matches_among_points_with_a_partner():
     assert match_inlier_share(pq, pr[:0], np.zeros((0, 2), int), T, 1.0) == (0.0, 0)
     with pytest.raises(InputError, match="out of range"):
         match_inlier_share(pq, pr, np.array([[0, 500]]), T, 1.0)
+
+
+def test_read_records_pools_files_names_a_missing_one_and_skips_a_torn_tail(tmp_path):
+    from cogpose.errors import InputError
+
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    a.write_text('{"id": 1}\n{"id": 2}\n')
+    b.write_text('{"id": 3}\n{"id": 4, "tor')  # a run killed mid-write
+    assert [r["id"] for r in runner.read_records([a, b])] == [1, 2, 3]
+    assert [r["id"] for r in runner.read_records(str(a))] == [1, 2]
+    with pytest.raises(InputError, match=r"nope\.jsonl: no such records file \(bench_wide\.py"):
+        runner.read_records([a, tmp_path / "nope.jsonl"])

@@ -60,13 +60,9 @@ def run(args: argparse.Namespace) -> int:
     if args.analysis == "confidence" and args.records:
         from cogpose.eval.wide import plot_score_calibration, score_calibration
 
-        from cogpose.errors import InputError
-        from cogpose.eval.runner import read_jsonl
+        from cogpose.eval.runner import read_records
 
-        missing = [f for f in args.records if not Path(f).is_file()]
-        if missing:
-            raise InputError(f"--records: no such file: {', '.join(map(str, missing))}")
-        recs = [r for f in args.records for r in read_jsonl(f)]  # a torn last line (a killed run) is left out
+        recs = read_records(args.records)  # a missing file is an error; a torn last line (a killed run) is left out
         cal = score_calibration(recs, n_bins=args.bins)
         png = plot_score_calibration(cal, args.out)
         Path(png).with_suffix(".json").write_text(json.dumps(cal, indent=2) + "\n", encoding="utf-8")

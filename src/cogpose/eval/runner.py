@@ -119,6 +119,20 @@ def read_jsonl(path: str | Path) -> list[dict]:
     return out
 
 
+#: what writes the records files that :func:`read_records` reads (named in its error)
+RECORDS_HINT = "bench_wide.py writes OUT/records/<method>.jsonl"
+
+
+def read_records(paths: str | Path | list[str | Path], hint: str = RECORDS_HINT) -> list[dict]:
+    """The records of one or more JSON-lines files, in order (:func:`read_jsonl` each: a torn last line of a
+    killed run is left out). A missing file is an :class:`InputError` that names it (``hint``: what writes them)."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    missing = [str(p) for p in paths if not Path(p).is_file()]
+    if missing:
+        raise InputError(f"{', '.join(missing)}: no such records file ({hint})")
+    return [r for p in paths for r in read_jsonl(p)]
+
+
 def read_journal(out_dir: str | Path) -> dict[str, dict]:
     """``{pair key: record}`` of the pairs finished in ``out_dir`` (last record wins)."""
     return {r["key"]: r for r in read_jsonl(Path(out_dir) / JOURNAL) if "key" in r}

@@ -313,3 +313,60 @@ def test_described_cache_is_what_the_described_backbone_computes(shards, cache, 
         "train.val_pairs=2", "train.val_batch_size=2", f"run.dir={tmp_path / 'run'}",
     ])  # fmt: skip
     assert train(cfg, tmp_path / "run")["step"] == 2
+
+
+def test_descriptor_trained_with_the_network_from_the_base_cache(shards, cache, xfeat, tmp_path):
+    """`train.tune_descriptor`: a run reads the *base* cache, describes each view from its stored points every
+    step (the same columns as the described cache, whichever subset a step draws), trains the descriptor through
+    the network's losses, keeps its weights in the training checkpoints (resume) and exports them."""
+    from cogpose.data.view_cache import CachedPairDataset, load_view_cache
+    from cogpose.features.described import append_described, build_point_described, describe_view_cache
+    from cogpose.features.point_descriptor import PointDescriptor, descriptor_payload, save_descriptor
+    from cogpose.inference.checkpoint import load_checkpoint
+    from cogpose.train.checkpoint import load_training_checkpoint
+    from cogpose.train.trainer import load_run_config, train
+
+    torch.manual_seed(1)
+    weights = save_descriptor(PointDescriptor({"d_in": 0, "width": 8, "d_out": 6}), tmp_path / "desc.pt")
+    described = describe_view_cache(cache, weights, xfeat, out=tmp_path / "cache_d", progress=False)
+    wrapped = build_point_described(xfeat, weights)
+    # live columns of the base cache's samples == the described cache's samples (same pairs and subsets)
+    kw = dict(n_fine=96, n_coarse=16, pairs_per_epoch=3, seed=3)
+    live = CachedPairDataset(load_view_cache(cache), stored_points=True, **kw)
+    ref = CachedPairDataset(load_view_cache(described), **kw)
+    gen_a, gen_b = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    pairs = [live.draw(np.random.default_rng(0), 0) for _ in range(2)]
+    a, b = live.samples(pairs, gen_a), ref.samples(pairs, gen_b)
+    batch = {k: torch.stack([s[k] for s in a]) for k in a[0]}
+    assert batch["q_feats"].shape[-1] == 192 and batch["q_sel"].shape == (2, 96)
+    with torch.no_grad():
+        append_described(batch, wrapped)
+    torch.testing.assert_close(batch["q_feats"], torch.stack([s["q_feats"] for s in b]), atol=2e-3, rtol=0)
+    torch.testing.assert_close(batch["r_feats"], torch.stack([s["r_feats"] for s in b]), atol=2e-3, rtol=0)
+
+    repo = Path(__file__).resolve().parents[1]
+    run = tmp_path / "run"
+    over = [
+        f"data.train=[{cache}]", f"data.val=[{cache}]", "data.num_workers=0",
+        "data.cache={enabled: true, pairs_per_epoch: 4, val_pairs: 2}", f"backbone={{name: xfeat_mnv2, point_descriptor: {weights}}}",
+        "data.reader={n_fine: 96, n_coarse: 16}", "model.hidden_dim=16", "model.embedding.dim=16",
+        "model.local_k=8", "model.coarse.num_blocks=1", "model.fine.num_blocks=1", "model.semantic.dim=8",
+        "train.threads=1", "train.batch_size=2", "train.progress=false", "train.val_every=2", "train.lr=1e-2",
+        "train.val_pairs=2", "train.val_batch_size=2", f"run.dir={run}", "train.tune_descriptor=true",
+        "train.ckpt_every=1", f"export.path={tmp_path / 'cog_tuned.pt'}",
+    ]  # fmt: skip
+    assert train(load_run_config(repo / "configs" / "train_cpu_small.yaml", over + ["train.max_steps=2"]), run)["step"] == 2
+    state = load_training_checkpoint(run / "checkpoints" / "last.pt")
+    start = descriptor_payload(weights)["model"]
+    moved = [k for k, v in state["descriptor"]["model"].items() if not torch.equal(v, start[k])]
+    assert moved, "the descriptor's weights did not move"
+    out = train(load_run_config(repo / "configs" / "train_cpu_small.yaml", over + ["train.max_steps=3"]), run, resume=True)
+    assert out["step"] == 3
+    state3 = load_training_checkpoint(run / "checkpoints" / "last.pt")
+    exported = load_checkpoint(tmp_path / "cog_tuned.pt")
+    emb = exported["backbone_opts"]["point_descriptor"]["model"]
+    assert all(torch.equal(emb[k], v) for k, v in state3["descriptor"]["model"].items())
+    assert any(not torch.equal(emb[k], v) for k, v in state["descriptor"]["model"].items())
+    with pytest.raises(InputError, match="no point descriptor"):
+        train(load_run_config(repo / "configs" / "train_cpu_small.yaml", [o for o in over if not o.startswith("backbone=")]
+                              + ["train.max_steps=1", f"run.dir={tmp_path / 'run2'}"]), tmp_path / "run2")  # fmt: skip

@@ -364,6 +364,11 @@ class CachedPairDataset(IterableDataset):
         max_index_gap: with ``ignore_poses``, > 0 pairs only views at most this many places apart in the
             object's view order (the capture order: sorted view folder names, or the image order of shards),
             the label-free prior of a video: nearby frames see the object from nearby viewpoints. 0: any two.
+        stored_points: each sample also carries its views' stored points, of which its ``n_fine`` are a random
+            subset: ``{s}_stored_points [n_store, 3]`` (mm), ``{s}_stored_valid [n_store]`` and ``{s}_sel [n_fine]``
+            (the subset's indices into them), for a point descriptor that describes a view from all its stored
+            points, as the estimator's does from its 1024 (:func:`cogpose.features.described.append_described`).
+            The pairs and subsets drawn are the same as without it.
         targets: with ``ignore_poses``, label-free pose targets (:class:`cogpose.data.pose_targets.PoseGraphTargets`,
             or its file, e.g. from :mod:`cogpose.train.pose_graph`): only their pairs are drawn, by the bins of the *target's* rotation (``bin_weights``,
             ``curriculum`` act on those: no GT read), and each sample carries its target as ``T_q_r``
@@ -388,8 +393,10 @@ class CachedPairDataset(IterableDataset):
         ignore_poses: bool = False,
         max_index_gap: int = 0,
         targets: Any = None,
+        stored_points: bool = False,
     ):
         super().__init__()
+        self.stored_points = bool(stored_points)
         self.data = cache if isinstance(cache, dict) else load_view_cache(cache)
         if n_coarse > n_fine or n_coarse < 1:
             raise InputError(f"n_coarse: must be in [1, n_fine={n_fine}], got {n_coarse}")
@@ -486,8 +493,8 @@ class CachedPairDataset(IterableDataset):
             return (int(a), int(b)) if rng.random() < 0.5 else (int(b), int(a))
         raise InputError(f"view cache: no pair under {max_deg} deg")
 
-    def _points(self, i: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """A fresh random subset of ``n_fine`` of view ``i``'s stored points: (points, valid, feats)."""
+    def _points(self, i: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A fresh random subset of ``n_fine`` of view ``i``'s stored points: (points, valid, feats, indices)."""
         d = self.data
         nv = int(d["valid"][i].sum())
         # the stored sample puts the valid points first (padding repeats them at the end)
@@ -497,7 +504,7 @@ class CachedPairDataset(IterableDataset):
         else:
             sel = torch.cat([torch.randperm(nv, generator=gen), torch.randint(nv, (self.n_fine - nv,), generator=gen)])
             v = torch.arange(self.n_fine) < nv
-        return d["points"][i][sel], v, d["feats"][i][sel].float()
+        return d["points"][i][sel], v, d["feats"][i][sel].float(), sel
 
     def samples(self, pairs: Sequence[tuple[int, int]], gen: torch.Generator) -> list[dict]:
         """Pair dicts for ``[(query view, reference view), ...]``; one batched FPS call for all of them."""
@@ -512,8 +519,12 @@ class CachedPairDataset(IterableDataset):
         for k, (q, r) in enumerate(pairs):
             o: dict[str, Any] = {}
             for s, j in (("q", 2 * k), ("r", 2 * k + 1)):
-                o[f"{s}_points"], o[f"{s}_valid"], o[f"{s}_feats"] = parts[j]
+                o[f"{s}_points"], o[f"{s}_valid"], o[f"{s}_feats"], sel = parts[j]
                 o[f"{s}_coarse_idx"] = fps[j]
+                if self.stored_points:
+                    i = q if s == "q" else r
+                    o[f"{s}_stored_points"], o[f"{s}_stored_valid"] = d["points"][i], d["valid"][i]
+                    o[f"{s}_sel"] = sel
             if self.targets is not None:
                 o["T_q_r"] = self.targets[(int(q), int(r))].float()
             elif not self.ignore_poses:

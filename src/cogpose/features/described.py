@@ -27,7 +27,7 @@ from torch import nn
 
 from cogpose.errors import InputError
 
-__all__ = ["PointDescribedBackbone", "build_point_described", "describe_view_cache", "widen_feature_input"]
+__all__ = ["PointDescribedBackbone", "append_described", "build_point_described", "describe_view_cache", "widen_feature_input"]
 
 
 class PointDescribedBackbone(nn.Module):
@@ -62,11 +62,52 @@ class PointDescribedBackbone(nn.Module):
         return torch.cat([f, self.describe(points, valid, f).to(f.dtype)], -1)
 
     @torch.no_grad()
-    def describe(self, points: torch.Tensor, valid: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+    def describe(self, points: torch.Tensor, valid: torch.Tensor, feats: torch.Tensor | None) -> torch.Tensor:
         """The appended columns ``[B, N, d_desc]`` for ``points [B, N, 3]`` (mm), ``valid [B, N]`` and the base
         backbone's features ``feats [B, N, d_base]`` of the same points (read by a descriptor that fuses them)."""
-        app = feats.float() if getattr(self.descriptor, "app", None) is not None else None
+        return self.columns(points, valid, feats)
+
+    def columns(self, points: torch.Tensor, valid: torch.Tensor, feats: torch.Tensor | None) -> torch.Tensor:
+        """:meth:`describe` with gradients to the descriptor's weights where they require them (a descriptor
+        trained with the network: ``train.tune_descriptor``)."""
+        app = feats.float() if self.fuses else None
         return self.descriptor(points.float(), valid.bool(), app) * self.part_scale
+
+    @property
+    def fuses(self) -> bool:
+        """Whether the descriptor reads the base backbone's features of its points (``d_in > 0``)."""
+        return getattr(self.descriptor, "app", None) is not None
+
+
+def append_described(batch: dict[str, Any], backbone: PointDescribedBackbone, sides: tuple[str, ...] = ("q", "r")) -> dict[str, Any]:
+    """Complete a training batch read from a view cache of the *base* backbone: ``{s}_feats [B, N, d_base]`` gets
+    the descriptor's columns appended (``[B, N, d_base + d_desc]``), computed from each view's stored points
+    ``{s}_stored_points [B, S, 3]`` / ``{s}_stored_valid [B, S]`` and taken at the sample's subset ``{s}_sel [B, N]``
+    (the view cache's ``stored_points``), so that a view is described from the same points whichever subset a
+    step draws, as the estimator describes its 1024. Gradients reach the descriptor when it requires them.
+
+    Sides whose features already have the full width (a described cache) are left as they are.
+    """
+    d_base = int(backbone.dim) - int(backbone.descriptor.d_out)
+    for s in sides:
+        feats = batch[f"{s}_feats"]
+        if feats.shape[-1] == backbone.dim:
+            continue
+        if feats.shape[-1] != d_base:
+            raise InputError(f"{s}_feats: {feats.shape[-1]}-d, backbone {backbone.name} gives {d_base} (base) "
+                             f"or {backbone.dim} (described) columns")  # fmt: skip
+        if f"{s}_stored_points" not in batch:
+            raise InputError(f"{s}_feats: the base backbone's {d_base} columns without the view's stored points to "
+                             f"describe (set data.cache.stored_points: true, or read a described cache)")  # fmt: skip
+        if backbone.fuses:
+            raise InputError(f"backbone {backbone.name}: its descriptor fuses the base features, which a view cache "
+                             "keeps only at the drawn subset; describe the cache instead (`cogpose cache-views "
+                             "--point-descriptor`)")  # fmt: skip
+        cols = backbone.columns(batch[f"{s}_stored_points"], batch[f"{s}_stored_valid"].bool(), None)
+        sel = batch[f"{s}_sel"].long()
+        cols = torch.gather(cols, 1, sel[..., None].expand(-1, -1, cols.shape[-1]))
+        batch[f"{s}_feats"] = torch.cat([feats.float(), cols.to(torch.float32)], -1)
+    return batch
 
 
 def build_point_described(base: nn.Module, path: str | Path | Mapping[str, Any]) -> PointDescribedBackbone:

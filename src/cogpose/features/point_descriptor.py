@@ -40,7 +40,7 @@ from torch import nn
 
 from cogpose.errors import CheckpointError, InputError
 
-__all__ = ["PointDescriptor", "default_conf", "edge_ppf", "knn_dilated", "nearest", "dilated", "pca_normals", "save_descriptor", "load_descriptor", "descriptor_payload"]
+__all__ = ["PointDescriptor", "default_conf", "edge_ppf", "knn_dilated", "nearest", "dilated", "pca_normals", "save_descriptor", "load_descriptor", "descriptor_payload", "descriptor_dict"]
 
 default_conf: dict[str, Any] = {
     "d_in": 192,  # width of the backbone feature fused at the input (0: geometry only)
@@ -210,9 +210,15 @@ def save_descriptor(model: PointDescriptor, path: str | Path, meta: Mapping[str,
     from cogpose.io import atomic_write_bytes
 
     buf = io.BytesIO()
-    torch.save({"format": DESCRIPTOR_FORMAT, "conf": model.conf, "model": model.state_dict(),
-                "meta": dict(meta or {})}, buf)  # fmt: skip
+    torch.save(descriptor_dict(model, meta), buf)
     return atomic_write_bytes(buf.getvalue(), path)
+
+
+def descriptor_dict(model: PointDescriptor, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The ``{"format", "conf", "model", "meta"}`` dict of ``model``'s current weights (what
+    :func:`save_descriptor` writes, and estimator checkpoints embed); tensors detached, on the CPU."""
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    return {"format": DESCRIPTOR_FORMAT, "conf": copy.deepcopy(model.conf), "model": state, "meta": dict(meta or {})}
 
 
 def descriptor_payload(source: str | Path | Mapping[str, Any], map_location: str | torch.device = "cpu") -> dict:

@@ -208,4 +208,7 @@ def export_for_inference(
     backbone = cfg.get("backbone")
     opts = dict(backbone) if isinstance(backbone, Mapping) else {"name": backbone}
     name = opts.pop("name", None)
+    if state.get("descriptor") is not None:  # a descriptor trained with the network: its weights, not the file's
+        opts["point_descriptor"] = state["descriptor"]
+        meta["descriptor_tuned"] = True
     return save_checkpoint(Path(out_path), model, backbone=name, backbone_opts=opts, meta=meta)

@@ -254,6 +254,7 @@ class PairStream:
             ignore_poses=bool(c.get("ignore_poses", False)) and train,
             max_index_gap=int(c.get("max_index_gap", 0) or 0) if train and c.get("ignore_poses") else 0,
             targets=(c.get("pose_graph") or None) if train and c.get("ignore_poses") else None,
+            stored_points=bool(c.get("stored_points", False)),
         )
         return ds
 

@@ -94,6 +94,19 @@ def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
     return out / dist.get_world_size()
 
 
+def average_gradients(params: list[torch.Tensor]) -> None:
+    """Average the ``.grad`` of ``params`` over all ranks in place, in one flat all-reduce (for parameters
+    outside the DDP module, e.g. a descriptor trained with the network); a no-op in a single process."""
+    if not (dist.is_available() and dist.is_initialized()) or not params:
+        return
+    grads = [p.grad for p in params]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+    flat /= dist.get_world_size()
+    for g, part in zip(grads, flat.split([g.numel() for g in grads])):
+        g.copy_(part.view_as(g))
+
+
 def all_gather_object(obj: Any) -> list[Any]:
     """Every rank's ``obj`` as a list indexed by rank (``[obj]`` in a single process)."""
     if not (dist.is_available() and dist.is_initialized()):

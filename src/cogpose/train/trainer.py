@@ -86,6 +86,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
             # `python -m cogpose.train.pose_graph`): only their pairs, binned by the targets' own rotation, with
             # the target as T_q_r; "" = none
             "pose_graph": "",
+            # each sample also carries its views' stored points (CachedPairDataset.stored_points): what a point
+            # descriptor read from the base backbone's cache describes; set by train.tune_descriptor
+            "stored_points": False,
         },
     },
     "backbone": {"name": "xfeat_mnv2"},  # cogpose.features.build_backbone(name, **rest)
@@ -134,6 +137,14 @@ TRAIN_DEFAULTS: dict[str, Any] = {
         # parameter-name prefixes to train (e.g. [coarse.conf_head, fine.conf_head] to adapt only the confidence
         # heads); every other model parameter is frozen. Empty: train everything.
         "trainable": [],
+        # train a point-described backbone's descriptor (backbone.point_descriptor, a geometry-only one) together
+        # with the network, through the network's own losses, instead of keeping the weights it was trained with
+        # alone (InfoNCE, cogpose.train.descriptor). Reads the base backbone's view cache (data.train, e.g.
+        # cache_xfeat_mnv2) and describes each view from its stored points every step; data.cache.stored_points
+        # is then set. The descriptor's weights are saved in the training checkpoints and go into the exported
+        # estimator checkpoint; an init_from checkpoint that embeds a descriptor starts it from those weights.
+        "tune_descriptor": False,
+        "descriptor_lr_scale": 1.0,  # the descriptor's lr = train.lr x this
         # a planned stop: end (with a checkpoint, resumable, as a stop request would) once this step is reached,
         # while the lr schedule still runs over max_steps (0 = off). Reproduces a run that was stopped early.
         "stop_at": 0,
@@ -282,8 +293,15 @@ def freeze_except(model: torch.nn.Module, prefixes: list[str] | tuple[str, ...])
         p.requires_grad_(any(name.startswith(pre) for pre in prefixes))
 
 
-def make_optimizer(model: torch.nn.Module, tcfg: Mapping[str, Any]) -> torch.optim.Optimizer:
-    params = [p for p in model.parameters() if p.requires_grad]
+def make_optimizer(model: torch.nn.Module, tcfg: Mapping[str, Any],
+                   extra: list[torch.nn.Parameter] | tuple[torch.nn.Parameter, ...] = (),
+                   extra_lr_scale: float = 1.0) -> torch.optim.Optimizer:
+    """Adam / AdamW over ``model``'s trainable parameters and, as a second group at ``lr x extra_lr_scale``, the
+    parameters ``extra`` (a descriptor trained with the network). Each group holds its ``lr_scale``."""
+    params: Any = [p for p in model.parameters() if p.requires_grad]
+    if extra:
+        params = [{"params": params, "lr_scale": 1.0},
+                  {"params": list(extra), "lr": float(tcfg["lr"]) * float(extra_lr_scale), "lr_scale": float(extra_lr_scale)}]  # fmt: skip
     kind = str(tcfg["optimizer"]).lower()
     kw = dict(lr=float(tcfg["lr"]), betas=tuple(float(b) for b in tcfg["betas"]), eps=float(tcfg["eps"]),
               weight_decay=float(tcfg["weight_decay"]))
@@ -350,6 +368,7 @@ class Trainer:
         np.random.seed(stream_seed(seed, -3, self.dist.rank) % (2**32))
 
         self.backbone = build_backbone(self.cfg["backbone"], self.device)
+        self._desc_params = self._tunable_descriptor()
         self._check_feature_dim()
         model = build_model(self.cfg["model"], self.device)
         if t.get("init_from") and not self.resume:
@@ -373,7 +392,7 @@ class Trainer:
             )  # fmt: skip
             self._pseudo_min = float(pp["min_score"])
             self._pseudo_max_angle = float(pp["max_angle_deg"])
-        self.optimizer = make_optimizer(model, t)
+        self.optimizer = make_optimizer(model, t, self._desc_params, float(t["descriptor_lr_scale"]))
         self.stream = PairStream(
             self.cfg["data"], "train", self.micro_bs, self.dist.rank, world, seed,
             pin_memory=self.device.type == "cuda", backbone_name=bname,
@@ -423,6 +442,25 @@ class Trainer:
             except ImportError:  # pragma: no cover - yaml is in the data extra
                 pass
 
+    def _tunable_descriptor(self) -> list[torch.nn.Parameter]:
+        """``train.tune_descriptor``: the backbone's descriptor parameters, made trainable (else ``[]``)."""
+        if not self.tcfg.get("tune_descriptor"):
+            return []
+        desc = getattr(self.backbone, "descriptor", None)
+        if desc is None or not getattr(self.backbone, "needs_points", False):
+            raise InputError("train.tune_descriptor: the backbone has no point descriptor (set backbone.point_descriptor)")
+        if getattr(self.backbone, "fuses", False):
+            raise InputError("train.tune_descriptor: only a geometry-only descriptor (d_in 0) can be trained with the "
+                             "network: a fused one reads base features the view cache keeps only at the drawn points")
+        cache = self.cfg["data"].setdefault("cache", {})
+        if not cache.get("enabled"):
+            raise InputError("train.tune_descriptor: needs the view cache (data.cache.enabled: true)")
+        cache["stored_points"] = True
+        params = list(desc.parameters())
+        for p in params:
+            p.requires_grad_(True)
+        return params
+
     def _init_from(self, model: torch.nn.Module, path: str) -> None:
         """``train.init_from``: a checkpoint path or the name of a known one (``cog_ship45``: checkpoints/ of a
         checkout, :func:`~cogpose.inference.checkpoint.resolve_checkpoint`)."""
@@ -436,6 +474,15 @@ class Trainer:
         if ckpt["backbone"] != self.cfg["backbone"].get("name"):
             raise InputError(f"train.init_from: '{path}' was trained with backbone '{ckpt['backbone']}', "
                              f"the run uses '{self.cfg['backbone'].get('name')}'")
+        embedded = (ckpt.get("backbone_opts") or {}).get("point_descriptor")
+        if self._desc_params and isinstance(embedded, Mapping):  # the descriptor the network was trained with
+            from cogpose.features.point_descriptor import descriptor_payload
+
+            try:
+                self.backbone.descriptor.load_state_dict(descriptor_payload(embedded)["model"])
+            except RuntimeError as exc:
+                raise InputError(f"train.init_from: '{path}': its descriptor does not fit backbone.point_descriptor "
+                                 f"({exc})") from exc
 
     def _check_feature_dim(self) -> None:
         """Make the model's feature input width agree with the backbone's ``.dim``."""
@@ -479,7 +526,15 @@ class Trainer:
             self.model.load_state_dict(state["model"])
         except RuntimeError as exc:
             raise CheckpointError(f"checkpoint '{path}': model weights do not fit this config ({exc})") from exc
-        self.optimizer.load_state_dict(state["optimizer"])
+        if self._desc_params:
+            if state.get("descriptor") is None:
+                raise CheckpointError(f"checkpoint '{path}': no descriptor weights, but train.tune_descriptor is on")
+            self.backbone.descriptor.load_state_dict(state["descriptor"]["model"])
+        try:
+            self.optimizer.load_state_dict(state["optimizer"])
+        except ValueError as exc:
+            raise CheckpointError(f"checkpoint '{path}': its optimiser state does not fit this run's parameter "
+                                  f"groups (train.tune_descriptor changed?): {exc}") from exc
         if state.get("scheduler") is not None:
             sched = dict(state["scheduler"])
             # the schedule follows the (possibly edited) config, not the pickled one
@@ -508,7 +563,7 @@ class Trainer:
                 )
         # the lr of the restored step under the current schedule
         last = self.scheduler.last_epoch
-        self.scheduler.base_lrs = [float(self.tcfg["lr"]) for _ in self.optimizer.param_groups]
+        self.scheduler.base_lrs = [float(self.tcfg["lr"]) * float(g.get("lr_scale", 1.0)) for g in self.optimizer.param_groups]
         lrs = [base * self.schedule(last) for base in self.scheduler.base_lrs]
         for g, lr in zip(self.optimizer.param_groups, lrs):
             g["lr"] = lr
@@ -538,6 +593,10 @@ class Trainer:
                 "nonfinite_total": self.nonfinite_total,
                 "config": self.cfg,
             }
+            if self._desc_params:
+                from cogpose.features.point_descriptor import descriptor_dict
+
+                state["descriptor"] = descriptor_dict(self.backbone.descriptor, {"tuned_to_step": self.step})
             path = save_training_checkpoint(
                 self.run_dir / "checkpoints", state, int(self.tcfg["keep_last"]), int(self.tcfg["keep_every"])
             )
@@ -565,6 +624,10 @@ class Trainer:
         from cogpose.losses import compute_losses
 
         with autocast_context(self.device, self.precision):
+            if self._desc_params:  # the descriptor's columns with gradients (add_features then leaves them)
+                from cogpose.features.described import append_described
+
+                append_described(batch, self.backbone)
             add_features(batch, self.backbone)
             out = self.ddp(batch)
             loss_batch, pseudo_terms = (batch, {}) if self._pseudo is None else self._pseudo_batch(out, batch)
@@ -714,6 +777,10 @@ class Trainer:
         Raises FloatingPointError after more than ``train.max_nonfinite`` consecutive non-finite steps."""
         self.scaler.unscale_(self.optimizer)
         params = [p for p in self.model.parameters() if p.grad is not None]
+        desc = [p for p in self._desc_params if p.grad is not None]
+        if desc and self.dist.distributed:  # outside DDP: average its gradients over the ranks here
+            D.average_gradients(desc)
+        params += desc
         if grad_clip > 0:
             gnorm = torch.nn.utils.clip_grad_norm_(params, grad_clip, error_if_nonfinite=False)
         else:

@@ -111,12 +111,19 @@ def add_features(batch: dict[str, Any], backbone: torch.nn.Module | None, sides:
     """Compute ``{s}_feats [B,N,d_f]`` from ``{s}_image [B,S,S,3]`` uint8 + ``{s}_uv [B,N,2]`` with the frozen backbone.
 
     Runs under ``no_grad`` (the backbone is frozen, paper Sec. 3.1); features are returned as float32. Sides
-    whose features are already in the batch (pairs read from a view cache) are left as they are.
+    whose features are already in the batch (pairs read from a view cache) are left as they are, but for a
+    point-described backbone reading its base backbone's cache: the descriptor's columns are appended
+    (:func:`cogpose.features.described.append_described`).
     """
     if backbone is None:
         return batch
     for s in sides:
         if f"{s}_feats" in batch and f"{s}_image" not in batch:
+            if getattr(backbone, "needs_points", False) and batch[f"{s}_feats"].shape[-1] != int(backbone.dim):
+                from cogpose.features.described import append_described
+
+                with torch.no_grad():
+                    append_described(batch, backbone, (s,))
             continue
         img, uv = batch[f"{s}_image"], batch[f"{s}_uv"]
         feats = backbone_features(backbone, img, uv, batch.get(f"{s}_points"), batch.get(f"{s}_valid"))

@@ -367,6 +367,13 @@ def test_descriptor_trained_with_the_network_from_the_base_cache(shards, cache, 
     emb = exported["backbone_opts"]["point_descriptor"]["model"]
     assert all(torch.equal(emb[k], v) for k, v in state3["descriptor"]["model"].items())
     assert any(not torch.equal(emb[k], v) for k, v in state["descriptor"]["model"].items())
+    # a run started from the exported network starts from its descriptor, not from the weights file's
+    run3 = tmp_path / "run3"
+    train(load_run_config(repo / "configs" / "train_cpu_small.yaml", over + [
+        "train.max_steps=1", "train.lr=0.0", f"run.dir={run3}", f"train.init_from={tmp_path / 'cog_tuned.pt'}",
+        f"export.path={tmp_path / 'cog_3.pt'}"]), run3)  # fmt: skip
+    kept = load_training_checkpoint(run3 / "checkpoints" / "last.pt")["descriptor"]["model"]
+    assert all(torch.equal(kept[k], v) for k, v in emb.items())
     with pytest.raises(InputError, match="no point descriptor"):
         train(load_run_config(repo / "configs" / "train_cpu_small.yaml", [o for o in over if not o.startswith("backbone=")]
                               + ["train.max_steps=1", f"run.dir={tmp_path / 'run2'}"]), tmp_path / "run2")  # fmt: skip

@@ -33,6 +33,8 @@ def _worker(rank: int, world: int, port: int, cfg: dict, out_dir: str) -> None:
     torch.save(
         {
             "state": {k: v.detach().cpu().clone() for k, v in trainer.model.state_dict().items()},
+            # a point descriptor trained with the network (train.tune_descriptor) lives outside the DDP module
+            "descriptor": {k: v.detach().cpu().clone() for k, v in getattr(trainer.backbone, "descriptor", torch.nn.Module()).state_dict().items()},
             "summary": {"step": summary["step"], "backend": trainer.dist.backend, "world": trainer.dist.world_size,
                         "micro_bs": trainer.micro_bs, "data": trainer.data_state},
         },

@@ -377,3 +377,32 @@ def test_descriptor_trained_with_the_network_from_the_base_cache(shards, cache, 
     with pytest.raises(InputError, match="no point descriptor"):
         train(load_run_config(repo / "configs" / "train_cpu_small.yaml", [o for o in over if not o.startswith("backbone=")]
                               + ["train.max_steps=1", f"run.dir={tmp_path / 'run2'}"]), tmp_path / "run2")  # fmt: skip
+
+
+def test_tuned_descriptor_stays_identical_over_two_ranks(cache, tmp_path):
+    """`train.tune_descriptor` under DDP (2 gloo processes): the descriptor is outside the DDP module, so its
+    gradients are averaged by the trainer; both ranks end with the same descriptor weights, and they moved."""
+    import torch.multiprocessing as mp
+    from test_ddp import _free_port, _worker
+
+    from cogpose.features.point_descriptor import PointDescriptor, descriptor_payload, save_descriptor
+    from cogpose.train.trainer import load_run_config
+
+    torch.manual_seed(2)
+    weights = save_descriptor(PointDescriptor({"d_in": 0, "width": 8, "d_out": 6}), tmp_path / "desc.pt")
+    repo = Path(__file__).resolve().parents[1]
+    cfg = load_run_config(repo / "configs" / "train_cpu_small.yaml", [
+        f"data.train=[{cache}]", "data.val=[]", "data.num_workers=0",
+        "data.cache={enabled: true, pairs_per_epoch: 8}", f"backbone={{name: xfeat_mnv2, point_descriptor: {weights}}}",
+        "data.reader={n_fine: 64, n_coarse: 16}", "model.hidden_dim=16", "model.embedding.dim=16",
+        "model.local_k=8", "model.coarse.num_blocks=1", "model.fine.num_blocks=1", "model.semantic.dim=8",
+        "train.batch_size=4", "train.progress=false", "train.max_steps=2", "train.lr=1e-2", "train.device=cpu",
+        f"run.dir={tmp_path / 'run'}", "train.tune_descriptor=true", "train.ckpt_every=0",
+    ])  # fmt: skip
+    mp.spawn(_worker, args=(2, _free_port(), cfg, str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = (torch.load(tmp_path / f"rank{i}.pt", weights_only=False) for i in (0, 1))
+    assert r0["summary"]["world"] == 2 and r0["descriptor"]
+    start = descriptor_payload(weights)["model"]
+    for k, v in r0["descriptor"].items():
+        assert torch.equal(v, r1["descriptor"][k]), k
+    assert any(not torch.equal(v, start[k]) for k, v in r0["descriptor"].items())

@@ -79,11 +79,12 @@ class PostConfig:
     turned_copies: bool = True  #: add the winner's half turns about the reference's axes to the alternatives
     #: pairs of a batch post-processed at once in threads (0: as many as torch's CPU threads; 1: one after another)
     workers: int = 0
-    # the ambiguous flag (cogpose.inference.ambiguity), calibrated on the synthetic yardstick 2026-12-18
-    # (benchmarks/calibrate_ambiguity.py: the most low-overlap pairs flagged with <= 10 % of the solved pairs)
+    # the ambiguous flag (cogpose.inference.ambiguity), calibrated on the synthetic yardstick, two draws pooled
+    # (2026-12-24, seeds 0 and 1 with --opposite 6 --procedural 12; benchmarks/calibrate_ambiguity.py: the most
+    # low-overlap pairs flagged with <= 10 % of the solved pairs; the one-draw choice 0.6 flagged 15 % on seed 1)
     amb_min_shared: float = 0.3  #: flag when the pose explains less than this share of the views' points
     amb_min_colour: float = -1.0  #: flag when the matched points' colours agree less than this (-1: never)
-    amb_max_runner_up: float = 0.6  #: flag when a distinct alternative scores this share of the winner ...
+    amb_max_runner_up: float = 0.7  #: flag when a distinct alternative scores this share of the winner ...
     amb_runner_up_colour: float = 0.15  #: ... and the matched points' colours agree less than this
 
     def __post_init__(self) -> None:

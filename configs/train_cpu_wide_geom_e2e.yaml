@@ -14,3 +14,8 @@ train:
   tune_descriptor: true
 export:
   path: runs/cpu_wide_geom_e2e/cog_geom_e2e.pt
+#
+# Measured (2026-12-24), batch by batch against cog_geom's own run (same batches): the training loss higher from
+# step 100 on (+0.17 to +0.24 over steps 101-428, lower on 2-7 % of the batches); stopped at step 428 of 3000. With
+# train.descriptor_lr_scale=0.1 (stopped at train.stop_at=600): +0.03 to +0.09, lower on 5-31 %. Not continued
+# (docs/FEATURES.md, "The descriptor trained with the network").

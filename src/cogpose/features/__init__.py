@@ -28,7 +28,7 @@ from typing import Any
 from cogpose.errors import InputError
 from cogpose.features.common import FeatureBackbone, sample_feature_map
 
-BACKBONES = ("xfeat_mnv2", "dinov2", "disk", "none")
+BACKBONES = ("xfeat_mnv2", "dinov2", "disk", "aliked", "none")
 DEFAULT_BACKBONE = "xfeat_mnv2"
 
 __all__ = [
@@ -46,7 +46,8 @@ def build_backbone(name: str = DEFAULT_BACKBONE, **opts: Any) -> FeatureBackbone
 
     Args:
         name: ``"xfeat_mnv2"`` (options of :class:`cogpose.features.xfeat_mnv2.XFeatMNv2Backbone`),
-            ``"dinov2"`` (options of :class:`cogpose.features.dinov2.DINOv2Backbone`) or ``"none"``.
+            ``"dinov2"`` (options of :class:`cogpose.features.dinov2.DINOv2Backbone`), ``"disk"``, ``"aliked"``
+            (:class:`cogpose.features.aliked.ALIKEDBackbone`) or ``"none"``.
             ``None`` / ``""`` mean ``"none"``.
         **opts: backbone options; ``device`` (str or torch.device) moves the built module there;
             ``point_descriptor`` (a descriptor weights file) appends a learned point descriptor
@@ -68,6 +69,8 @@ def build_backbone(name: str = DEFAULT_BACKBONE, **opts: Any) -> FeatureBackbone
         from cogpose.features.dinov2 import DINOv2Backbone as cls
     elif key == "disk":
         from cogpose.features.disk import DISKBackbone as cls
+    elif key == "aliked":
+        from cogpose.features.aliked import ALIKEDBackbone as cls
     elif key == "none":
         from cogpose.features.none import NoneBackbone as cls
     else:
@@ -120,5 +123,11 @@ def backbone_status() -> dict[str, tuple[bool, str]]:
             status["disk"] = (True, f"DISK {disk_weights_path()}")
         except DependencyError as exc:
             status["disk"] = (False, str(exc))
+    from cogpose.features.aliked import aliked_weights_path
+
+    try:
+        status["aliked"] = (True, f"ALIKED {aliked_weights_path('aliked-n16rot')}")
+    except DependencyError as exc:
+        status["aliked"] = (False, str(exc))
     status["none"] = (True, "geometry only")
     return status

@@ -155,21 +155,36 @@ def network_plan_inliers(name: str, cache_dir: str, pairs, n_fine: int = 1024, n
 
 
 def plot(rows: dict, out: Path) -> None:
+    """Two panels: every feature alone, and each beside the frozen features (``X + xfeat_mnv2``); the frozen
+    features (black) and the oracle (black, dashed) drawn in both, a candidate in the same colour in both."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for name, r in rows.items():
-        bins = [b for b in r["bins"] if b != "ycbv"]
-        ax.plot(range(len(bins)), [r["bins"][b] for b in bins], marker="o", label=name)
-    ax.set_xticks(range(len(bins)), [f"{b} deg" for b in bins])
-    ax.set_ylabel("nearest-neighbour inlier share")
-    ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Per-point features on held-out objects, by GT rotation")
+    suffix = " + xfeat_mnv2"
+    ref, oracle = "xfeat_mnv2 (frozen)", next((n for n in rows if n.startswith("oracle")), None)
+    bases = [n for n in rows if not n.endswith(suffix) and n not in (ref, oracle)]
+    order = list(range(0, 20, 2)) + list(range(1, 20, 2))  # tab20's ten dark hues first, then the light ones
+    key = lambda n: n.removesuffix(suffix).removesuffix(" (frozen)")  # noqa: E731  (a row and its combination)
+    colours = {key(n): plt.get_cmap("tab20")(order[k % 20]) for k, n in enumerate(bases)}
+    combos = [n for n in rows if n.endswith(suffix)]
+    fig, axes = plt.subplots(1, 2 if combos else 1, figsize=(13 if combos else 8, 6.4), sharey=True, squeeze=False)
+    bins = [b for b in next(iter(rows.values()))["bins"] if b != "ycbv"]
+    x = range(len(bins))
+    for ax, names, title in zip(axes[0], [bases, combos], ["alone", "beside the frozen features (mean of the cosines)"]):
+        for fixed, style in ((ref, "-"), (oracle, "--")):
+            if fixed in rows:
+                ax.plot(x, [rows[fixed]["bins"][b] for b in bins], style, color="black", lw=2, label=fixed)
+        for n in names:
+            ax.plot(x, [rows[n]["bins"][b] for b in bins], marker="o", ms=4, color=colours.get(key(n)), label=n)
+        ax.set_xticks(list(x), [f"{b} deg" for b in bins])
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, frameon=False)
+    axes[0][0].set_ylabel("nearest-neighbour inlier share")
+    fig.suptitle("Per-point features on held-out objects, by GT rotation")
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

@@ -88,7 +88,7 @@ def append_described(batch: dict[str, Any], backbone: PointDescribedBackbone, si
 
     Sides whose features already have the full width (a described cache) are left as they are.
     """
-    d_base = int(backbone.dim) - int(backbone.descriptor.d_out)
+    d_base = int(backbone.base.dim)
     for s in sides:
         feats = batch[f"{s}_feats"]
         if feats.shape[-1] == backbone.dim:
@@ -117,10 +117,11 @@ def build_point_described(base: nn.Module, path: str | Path | Mapping[str, Any])
 
     desc = load_descriptor(path)
     path = path if isinstance(path, (str, Path)) else "the embedded descriptor"
-    d_in = int(desc.conf.get("d_in", 0)) if getattr(desc, "app", None) is not None else 0
-    if d_in and d_in != int(base.dim):
+    wrapped = PointDescribedBackbone(base, desc, source=str(path))
+    d_in = int(desc.conf.get("d_in", 0))
+    if wrapped.fuses and d_in != int(base.dim):
         raise InputError(f"point_descriptor {path}: fuses a {d_in}-d feature, the backbone gives {int(base.dim)}")
-    return PointDescribedBackbone(base, desc, source=str(path))
+    return wrapped
 
 
 def widen_feature_input(state: dict[str, torch.Tensor], d_old: int, d_new: int) -> dict[str, torch.Tensor]:

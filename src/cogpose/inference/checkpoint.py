@@ -249,15 +249,16 @@ def widen_checkpoint(src: str | Path, point_descriptor: str | Path, out: str | P
     start of a training run on the point-described features (``train.init_from``)."""
     from cogpose.config import deep_merge
     from cogpose.features.described import widen_feature_input
-    from cogpose.features.point_descriptor import load_descriptor
+    from cogpose.features.point_descriptor import descriptor_payload, load_descriptor
     from cogpose.model import COG
 
     ckpt = load_checkpoint(resolve_checkpoint(src))
     if (ckpt.get("backbone_opts") or {}).get("point_descriptor"):
         raise InputError(f"src: checkpoint '{src}' reads a point-described backbone already")
     d_old = int(ckpt["model_conf"]["feat_dim"])  # the base backbone's width: the descriptor's columns come after it
-    opts = {**dict(ckpt.get("backbone_opts") or {}), "point_descriptor": str(point_descriptor)}
-    d_new = d_old + int(load_descriptor(point_descriptor).d_out)
+    payload = descriptor_payload(point_descriptor)  # read once: its width here, embedded by save_checkpoint
+    opts = {**dict(ckpt.get("backbone_opts") or {}), "point_descriptor": payload}
+    d_new = d_old + int(load_descriptor(payload).d_out)
     sem = ckpt["model_conf"].get("semantic", {})
     hidden = int(sem.get("hidden", 0) or 0) or max(int(sem.get("dim", 64)), d_old // 2)
     conf = deep_merge(ckpt["model_conf"], {"feat_dim": d_new, "semantic": {"hidden": hidden}})

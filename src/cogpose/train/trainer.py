@@ -33,6 +33,7 @@ from typing import Any, Iterator, Mapping
 import torch
 
 from cogpose.errors import CheckpointError, InputError
+from cogpose.features.described import append_described
 from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 from cogpose.train.checkpoint import (
@@ -625,8 +626,6 @@ class Trainer:
 
         with autocast_context(self.device, self.precision):
             if self._desc_params:  # the descriptor's columns with gradients (add_features then leaves them)
-                from cogpose.features.described import append_described
-
                 append_described(batch, self.backbone)
             add_features(batch, self.backbone)
             out = self.ddp(batch)

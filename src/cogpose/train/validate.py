@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from cogpose.features.common import backbone_features
+from cogpose.features.described import append_described
 from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 
@@ -120,8 +121,6 @@ def add_features(batch: dict[str, Any], backbone: torch.nn.Module | None, sides:
     for s in sides:
         if f"{s}_feats" in batch and f"{s}_image" not in batch:
             if getattr(backbone, "needs_points", False) and batch[f"{s}_feats"].shape[-1] != int(backbone.dim):
-                from cogpose.features.described import append_described
-
                 with torch.no_grad():
                     append_described(batch, backbone, (s,))
             continue

@@ -16,6 +16,9 @@ Rows:
   yardstick's views only (the same points), alone and as ``LABEL + xfeat_mnv2`` (the mean of the cosines);
 * ``--rectified``: normal-rectified colour patches (:mod:`cogpose.features.rectified`, candidate c), with the
   same patches laid in the plane facing the camera as the control, and beside ``xfeat_mnv2``;
+* ``--inplane K ...``: the frozen features with the in-plane rotation search over ``K`` rotations of the query
+  crop (:class:`cogpose.features.inplane.InPlaneSearch`: per pair the rotation whose mutual nearest neighbours agree
+  on one rigid motion); its time is ``K`` backbone passes of the query plus the choice;
 * ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``); a
   geometry-only one also as ``NAME + xfeat_mnv2`` (both unit vectors concatenated: the mean of the two cosines).
 
@@ -191,6 +194,32 @@ def plot(rows: dict, out: Path) -> None:
     plt.close(fig)
 
 
+def inplane_row(K: int, cache: dict, pairs, pair_views, shards: str, real, real_pairs, xfeat_ms: float) -> dict:
+    """The row of the frozen features with the in-plane rotation search over ``K`` rotations: every yardstick view
+    (and real view) described at each rotation by the default backbone, on the same points."""
+    from cogpose.eval.feature_match import cache_views_with, search_inlier_shares, views_cache
+    from cogpose.features import build_backbone
+    from cogpose.features.inplane import InPlaneSearch, RotatedBackbone
+
+    search, base = InPlaneSearch(angles=K), build_backbone("xfeat_mnv2")
+    rot = [{v: cache["feats"][v] for v in pair_views}]
+    rot_real = [dict(enumerate(real[0]["feats"]))] if real is not None else None
+    for theta in search.thetas[1:]:
+        bb = RotatedBackbone(base, theta)
+        sub, index = cache_views_with(cache, pair_views, shards, bb)
+        if not torch.equal(sub["points"], cache["points"][list(index)]):
+            raise SystemExit("--inplane: the views' points differ from the cache's (another sampling)")
+        rot.append({v: sub["feats"][i] for v, i in index.items()})
+        if real is not None:
+            rot_real.append(dict(enumerate(views_cache(real_pairs, bb)[0]["feats"])))
+    t0 = time.perf_counter()
+    res = {k: v for k, v in search_inlier_shares(cache, pairs, rot, search).items() if "/" not in k and k != "all"}
+    choice_ms = 1000 * (time.perf_counter() - t0) / len(pairs)  # the choice and the matching of one pair
+    if real is not None:
+        res["ycbv"] = search_inlier_shares(real[0], real[1], rot_real, search)["all"]
+    return {"bins": res, "ms_per_view": K * xfeat_ms + choice_ms, "params": 0}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", default="data/wide/val/cache_xfeat_mnv2")
@@ -200,6 +229,8 @@ def main() -> None:
     ap.add_argument("--descriptors", nargs="*", default=[], help="NAME=PATH of learned descriptors")
     ap.add_argument("--backbones", nargs="*", default=[], help="other image backbones, [LABEL=]NAME[:KEY=VALUE,...], e.g. disk")
     ap.add_argument("--rectified", action="store_true", help="normal-rectified patch rows (candidate c)")
+    ap.add_argument("--inplane", nargs="*", type=int, default=[], metavar="K",
+                    help="rows of the frozen features with the in-plane rotation search over K rotations")
     ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
                     help="BOP folder whose cross-scene pairs are scored too, as column 'ycbv' ('' = skip)")
@@ -222,7 +253,7 @@ def main() -> None:
     pairs = select_cache_pairs(cache, args.per_bin, seed=args.seed, exclude_objects=degenerate)
     pair_views = sorted({v for q, r, _ in pairs for v in (q, r)})
     views = pair_views[:32]  # the timed views
-    xfeat_ms = _backbone_ms() if not args.no_baselines or args.backbones or args.rectified else None
+    xfeat_ms = _backbone_ms() if not args.no_baselines or args.backbones or args.rectified or args.inplane else None
     extractors: dict = {}
     if not args.no_baselines:
         extractors["xfeat_mnv2 (frozen)"] = (lambda p, v, f: f, 0, xfeat_ms)
@@ -312,6 +343,10 @@ def main() -> None:
         rows[name] = {"bins": bins, "ms_per_view": t, "params": params}
         print(f"{name:24s} " + " ".join(f"{b} {v:.2f}" for b, v in bins.items()) + f"  {t:.0f} ms/view  {params} params",
               flush=True)  # fmt: skip
+    for K in args.inplane:
+        rows[f"xfeat_mnv2 + in-plane search ({K})"] = inplane_row(K, cache, pairs, pair_views, args.shards, real,
+                                                                  real_pairs, xfeat_ms)  # fmt: skip
+        print(f"in-plane search ({K}) " + " ".join(f"{b} {v:.2f}" for b, v in rows[f"xfeat_mnv2 + in-plane search ({K})"]["bins"].items()))
     if not args.no_baselines:
         res = measure(lambda p, v, f: f, oracle_cache(cache), oracle_cache(real[0]) if real else None)
         rows["oracle (GT object coords)"] = {"bins": res,

@@ -234,12 +234,13 @@ def test_feature_yardstick_script_runs_with_other_rows(shards, cache, tmp_path):
     save_backbone_weights(build_backbone("xfeat_mnv2"), same, {})
     out = tmp_path / "fm.png"
     res = subprocess.run([sys.executable, str(script), "--cache", str(cache), "--shards", str(shards), "--per-bin", "2",
-                          "--ycbv", "", "--rectified", "--backbones", f"tuned=xfeat_mnv2:finetuned={same}",
+                          "--ycbv", "", "--rectified", "--backbones", f"tuned=xfeat_mnv2:finetuned={same}", "--inplane", "2",
                           "--out", str(out)], capture_output=True, text=True, timeout=900, cwd=script.parent)  # fmt: skip
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     rows = json.loads(out.with_suffix(".json").read_text())["rows"]
     assert {"xfeat_mnv2 (frozen)", "fpfh", "rectified patches", "image-plane patches (control)",
-            "rectified patches -> XFeat", "oracle (GT object coords)", "tuned", "tuned + xfeat_mnv2"} <= set(rows)
+            "rectified patches -> XFeat", "oracle (GT object coords)", "tuned", "tuned + xfeat_mnv2",
+            "xfeat_mnv2 + in-plane search (2)"} <= set(rows)
     assert rows["tuned"]["bins"] == pytest.approx(rows["xfeat_mnv2 (frozen)"]["bins"], abs=0.02, nan_ok=True)
     scored = [v for r in rows.values() for v in r["bins"].values() if v == v]  # not NaN
     assert scored and all(0.0 <= v <= 1.0 for v in scored)
@@ -406,3 +407,71 @@ def test_tuned_descriptor_stays_identical_over_two_ranks(cache, tmp_path):
     for k, v in r0["descriptor"].items():
         assert torch.equal(v, r1["descriptor"][k]), k
     assert any(not torch.equal(v, start[k]) for k, v in r0["descriptor"].items())
+
+
+def test_rolled_caches_feed_the_in_plane_search_in_training(shards, cache, xfeat, tmp_path):
+    """`cogpose cache-views --roll 180` describes the same points of the crops turned half round; the dataset hands
+    the query's rotated features beside its own, and a run with data.cache.inplane=2 trains on the chosen ones."""
+    import math
+
+    from cogpose.cli import main as cli_main
+    from cogpose.data.view_cache import CachedPairDataset, load_view_cache, rolled_name
+    from cogpose.features.inplane import RotatedBackbone
+    from cogpose.train.logging import read_metrics
+    from cogpose.train.trainer import load_run_config, train
+
+    assert rolled_name("xfeat_mnv2", 180) == "xfeat_mnv2+roll180" and rolled_name("x", -90) == "x+roll270"
+    with pytest.raises(InputError, match="whole degrees"):
+        rolled_name("x", 12.5)
+    repo = Path(__file__).resolve().parents[1]
+    over = [f"data.train=[{shards}]", f"data.val=[{shards}]", "data.num_workers=0",
+            "data.cache={enabled: true, pairs_per_epoch: 6, val_pairs: 4, inplane: 2}",
+            "data.reader={n_fine: 128, n_coarse: 32}", "model.hidden_dim=16", "model.embedding.dim=16",
+            "model.local_k=8", "model.coarse.num_blocks=1", "model.fine.num_blocks=1", "model.semantic.dim=8",
+            "train.threads=1", "train.batch_size=2", "train.progress=false", "train.max_steps=2", "train.val_every=2",
+            "train.val_pairs=4", "train.val_batch_size=2"]  # fmt: skip
+    with pytest.raises(InputError, match="--roll 180"):  # not built yet: the error names the command
+        train(load_run_config(repo / "configs" / "train_cpu_small.yaml", over + [f"run.dir={tmp_path / 'r0'}"]),
+              tmp_path / "r0")
+    assert cli_main(["cache-views", str(shards), "--roll", "180", "--n-store", "256", "--image-size", "112",
+                     "--no-progress"]) == 0  # fmt: skip
+    base = load_view_cache(cache)
+    rolled = load_view_cache(cache.parent / "cache_xfeat_mnv2+roll180")
+    assert torch.equal(rolled["points"], base["points"]) and rolled["name"] == base["name"]
+    assert not torch.allclose(rolled["feats"], base["feats"])  # the backbone is not invariant to a half turn
+    # the same as describing the views with the rotated backbone directly
+    from cogpose.eval.feature_match import cache_views_with
+
+    sub, index = cache_views_with(base, [0, 1], shards, RotatedBackbone(xfeat, math.pi))
+    assert torch.allclose(sub["feats"].float(), rolled["feats"][list(index)].float(), atol=1e-2)
+    ds = CachedPairDataset(base, n_fine=128, n_coarse=32, pairs_per_epoch=4, seed=0, rolled=[rolled])
+    plain = CachedPairDataset(base, n_fine=128, n_coarse=32, pairs_per_epoch=4, seed=0)
+    for a, b in zip(ds, plain):
+        assert a["q_feats_rolled"].shape == (1, 128, base["feats"].shape[-1])
+        assert torch.equal(a["q_feats"], b["q_feats"]) and torch.equal(a["q_points"], b["q_points"])
+    with pytest.raises(InputError, match="not the same views"):
+        CachedPairDataset(base, n_fine=128, n_coarse=32, rolled=[{**rolled, "points": rolled["points"] + 1}])
+    run = tmp_path / "run"
+    summary = train(load_run_config(repo / "configs" / "train_cpu_small.yaml", over + [f"run.dir={run}"]), run)
+    assert summary["step"] == 2 and all(math.isfinite(v) for v in read_metrics(run / "metrics.csv")["loss"])
+
+
+def test_choose_in_batch_takes_the_consistent_rotation():
+    """The batch-level choice keeps, per pair, the query features whose matches agree on one pose."""
+    from cogpose.features.inplane import InPlaneSearch, choose_in_batch
+
+    g = torch.Generator().manual_seed(0)
+    P = torch.rand(2, 64, 3, generator=g) * 100
+    r_feats = torch.randn(2, 64, 16, generator=g)
+    noise = torch.randn(2, 64, 16, generator=g)
+    # pair 0: the unrotated features match (identity correspondences), pair 1: the rotated ones do
+    q_feats = torch.stack([r_feats[0], noise[1]])
+    rolled = torch.stack([noise[0], r_feats[1]])[:, None]
+    valid = torch.ones(2, 64, dtype=torch.bool)
+    batch = {"q_feats": q_feats, "q_feats_rolled": rolled, "r_feats": r_feats, "q_points": P, "r_points": P + 5.0,
+             "q_valid": valid, "r_valid": valid}
+    idx = choose_in_batch(batch, InPlaneSearch(angles=2, iters=50))
+    assert idx.tolist() == [0, 1] and "q_feats_rolled" not in batch
+    assert torch.equal(batch["q_feats"], r_feats)
+    with pytest.raises(InputError, match="rotations"):
+        choose_in_batch({**batch, "q_feats_rolled": rolled}, InPlaneSearch(angles=4))

@@ -30,6 +30,7 @@ from cogpose.data.validation import check_view
 from cogpose.device import resolve_device
 from cogpose.errors import InputError
 from cogpose.features.common import backbone_features
+from cogpose.features.inplane import InPlaneSearch
 from cogpose.inference.checkpoint import (CHECKPOINT_FORMAT, CHECKPOINT_FORMAT_VERSION,  # noqa: F401 (re-exported)
                                          DEFAULT_CHECKPOINT, SAMPLING_KEYS, checkpoint_sampling, load_checkpoint,
                                          load_model, read_checkpoint_info, resolve_checkpoint, save_checkpoint,
@@ -48,7 +49,7 @@ DEFAULT_POST: Mapping[str, Any] = MappingProxyType(PostConfig().to_dict())
 PIPELINES = ("full", "paper")
 #: keyword arguments of :meth:`PoseEstimator.from_pretrained` that configure the estimator, not the model
 _ESTIMATOR_KEYS = ("n_fine", "n_coarse", "image_size", "seed", "refine_iters", "autocast", "backbone_opts", "name",
-                   "pipeline", "post")
+                   "pipeline", "post", "inplane")
 
 
 class PoseEstimator:
@@ -68,6 +69,9 @@ class PoseEstimator:
             :mod:`cogpose.inference.post`) or ``"paper"`` (exactly the paper's inference: one coarse and one fine
             pass, the fine pose is the answer: :meth:`PostConfig.paper`).
         post: a :class:`PostConfig` or overrides of its defaults (e.g. ``{"polish": False}``).
+        inplane: in-plane rotation search (:class:`cogpose.features.inplane.InPlaneSearch`): the query crop is
+            described at this many rotations and the one whose matches to the reference agree on one pose is given
+            to the network (1 = off: the query as it is).
     """
 
     name = "cog"
@@ -76,7 +80,7 @@ class PoseEstimator:
                  n_fine: int = 1024, n_coarse: int = 256, image_size: int = 224, seed: int = 0,
                  refine_iters: int | None = None, autocast: bool = True, backbone_name: str | None = None,
                  checkpoint: str | Path | None = None, pipeline: str = "full",
-                 post: PostConfig | Mapping[str, Any] | None = None):  # fmt: skip
+                 post: PostConfig | Mapping[str, Any] | None = None, inplane: int = 1):  # fmt: skip
         feat_dim = int(model.conf.feat_dim)
         if backbone is None:
             from cogpose.features import build_backbone
@@ -103,6 +107,7 @@ class PoseEstimator:
             raise InputError(f"pipeline: expected one of {PIPELINES}, got {pipeline!r}")
         self.pipeline = pipeline
         self.post = PostConfig.from_overrides(post)
+        self.inplane = InPlaneSearch(angles=int(inplane), seed=self.seed)
         if pipeline == "paper":  # the paper's inference whatever the overrides say
             self.post = dataclasses.replace(self.post, hypotheses=False, verify=False, polish=False)
         appearance = appearance_columns(self.post.appearance, self.backbone, self.device)
@@ -202,6 +207,10 @@ class PoseEstimator:
                                       torch.cat([batch["q_points"], batch["r_points"]], 0),
                                       torch.cat([batch["q_valid"], batch["r_valid"]], 0))  # fmt: skip
             batch["q_feats"], batch["r_feats"] = feats[:B].float(), feats[B:].float()
+            if self.inplane.angles > 1:
+                batch["q_feats"], _ = self.inplane(self.backbone, batch["q_image"], batch["q_uv"], batch["q_feats"],
+                                                   batch["r_feats"], batch["q_points"], batch["r_points"],
+                                                   batch["q_valid"], batch["r_valid"])  # fmt: skip
             timer("features")
             # fine passes when starting from a given pose (init, refine_winner): at least one
             iters_from_pose = None if self.refine_iters is None else max(1, int(self.refine_iters))

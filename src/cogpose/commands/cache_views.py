@@ -18,21 +18,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--point-descriptor", default="", metavar="PATH",
                         help="also write SHARDS/cache_<backbone>+geom/: the features with this learned point "
                              "descriptor appended (the cache of a backbone built with point_descriptor=PATH)")
+    parser.add_argument("--roll", type=float, default=0.0, metavar="DEG",
+                        help="describe every crop rotated by DEG about its centre (the same points; "
+                             "cogpose.features.inplane): writes SHARDS/cache_<backbone>+rollDDD/, what the in-plane "
+                             "rotation search trains on (data.cache.inplane)")
     parser.add_argument("--no-progress", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from cogpose.data.view_cache import build_view_cache
+    from cogpose.data.view_cache import build_view_cache, rolled_name
     from cogpose.features.described import describe_view_cache
     from cogpose.features import build_backbone
 
     if args.threads:
         torch.set_num_threads(args.threads)
     backbone = build_backbone(args.backbone).to(args.device).eval()
+    name = args.backbone
+    if args.roll:
+        import math
+
+        from cogpose.features.inplane import RotatedBackbone
+
+        if args.point_descriptor:
+            raise SystemExit("cache-views: --roll and --point-descriptor do not go together")
+        backbone, name = RotatedBackbone(backbone, math.radians(args.roll)), rolled_name(args.backbone, args.roll)
     for shards in args.shards:
-        out = build_view_cache(shards, backbone, args.backbone, n_store=args.n_store, image_size=args.image_size,
+        out = build_view_cache(shards, backbone, name, n_store=args.n_store, image_size=args.image_size,
                                progress=not args.no_progress)
         if args.point_descriptor:
             out = describe_view_cache(out, args.point_descriptor, backbone, progress=not args.no_progress)

@@ -36,7 +36,7 @@ from cogpose.errors import InputError
 from cogpose.geometry.transforms import invert, rotation_angle_deg
 
 __all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop",
-           "cache_shard_views", "CachedPairDataset", "cache_dir_for"]
+           "cache_shard_views", "CachedPairDataset", "cache_dir_for", "rolled_name"]
 
 CACHE_VERSION = 1
 #: GT relative rotation bins (deg, [lo, hi)) of the pair sampler; the wide-baseline yardstick uses the same ones
@@ -46,6 +46,15 @@ ROTATION_BINS: tuple[tuple[float, float], ...] = ((0.0, 30.0), (30.0, 60.0), (60
 def cache_dir_for(shard_dir: str | Path, backbone: str) -> Path:
     """Default cache folder of a shard folder for a backbone: ``SHARDS/cache_<backbone>``."""
     return Path(shard_dir) / f"cache_{backbone}"
+
+
+def rolled_name(backbone_name: str, roll_deg: float) -> str:
+    """The cache name of ``backbone_name`` run on crops rotated by ``roll_deg`` (``xfeat_mnv2+roll090``): the
+    caches of the in-plane rotation search (``cogpose cache-views --roll DEG``, ``CachedPairDataset(rolled=...)``)."""
+    deg = float(roll_deg) % 360.0
+    if abs(deg - round(deg)) > 1e-6:
+        raise InputError(f"roll: whole degrees only, got {roll_deg}")
+    return f"{backbone_name}+roll{int(round(deg)):03d}"
 
 
 def build_view_cache(
@@ -369,6 +378,11 @@ class CachedPairDataset(IterableDataset):
             (the subset's indices into them), for a point descriptor that describes a view from all its stored
             points, as the estimator's does from its 1024 (:func:`cogpose.features.described.append_described`).
             The pairs and subsets drawn are the same as without it.
+        rolled: view caches of the same views described with the crop rotated in-plane by ``360 k / K`` deg,
+            ``k = 1 .. K-1`` in that order (``cogpose cache-views --roll``; the same points): each sample also carries
+            ``q_feats_rolled [K-1, n_fine, D]``, its query subset's features at those rotations, from which the
+            trainer's in-plane rotation search chooses (:func:`cogpose.features.inplane.choose_in_batch`). The pairs
+            and subsets drawn are the same as without them.
         targets: with ``ignore_poses``, label-free pose targets (:class:`cogpose.data.pose_targets.PoseGraphTargets`,
             or its file, e.g. from :mod:`cogpose.train.pose_graph`): only their pairs are drawn, by the bins of the *target's* rotation (``bin_weights``,
             ``curriculum`` act on those: no GT read), and each sample carries its target as ``T_q_r``
@@ -394,10 +408,16 @@ class CachedPairDataset(IterableDataset):
         max_index_gap: int = 0,
         targets: Any = None,
         stored_points: bool = False,
+        rolled: Sequence[dict] = (),
     ):
         super().__init__()
         self.stored_points = bool(stored_points)
         self.data = cache if isinstance(cache, dict) else load_view_cache(cache)
+        self.rolled = list(rolled)
+        for k, c in enumerate(self.rolled, 1):
+            if c["name"] != self.data["name"] or not torch.equal(c["points"], self.data["points"]):
+                raise InputError(f"rolled view cache {k} ({c.get('meta', {}).get('backbone')}): not the same views "
+                                 "and points as the cache (build both from the same shards with `cogpose cache-views`)")
         if n_coarse > n_fine or n_coarse < 1:
             raise InputError(f"n_coarse: must be in [1, n_fine={n_fine}], got {n_coarse}")
         if n_fine > self.data["points"].shape[1]:
@@ -521,6 +541,8 @@ class CachedPairDataset(IterableDataset):
             for s, j in (("q", 2 * k), ("r", 2 * k + 1)):
                 o[f"{s}_points"], o[f"{s}_valid"], o[f"{s}_feats"], sel = parts[j]
                 o[f"{s}_coarse_idx"] = fps[j]
+                if self.rolled and s == "q":
+                    o["q_feats_rolled"] = torch.stack([c["feats"][q][sel] for c in self.rolled]).float()
                 if self.stored_points:
                     i = q if s == "q" else r
                     o[f"{s}_stored_points"], o[f"{s}_stored_valid"] = d["points"][i], d["valid"][i]

@@ -24,7 +24,8 @@ import torch
 from cogpose.data.view_cache import ROTATION_BINS, cache_shard_views
 from cogpose.errors import InputError
 
-__all__ = ["Extractor", "bin_label", "views_cache", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares"]
+__all__ = ["Extractor", "bin_label", "views_cache", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares",
+           "search_inlier_shares"]
 
 #: ``(points [B, N, 3] mm, valid [B, N] bool, feats [B, N, D]) -> descriptors [B, N, d]`` (any d)
 Extractor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -134,8 +135,6 @@ def feature_inlier_shares(
     """Mean nearest-neighbour inlier share per bin of ``extractor`` on ``pairs`` (:func:`select_cache_pairs`) of
     ``cache``; returns ``{bin label: share, bin label + "/pairs": n}`` and the same over all pairs as ``"all"``. The extractor sees each view once, in
     batches of ``batch_views`` views (all stored points, padded ones marked invalid)."""
-    from cogpose.eval.overlap import match_inlier_share
-
     views = sorted({v for q, r, _ in pairs for v in (q, r)})
     desc: dict[int, torch.Tensor] = {}
     with torch.inference_mode():
@@ -145,13 +144,21 @@ def feature_inlier_shares(
             out = extractor(pts, val, cache["feats"][vs].float())
             for i, v in enumerate(vs):
                 desc[v] = out[i][val[i]].cpu()
+    return _bin_shares(cache, pairs, lambda q, r: (desc[q], desc[r]), threshold)
+
+
+def _bin_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], describe: Callable, threshold: float) -> dict:
+    """Mean nearest-neighbour inlier share per bin; ``describe(q, r)`` -> the two views' descriptors of their valid
+    points ``([Nq, d], [Nr, d])``."""
+    from cogpose.eval.overlap import match_inlier_share
+
     shares: dict[int, list[float]] = {}
     for q, r, k in pairs:
         vq, vr = cache["valid"][q], cache["valid"][r]
         pq, pr = cache["points"][q][vq].double().numpy(), cache["points"][r][vr].double().numpy()
         T = (cache["pose"][q] @ torch.linalg.inv(cache["pose"][r])).numpy()
         size = 2 * float(np.linalg.norm(pr - pr.mean(0), axis=1).max())
-        share, n = match_inlier_share(pq, pr, nn_matches(desc[q], desc[r]), T, threshold * size)
+        share, n = match_inlier_share(pq, pr, nn_matches(*describe(q, r)), T, threshold * size)
         if n:
             shares.setdefault(k, []).append(share)
     res: dict[str, float | int] = {}
@@ -162,3 +169,22 @@ def feature_inlier_shares(
         res[bin_label(k)] = float(np.mean(v)) if v else float("nan")
         res[bin_label(k) + "/pairs"] = len(v)
     return res
+
+
+def search_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], rotated: Sequence[dict[int, torch.Tensor]],
+                         search, threshold: float = 0.1) -> dict[str, float | int]:
+    """:func:`feature_inlier_shares` of the frozen features with the in-plane rotation search
+    (:class:`cogpose.features.inplane.InPlaneSearch`): ``rotated[k][view]`` = the view's features ``[N, D]`` (all
+    stored points) with its crop rotated by ``search.thetas[k]`` (``k = 0``: unrotated); per pair the query's
+    rotation is the one ``search.choose`` picks against the unrotated reference."""
+    if len(rotated) != search.angles:
+        raise InputError(f"rotated: {len(rotated)} rotations given, the search has {search.angles}")
+
+    def describe(q: int, r: int) -> tuple[torch.Tensor, torch.Tensor]:
+        vq, vr = cache["valid"][q], cache["valid"][r]
+        allk = torch.stack([rot[q] for rot in rotated])[:, None].float()  # [K, 1, N, D]
+        idx, _ = search.choose(allk, rotated[0][r][None].float(), cache["points"][q][None].float(),
+                               cache["points"][r][None].float(), vq[None], vr[None])  # fmt: skip
+        return allk[int(idx[0]), 0][vq], rotated[0][r][vr]
+
+    return _bin_shares(cache, pairs, describe, threshold)

@@ -51,8 +51,9 @@ DEFAULT_CHECKPOINT = _PACKAGE / "assets" / "cog_default.pt"
 CHECKOUT_CHECKPOINTS = _PACKAGE.parents[1] / "checkpoints"
 CHECKPOINT_FORMAT = "cogpose-checkpoint"
 CHECKPOINT_FORMAT_VERSION = 1
-#: the estimator's sampling options a checkpoint records (training: ``meta[key]``; inference: ``meta["inference"]``)
-SAMPLING_KEYS = ("n_fine", "n_coarse", "image_size")
+#: the estimator's sampling options a checkpoint records (training: ``meta[key]``; inference: ``meta["inference"]``);
+#: ``inplane``: the in-plane rotation search's angles (a network trained on searched queries should use it)
+SAMPLING_KEYS = ("n_fine", "n_coarse", "image_size", "inplane")
 
 
 def _named_checkpoints() -> dict[str, Path]:

@@ -205,6 +205,7 @@ class PairStream:
         self.cfg = dict(cfg)
         self.backbone_name = str(backbone_name)
         self._cache_data: dict | None = None
+        self._rolled_data: list[dict] = []
         self.split = split
         self.sources = parse_sources(self.cfg.get(split), name=f"data.{split}")
         if split == "train" and not self.sources:
@@ -221,7 +222,7 @@ class PairStream:
 
     def _cached_dataset(self, epoch: int) -> IterableDataset:
         """``data.cache.enabled``: pairs from the per-view caches of the sources (:mod:`cogpose.data.view_cache`)."""
-        from cogpose.data.view_cache import CachedPairDataset, cache_dir_for, load_view_cache
+        from cogpose.data.view_cache import CachedPairDataset, cache_dir_for, load_view_cache, rolled_name
 
         c = dict(self.cfg.get("cache") or {})
         reader = dict(self.cfg.get("reader") or {})
@@ -237,6 +238,16 @@ class PairStream:
                     )
                 folders.append(folder)
             self._cache_data = load_view_cache(folders)
+            K = int(c.get("inplane", 1) or 1)
+            # the in-plane rotation search's caches beside each folder: cache_<backbone>+rollDDD (cache-views --roll)
+            for k in range(1, K):
+                deg = 360.0 * k / K
+                rolled = [f.parent / f"cache_{rolled_name(self.backbone_name, deg)}" for f in folders]
+                for f, s in zip(rolled, self.sources):
+                    if not (f / "cache_meta.json").is_file():
+                        raise InputError(f"data.cache.inplane={K}: no view cache at {f}; build it with `cogpose "
+                                         f"cache-views {s['path']} --backbone {self.backbone_name} --roll {deg:g}`")
+                self._rolled_data.append(load_view_cache(rolled))
         train = self.split == "train"
         ds = CachedPairDataset(
             self._cache_data,
@@ -255,6 +266,7 @@ class PairStream:
             max_index_gap=int(c.get("max_index_gap", 0) or 0) if train and c.get("ignore_poses") else 0,
             targets=(c.get("pose_graph") or None) if train and c.get("ignore_poses") else None,
             stored_points=bool(c.get("stored_points", False)),
+            rolled=self._rolled_data,
         )
         return ds
 

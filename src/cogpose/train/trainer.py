@@ -34,6 +34,7 @@ import torch
 
 from cogpose.errors import CheckpointError, InputError
 from cogpose.features.described import append_described
+from cogpose.features.inplane import InPlaneSearch, choose_in_batch
 from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 from cogpose.train.checkpoint import (
@@ -90,6 +91,10 @@ TRAIN_DEFAULTS: dict[str, Any] = {
             # each sample also carries its views' stored points (CachedPairDataset.stored_points): what a point
             # descriptor read from the base backbone's cache describes; set by train.tune_descriptor
             "stored_points": False,
+            # in-plane rotation search (cogpose.features.inplane): K > 1 reads, beside each cache, the caches of the
+            # crops rotated by 360 k / K deg (`cogpose cache-views SHARDS --roll DEG`), and the query of every pair
+            # gets the rotation whose matches agree on one pose, as the estimator's `inplane=K` does
+            "inplane": 1,
         },
     },
     "backbone": {"name": "xfeat_mnv2"},  # cogpose.features.build_backbone(name, **rest)
@@ -370,6 +375,7 @@ class Trainer:
 
         self.backbone = build_backbone(self.cfg["backbone"], self.device)
         self._desc_params = self._tunable_descriptor()
+        self._inplane = InPlaneSearch(angles=int(self.cfg["data"].get("cache", {}).get("inplane", 1) or 1))
         self._check_feature_dim()
         model = build_model(self.cfg["model"], self.device)
         if t.get("init_from") and not self.resume:
@@ -625,6 +631,8 @@ class Trainer:
         from cogpose.losses import compute_losses
 
         with autocast_context(self.device, self.precision):
+            if "q_feats_rolled" in batch:  # data.cache.inplane: the query at the chosen in-plane rotation
+                choose_in_batch(batch, self._inplane)
             if self._desc_params:  # the descriptor's columns with gradients (add_features then leaves them)
                 append_described(batch, self.backbone)
             add_features(batch, self.backbone)

@@ -136,14 +136,30 @@ def rectified_feats(cache: dict, views: dict, frame: str, radius: float = 0.06, 
     return out
 
 
-def network_plan_inliers(name: str, cache_dir: str, pairs, n_fine: int = 1024, n_coarse: int = 256) -> dict:
-    """The COG network's plan inlier share per bin on the yardstick pairs (its cached inputs, as training sees)."""
+def rolled_caches(cache_dir: str, K: int) -> list[dict] | None:
+    """The caches of the crops rotated by ``360 k / K`` deg beside ``cache_dir`` (``cogpose cache-views --roll``), or
+    None when one is missing."""
+    from cogpose.data.view_cache import load_view_cache, rolled_name
+
+    base = Path(cache_dir)
+    name = json.loads((base / "cache_meta.json").read_text())["backbone"]
+    dirs = [base.parent / f"cache_{rolled_name(name, 360.0 * k / K)}" for k in range(1, K)]
+    return [load_view_cache(d) for d in dirs] if all((d / "cache_meta.json").is_file() for d in dirs) else None
+
+
+def network_plan_inliers(name: str, cache_dir: str, pairs, n_fine: int = 1024, n_coarse: int = 256,
+                         rolled: list[dict] | None = None) -> dict:
+    """The COG network's plan inlier share per bin on the yardstick pairs (its cached inputs, as training sees);
+    ``rolled`` (:func:`rolled_caches`): each query at its in-plane rotation chosen by the search, as the trainer's
+    ``data.cache.inplane`` gives it."""
     from cogpose.data.view_cache import CachedPairDataset
     from cogpose.estimator import PoseEstimator
     from cogpose.eval.feature_match import bin_label
+    from cogpose.features.inplane import InPlaneSearch, choose_in_batch
     from cogpose.train.validate import match_inlier_ratio
 
-    ds = CachedPairDataset(cache_dir, n_fine=n_fine, n_coarse=n_coarse, pairs_per_epoch=1, seed=0)
+    ds = CachedPairDataset(cache_dir, n_fine=n_fine, n_coarse=n_coarse, pairs_per_epoch=1, seed=0, rolled=rolled or [])
+    search = InPlaneSearch(angles=1 + len(rolled or []))
     model = PoseEstimator.from_pretrained(name, device="cpu").model.eval()
     res = {}
     for k in sorted({b for _, _, b in pairs}):
@@ -151,6 +167,8 @@ def network_plan_inliers(name: str, cache_dir: str, pairs, n_fine: int = 1024, n
         vals = []
         for s in range(0, len(sel), 8):
             batch = torch.utils.data.default_collate(ds.samples(sel[s : s + 8], torch.Generator().manual_seed(0)))
+            if rolled:
+                choose_in_batch(batch, search)
             with torch.inference_mode():
                 vals.append(match_inlier_ratio(model(batch), batch))
         res[bin_label(k)] = float(torch.cat(vals).mean())
@@ -357,6 +375,13 @@ def main() -> None:
         print(f"network {args.network} plan inliers: " + " ".join(f"{b} {v:.2f}" for b, v in plan.items()))
         if "xfeat_mnv2 (frozen)" in rows:
             rows["xfeat_mnv2 (frozen)"]["network_plan"] = plan
+        for K in args.inplane:  # the same network with the search's queries, where the rolled caches exist
+            rolled = rolled_caches(args.cache, K)
+            if rolled is not None:
+                plan = network_plan_inliers(args.network, args.cache, pairs, rolled=rolled)
+                rows[f"xfeat_mnv2 + in-plane search ({K})"]["network_plan"] = plan
+                print(f"network {args.network} plan inliers, in-plane search ({K}): "
+                      + " ".join(f"{b} {v:.2f}" for b, v in plan.items()))  # fmt: skip
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps({"rows": rows, "per_bin": args.per_bin, "seed": args.seed,

@@ -16,7 +16,9 @@
 #                    configs/train_cpu_wide_more.yaml (not part of the shipped checkpoint; 7.5 minutes with
 #                    --workers 2, 3 minutes of caching)
 # and the per-view caches of points + frozen backbone features beside them (cogpose cache-views; ~5 minutes,
-# 1.5 GB for train). Every step skips what is already there, so an interrupted run just continues.
+# 1.5 GB for train). ROLLED=1 adds the caches of the crops turned by 90 / 180 / 270 deg that the in-plane rotation
+# search trains on (configs/train_cpu_wide_inplane.yaml; ~4 minutes and 1.5 GB each for train).
+# Every step skips what is already there, so an interrupted run just continues.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -26,6 +28,9 @@ $PY -m cogpose synth --meshes $M --split val --out data/wide/val --num-images 26
 $PY -m cogpose synth --meshes $M --split train --out data/wide/train --num-images 1376 --views-per-object 16 \
     --views-per-scene 8 --images-per-shard 96 --seed 21 ${SYNTH_WORKERS:+--workers $SYNTH_WORKERS}
 $PY -m cogpose cache-views data/wide/val data/wide/train
+if [ "${ROLLED:-0}" = 1 ]; then
+    for d in 90 180 270; do $PY -m cogpose cache-views data/wide/val data/wide/train --roll $d; done
+fi
 if [ "${TRAIN2:-0}" = 1 ]; then
     $PY -m cogpose synth --meshes $M --split train --out data/wide/train2 --num-images 1376 --views-per-object 16 \
         --views-per-scene 8 --images-per-shard 96 --seed 22 --workers 2

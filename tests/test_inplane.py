@@ -115,3 +115,43 @@ def test_the_choice_is_per_pair_and_deterministic():
         allk2 = search.describe(bb, cat[0], cat[1])
         both = search.choose(allk2, bb(cat[3], cat[4]), cat[2], cat[5], cat[6], cat[6])[1]
         assert torch.equal(alone[:, 0], both[:, i])
+
+
+def test_roll_index_and_camera_roll():
+    from cogpose.geometry.transforms import axis_angle_to_matrix, camera_roll
+    from cogpose.matching.hypotheses import roll_index
+
+    for phi in (0.3, -2.0, 3.0):
+        Rz = axis_angle_to_matrix(torch.tensor([0.0, 0.0, phi]))
+        swing = axis_angle_to_matrix(torch.tensor([0.5, -0.2, 0.0]))  # about an axis in the image plane
+        assert float(camera_roll(Rz)) == pytest.approx(phi, abs=1e-5)
+        assert float(camera_roll(swing)) == pytest.approx(0.0, abs=1e-6)
+    R = torch.stack([axis_angle_to_matrix(torch.tensor([0.0, 0.0, a])) for a in (0.1, 1.5, 3.1, -1.6, -0.7)])
+    assert roll_index(R, 4).tolist() == [0, 1, 2, 3, 0]
+    assert roll_index(R, 1).tolist() == [0] * 5
+
+
+def test_each_hypothesis_is_verified_with_the_roll_nearest_its_own():
+    """Geometry alone cannot tell a half turn about the optical axis from the identity on a cloud symmetric under it;
+    the appearance can, but only when the query's features are compared at the roll of each hypothesis."""
+    from cogpose.geometry.transforms import axis_angle_to_matrix
+    from cogpose.matching.hypotheses import score_hypotheses
+
+    g = torch.Generator().manual_seed(0)
+    half = torch.rand(50, 3, generator=g) * 40 - 20
+    P = torch.cat([half, half * torch.tensor([-1.0, -1.0, 1.0])])  # symmetric under a half turn about z
+    P[:, 2] += 400
+    partner = torch.cat([torch.arange(50, 100), torch.arange(50)])  # index of each point's half-turned image
+    Q = P.clone()
+    F_q = torch.nn.functional.normalize(torch.randn(100, 8, generator=g), dim=-1)
+    F_rolled = F_q[partner]  # the query described turned half round matches the reference at the partner
+    R = torch.stack([torch.eye(3), axis_angle_to_matrix(torch.tensor([0.0, 0.0, math.pi]))])
+    t = torch.stack([torch.zeros(3), (P.mean(0) - R[1] @ P.mean(0))])
+    c = torch.ones(100)
+    tau = torch.tensor(1.0)
+    geo = score_hypotheses(R, t, P, Q, c, c, None, None, tau)
+    assert torch.allclose(geo, torch.ones(2), atol=1e-5)  # both poses explain every point
+    plain = score_hypotheses(R, t, P, Q, c, c, F_q, F_q, tau)
+    assert plain[0] > 0.99 and plain[1] < 0.5  # one set of features: the half turn looks wrong
+    rolls = score_hypotheses(R, t, P, Q, c, c, torch.stack([F_q, F_rolled]), F_q, tau)
+    assert rolls[0] == pytest.approx(float(plain[0]), abs=1e-6) and rolls[1] > 0.99

@@ -49,7 +49,7 @@ DEFAULT_POST: Mapping[str, Any] = MappingProxyType(PostConfig().to_dict())
 PIPELINES = ("full", "paper")
 #: keyword arguments of :meth:`PoseEstimator.from_pretrained` that configure the estimator, not the model
 _ESTIMATOR_KEYS = ("n_fine", "n_coarse", "image_size", "seed", "refine_iters", "autocast", "backbone_opts", "name",
-                   "pipeline", "post", "inplane")
+                   "pipeline", "post", "inplane", "inplane_network")
 
 
 class PoseEstimator:
@@ -70,8 +70,10 @@ class PoseEstimator:
             pass, the fine pose is the answer: :meth:`PostConfig.paper`).
         post: a :class:`PostConfig` or overrides of its defaults (e.g. ``{"polish": False}``).
         inplane: in-plane rotation search (:class:`cogpose.features.inplane.InPlaneSearch`): the query crop is
-            described at this many rotations and the one whose matches to the reference agree on one pose is given
-            to the network (1 = off: the query as it is).
+            described at this many rotations (1 = off: the query as it is); the verification compares each
+            hypothesis with the rotation nearest its own roll (:attr:`PostConfig.roll_appearance`), and with
+            ``inplane_network`` the network is given the rotation whose matches to the reference agree on one pose.
+        inplane_network: see ``inplane``.
     """
 
     name = "cog"
@@ -80,7 +82,8 @@ class PoseEstimator:
                  n_fine: int = 1024, n_coarse: int = 256, image_size: int = 224, seed: int = 0,
                  refine_iters: int | None = None, autocast: bool = True, backbone_name: str | None = None,
                  checkpoint: str | Path | None = None, pipeline: str = "full",
-                 post: PostConfig | Mapping[str, Any] | None = None, inplane: int = 1):  # fmt: skip
+                 post: PostConfig | Mapping[str, Any] | None = None, inplane: int = 1,
+                 inplane_network: bool = True):  # fmt: skip
         feat_dim = int(model.conf.feat_dim)
         if backbone is None:
             from cogpose.features import build_backbone
@@ -108,6 +111,7 @@ class PoseEstimator:
         self.pipeline = pipeline
         self.post = PostConfig.from_overrides(post)
         self.inplane = InPlaneSearch(angles=int(inplane), seed=self.seed)
+        self.inplane_network = bool(inplane_network)
         if pipeline == "paper":  # the paper's inference whatever the overrides say
             self.post = dataclasses.replace(self.post, hypotheses=False, verify=False, polish=False)
         appearance = appearance_columns(self.post.appearance, self.backbone, self.device)
@@ -207,10 +211,14 @@ class PoseEstimator:
                                       torch.cat([batch["q_points"], batch["r_points"]], 0),
                                       torch.cat([batch["q_valid"], batch["r_valid"]], 0))  # fmt: skip
             batch["q_feats"], batch["r_feats"] = feats[:B].float(), feats[B:].float()
-            if self.inplane.angles > 1:
-                batch["q_feats"], _ = self.inplane(self.backbone, batch["q_image"], batch["q_uv"], batch["q_feats"],
-                                                   batch["r_feats"], batch["q_points"], batch["r_points"],
-                                                   batch["q_valid"], batch["r_valid"])  # fmt: skip
+            if self.inplane.angles > 1:  # the query at every in-plane rotation; the network's is the chosen one
+                rolls = self.inplane.describe(self.backbone, batch["q_image"], batch["q_uv"], batch["q_points"],
+                                              batch["q_valid"], first=batch["q_feats"])  # [K, B, N, D]  # fmt: skip
+                batch["q_feats_rolls"] = rolls.transpose(0, 1)
+                if self.inplane_network:
+                    k, _ = self.inplane.choose(rolls, batch["r_feats"], batch["q_points"], batch["r_points"],
+                                               batch["q_valid"], batch["r_valid"])  # fmt: skip
+                    batch["q_feats"] = rolls[k.to(rolls.device), torch.arange(B, device=rolls.device)]
             timer("features")
             # fine passes when starting from a given pose (init, refine_winner): at least one
             iters_from_pose = None if self.refine_iters is None else max(1, int(self.refine_iters))

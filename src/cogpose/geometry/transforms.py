@@ -41,6 +41,7 @@ __all__ = [
     "rotation_grid",
     "rotation_angle_deg",
     "rotation_error_deg",
+    "camera_roll",
     "pose_errors",
     "translation_error",
     "orthonormalize",
@@ -178,6 +179,17 @@ def rotation_angle_deg(R: torch.Tensor) -> torch.Tensor:
     skew = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
     sin = skew.norm(dim=-1) / 2
     return torch.rad2deg(torch.atan2(sin, cos.clamp(-1.0, 1.0)))
+
+
+def camera_roll(R: torch.Tensor) -> torch.Tensor:
+    r"""The twist of rotations ``R [..., 3, 3]`` about the camera's optical axis z (rad, in (-pi, pi]) -> ``[...]``:
+    the angle :math:`\phi` of the swing-twist split :math:`R = R_\text{swing} R_z(\phi)` (swing about an axis in the
+    image plane), ``atan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])``. A camera rolled by :math:`\phi` about its axis
+    sees the image turned by :math:`-\phi`: the in-plane part of a relative pose, which image features are not
+    invariant to (:mod:`cogpose.features.inplane`)."""
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"rotations must be [..., 3, 3], got {tuple(R.shape)}")
+    return torch.atan2(R[..., 1, 0] - R[..., 0, 1], R[..., 0, 0] + R[..., 1, 1])
 
 
 @numpy_compatible

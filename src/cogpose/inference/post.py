@@ -72,6 +72,9 @@ class PostConfig:
     dense_points: int = 1024  #: points per view for the polish (a fresh sample of the masked depth)
     tau: float = 0.03  #: inlier distance of the verification, x object size (the reference cloud's extent)
     appearance: str = "mnv2_b6_s8"  #: appearance term: "none", "all", a backbone part or parts joined by "+"
+    #: with the query's in-plane rolls in the batch (the estimator's ``inplane`` > 1), each hypothesis's appearance
+    #: term compares the roll nearest its own in-plane rotation (:func:`~cogpose.matching.hypotheses.roll_index`)
+    roll_appearance: bool = True
     visibility_window: int = 5  #: the free-space test uses the nearest surface in this many pixels (1: the pixel)
     visibility_power: float = 3.0  #: the free-space factor (share of non-violating points) enters to this power
     n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
@@ -360,7 +363,7 @@ class PostProcessor:
                             cands_R, cands_t, source, geo=not staged)  # fmt: skip
         F_p, F_q, vis = self._evidence(batch, b, views, caches[b], size)
         pts = _Points(P[b][vp], q, fine["c_p"][b].float()[vp], fine["c_q"][b].float()[vq],
-                      None if F_p is None else F_p[vp], None if F_q is None else F_q[vq])  # fmt: skip
+                      None if F_p is None else F_p[..., vp, :], None if F_q is None else F_q[vq])  # fmt: skip
         first = None
         if from_plans:
             vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
@@ -368,7 +371,7 @@ class PostProcessor:
                 vcp = vcp & (torch.arange(len(vcp), device=vcp.device) < o.first_points)
                 vcq = vcq & (torch.arange(len(vcq), device=vcq.device) < o.first_points)
             first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
-                            None if F_p is None else F_p[batch["q_coarse_idx"][b]][vcp],
+                            None if F_p is None else F_p[..., batch["q_coarse_idx"][b], :][..., vcp, :],
                             None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip
         tau = o.tau * size
         Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
@@ -453,7 +456,9 @@ class PostProcessor:
         F_p = F_q = vis = None
         sl = self.appearance
         if sl is not None:  # geometry-only models (feat_dim 0) verify by geometry alone
-            F_p = torch.nn.functional.normalize(batch["q_feats"][b].float()[:, sl], dim=-1)
+            rolls = batch.get("q_feats_rolls") if self.config.roll_appearance else None
+            q_feats = batch["q_feats"][b] if rolls is None else rolls[b]  # [N, D] or [K, N, D]
+            F_p = torch.nn.functional.normalize(q_feats.float()[..., sl], dim=-1)
             F_q = torch.nn.functional.normalize(batch["r_feats"][b].float()[:, sl], dim=-1)
         if views is not None:
             qv, rv = views[b]

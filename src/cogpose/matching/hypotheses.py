@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from cogpose.geometry.alignment import weighted_umeyama
+from cogpose.geometry.transforms import camera_roll
 
 __all__ = [
     "SAMPLERS",
@@ -38,6 +39,7 @@ __all__ = [
     "fpfh_hypotheses",
     "grid_hypotheses",
     "refine_hypotheses",
+    "roll_index",
     "score_hypotheses",
     "free_space_violation",
     "nearest_surface",
@@ -310,6 +312,14 @@ def nearest_surface(depth: Any, window: int, device: torch.device | str) -> torc
     return torch.where(torch.isfinite(m), -m, torch.zeros_like(m))
 
 
+def roll_index(R: torch.Tensor, K: int) -> torch.Tensor:
+    """``[H]`` index ``k`` of the in-plane turn ``2 pi k / K`` of the query crop nearest the roll of hypotheses
+    ``R [H, 3, 3]`` (query -> reference; :func:`cogpose.geometry.transforms.camera_roll`): the query turned by it
+    looks most like the reference under that pose."""
+    step = 2 * torch.pi / K
+    return torch.round(camera_roll(R.float()) / step).long().remainder(K)
+
+
 def score_hypotheses(
     R: torch.Tensor,
     t: torch.Tensor,
@@ -326,7 +336,11 @@ def score_hypotheses(
 
     Args:
         P, Q: ``[N, 3]``, ``[M, 3]`` valid points (mm). c_p, c_q: ``[N]``, ``[M]`` confidences.
-        F_p, F_q: ``[N, D]``, ``[M, D]`` unit-norm appearance features (None: geometry only).
+        F_p, F_q: ``[N, D]``, ``[M, D]`` unit-norm appearance features (None: geometry only). ``F_p`` may also be
+            ``[K, N, D]``: the query described with its crop turned in-plane by ``2 pi k / K``
+            (:mod:`cogpose.features.inplane`); each hypothesis then compares the roll nearest its own in-plane
+            rotation (:func:`roll_index`), so that a right pose far from the reference's viewpoint is not judged on
+            features the image rotation alone made differ.
         tau: inlier distance (mm, scalar tensor).
         vis: optional ``{"q_depth" [Hq, Wq], "q_K" [3, 3], "r_depth", "r_K", "margin", "power"}`` for the
             free-space test: the score is multiplied by the share of non-violating points (of both views) to
@@ -347,7 +361,14 @@ def score_hypotheses(
     d_qp, i = (v.view(H, -1) for v in NearestNeighbours(P[None], None)(Xq.reshape(1, -1, 3), float(tau)))  # [H, M]
     in_p = (d_pq < tau).float()
     in_q = (d_qp < tau).float()
-    if F_p is not None and F_q is not None:
+    if F_p is not None and F_q is not None and F_p.ndim == 3:  # per hypothesis the query's roll nearest its own
+        S = (F_p @ F_q.T).clamp(0, 1)  # [K, N, M]
+        k = roll_index(R, F_p.shape[0])[:, None]  # [H, 1]
+        N, M = S.shape[1:]
+        sim_p = S[k, torch.arange(N, device=S.device)[None], j]  # [H, N]
+        sim_q = S[k, i, torch.arange(M, device=S.device)[None]]  # [H, M]
+        in_p, in_q = in_p * sim_p, in_q * sim_q
+    elif F_p is not None and F_q is not None:
         S = (F_p @ F_q.T).clamp(0, 1)  # [N, M] appearance agreement, computed once for all hypotheses
         sim_p = torch.gather(S[None].expand(R.shape[0], -1, -1), 2, j[..., None])[..., 0]
         sim_q = torch.gather(S.T[None].expand(R.shape[0], -1, -1), 2, i[..., None])[..., 0]

@@ -456,18 +456,24 @@ def test_rolled_caches_feed_the_in_plane_search_in_training(shards, cache, xfeat
     assert summary["step"] == 2 and all(math.isfinite(v) for v in read_metrics(run / "metrics.csv")["loss"])
 
 
-def test_choose_in_batch_takes_the_consistent_rotation():
-    """The batch-level choice keeps, per pair, the query features whose matches agree on one pose."""
-    from cogpose.features.inplane import InPlaneSearch, choose_in_batch
-
+def _two_pairs_one_rolled():
+    """Two pairs of 64 points: pair 0's unrotated query features match the reference's (identity
+    correspondences), pair 1's turned copy does. Returns points [2, 64, 3], r_feats, q_feats [2, 64, 16], the
+    turned copies [2, 1, 64, 16] and the valid masks [2, 64]."""
     g = torch.Generator().manual_seed(0)
     P = torch.rand(2, 64, 3, generator=g) * 100
     r_feats = torch.randn(2, 64, 16, generator=g)
     noise = torch.randn(2, 64, 16, generator=g)
-    # pair 0: the unrotated features match (identity correspondences), pair 1: the rotated ones do
     q_feats = torch.stack([r_feats[0], noise[1]])
     rolled = torch.stack([noise[0], r_feats[1]])[:, None]
-    valid = torch.ones(2, 64, dtype=torch.bool)
+    return P, r_feats, q_feats, rolled, torch.ones(2, 64, dtype=torch.bool)
+
+
+def test_choose_in_batch_takes_the_consistent_rotation():
+    """The batch-level choice keeps, per pair, the query features whose matches agree on one pose."""
+    from cogpose.features.inplane import InPlaneSearch, choose_in_batch
+
+    P, r_feats, q_feats, rolled, valid = _two_pairs_one_rolled()
     batch = {"q_feats": q_feats, "q_feats_rolled": rolled, "r_feats": r_feats, "q_points": P, "r_points": P + 5.0,
              "q_valid": valid, "r_valid": valid}
     idx = choose_in_batch(batch, InPlaneSearch(angles=2, iters=50))
@@ -475,3 +481,33 @@ def test_choose_in_batch_takes_the_consistent_rotation():
     assert torch.equal(batch["q_feats"], r_feats)
     with pytest.raises(InputError, match="rotations"):
         choose_in_batch({**batch, "q_feats_rolled": rolled}, InPlaneSearch(angles=4))
+
+
+def test_validation_gives_the_network_the_chosen_rotation(monkeypatch):
+    """model_pose_fn with the trainer's search feeds the network the consistent query copy, as training does;
+    without the search the unrotated query features go in."""
+    from cogpose.features.inplane import InPlaneSearch
+    from cogpose.train.validate import model_pose_fn
+
+    P, r_feats, q_feats, rolled, valid = _two_pairs_one_rolled()
+    seen: list[torch.Tensor] = []
+
+    class Probe(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+
+        def forward(self, batch):
+            seen.append(batch["q_feats"].clone())
+            B = batch["q_points"].shape[0]
+            return {"R": torch.eye(3).expand(B, 3, 3), "t": torch.zeros(B, 3)}
+
+    def make():
+        return {"q_feats": q_feats.clone(), "q_feats_rolled": rolled.clone(), "r_feats": r_feats, "q_points": P,
+                "r_points": P + 5.0, "q_valid": valid, "r_valid": valid}
+
+    monkeypatch.setattr("cogpose.train.validate.final_pose", lambda out: (out["R"], out["t"]))
+    model_pose_fn(Probe(), None, inplane=InPlaneSearch(angles=2, iters=50))(make())
+    model_pose_fn(Probe(), None)(make())
+    assert torch.equal(seen[0], r_feats)
+    assert torch.equal(seen[1], q_feats)

@@ -23,6 +23,7 @@ import torch
 
 from cogpose.features.common import backbone_features
 from cogpose.features.described import append_described
+from cogpose.features.inplane import InPlaneSearch, choose_in_batch
 from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 
@@ -189,13 +190,21 @@ def model_pose_fn(
     model: torch.nn.Module,
     backbone: torch.nn.Module | None,
     precision: str = "fp32",
+    inplane: InPlaneSearch | None = None,
 ) -> Callable[[dict[str, Any]], tuple[torch.Tensor, torch.Tensor]]:
-    """Wrap a COG model + frozen backbone as ``batch -> (R_q_r, t_q_r)`` (eval mode, no grad)."""
+    """Wrap a COG model + frozen backbone as ``batch -> (R_q_r, t_q_r)`` (eval mode, no grad).
+
+    ``inplane``: a batch that carries the query's turned copies (``q_feats_rolled`` [B, K-1, N, D], the caches of
+    ``data.cache.inplane``) gives the network the copy this search chooses, as training and the estimator do;
+    without it the unrotated query is used.
+    """
 
     @torch.no_grad()
     def fn(batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
         device = next(model.parameters()).device
         with autocast_context(device, precision):
+            if inplane is not None and "q_feats_rolled" in batch:
+                choose_in_batch(batch, inplane)
             add_features(batch, backbone)
             out = model(batch)
         R_rq, t_rq = final_pose(out)
@@ -212,17 +221,19 @@ def validate_model(
     max_pairs: int | None = None,
     gather: bool = True,
     progress: bool = False,
+    inplane: InPlaneSearch | None = None,
 ) -> dict[str, float]:
     """Median rotation / translation errors and accuracies of ``model`` on held-out pair batches.
 
-    The model is put in eval mode for the pass and restored to its previous mode afterwards.
+    The model is put in eval mode for the pass and restored to its previous mode afterwards. ``inplane``: see
+    :func:`model_pose_fn`.
     """
     was_training = model.training
     model.eval()
     try:
         device = next(model.parameters()).device
         summary, _ = evaluate_pose_fn(
-            model_pose_fn(model, backbone, precision), batches, device, max_pairs=max_pairs, gather=gather,
+            model_pose_fn(model, backbone, precision, inplane=inplane), batches, device, max_pairs=max_pairs, gather=gather,
             progress=progress,
         )
     finally:

@@ -13,3 +13,9 @@ data:
 export:
   path: runs/cpu_wide_inplane/cog_inplane.pt
   inference: {n_fine: 1024, n_coarse: 256, inplane: 4}
+#
+# Measured (2026-12-24): 3000 steps in 45 minutes on one thread; exported and kept as checkpoints/cog_inplane.pt
+# (resumable state state/cpu_wide_inplane/last.pt). Five yardstick draws pooled (836 pairs): the default pipeline
+# 659 vs 681 of the shipped cog_default under 10 deg (39 / 61, sign test p 0.035); the network alone
+# (pipeline=paper, both with the search) 352 vs 444; ycbv_real cross-scene pairs 24 vs 22 of 40: not shipped
+# (docs/FEATURES.md, candidate e).

@@ -5,7 +5,8 @@
 
 Reads per-pair records of ``bench_wide.py`` (synthetic pairs only: ids starting with ``ycbv:`` are ignored, the
 real pairs are a check, not a target) with ``gt_overlap``, ``rot_err_deg`` and the flag's evidence
-(``ambiguity``: ``shared``, ``colour_agreement``, ``runner_up``), and searches a grid of the flag's thresholds
+(``ambiguity``: ``shared``, ``colour_agreement``, ``consensus_pose``, ``runner_up``; records without
+``consensus_pose``, written before it existed, leave that condition open), and searches a grid of the flag's thresholds
 (:class:`cogpose.inference.post.PostConfig` ``amb_*``) for the one that flags the most pairs whose views share less
 than 0.1 of their surface while flagging at most ``--max-false`` of the pairs the pipeline brings under 10 deg
 (ties: fewer false flags). Prints the chosen thresholds, the rates, and the current defaults' rates.
@@ -15,6 +16,9 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
+
+import numpy as np
 
 from cogpose.errors import InputError
 from cogpose.eval.runner import read_records
@@ -23,10 +27,13 @@ from cogpose.inference.ambiguity import assess
 from cogpose.inference.post import PostConfig
 
 GRID = {
-    "amb_min_shared": (0.3, 0.4, 0.5, 0.6),
-    "amb_min_colour": (-1.0, 0.0, 0.05, 0.1, 0.15, 0.2),
-    "amb_max_runner_up": (0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 9.0),
-    "amb_runner_up_colour": (0.05, 0.1, 0.15, 0.2, 0.3, 0.4, 9.0),
+    "amb_min_shared": (0.3, 0.4, 0.5),
+    "amb_min_colour": (-1.0, 0.0, 0.1),
+    "amb_max_runner_up": (0.5, 0.6, 0.7, 0.8, 0.9, 9.0),
+    "amb_runner_up_colour": (0.0, 0.05, 0.1, 0.15, 0.2),
+    "amb_consensus_runner_up": (0.4, 0.5, 0.55, 0.6, 9.0),
+    "amb_consensus_colour": (0.15, 0.2, 0.3),
+    "amb_runner_up_consensus": (0.03, 0.05, 0.08, 0.1),
 }
 
 
@@ -34,6 +41,27 @@ def flag(r: dict, th: dict) -> bool:
     """The flag of record ``r`` under thresholds ``th`` (what the estimator computes from the same evidence)."""
     alts = [{"score": 1.0}] + ([{"score": r["ambiguity"]["runner_up"]}] if r["ambiguity"].get("runner_up") else [])
     return assess(r["ambiguity"], alts, **{k[4:]: v for k, v in th.items()})[0]
+
+
+def _arrays(records: list[dict]) -> dict[str, np.ndarray]:
+    """The evidence of ``records`` as arrays, missing values as :func:`assess` reads them (no colour / no
+    consensus: a test they would take part in is not blocked by them)."""
+    def col(key: str, missing: float) -> np.ndarray:
+        return np.array([missing if r["ambiguity"].get(key) is None else float(r["ambiguity"][key]) for r in records])
+
+    return {"shared": col("shared", 1.0), "colour": col("colour_agreement", -np.inf),
+            "has_colour": np.array([r["ambiguity"].get("colour_agreement") is not None for r in records]),
+            "runner_up": col("runner_up", -np.inf), "consensus": col("consensus_pose", -np.inf)}
+
+
+def flags_fast(a: dict[str, np.ndarray], th: dict) -> np.ndarray:
+    """:func:`flag` for every record at once (the grid search; checked against :func:`flag` for the result)."""
+    out = a["shared"] < th["amb_min_shared"]
+    out |= a["has_colour"] & (a["colour"] < th["amb_min_colour"])
+    out |= (a["runner_up"] >= th["amb_max_runner_up"]) & (a["colour"] < th["amb_runner_up_colour"])
+    out |= ((a["runner_up"] >= th["amb_consensus_runner_up"]) & (a["colour"] < th["amb_consensus_colour"])
+            & (a["consensus"] < th["amb_runner_up_consensus"]))
+    return out
 
 
 def rates(records: list[dict], th: dict) -> tuple[float, float, int, int]:
@@ -53,6 +81,9 @@ def main() -> None:
                     help="the defaults' stated rates (shares flagged of the low-overlap / of the solved pairs): exit 1 "
                          "when a measured one is more than --tol off (the README's numbers)")
     ap.add_argument("--tol", type=float, default=0.05)
+    ap.add_argument("--must-flag", default=None, metavar="JSON",
+                    help="a JSON list of evidence dicts (shared, colour_agreement, consensus_pose, runner_up) the "
+                         "chosen thresholds must flag, e.g. the opposite-sides box of tests/test_ambiguity.py")
     args = ap.parse_args()
     try:  # a missing file: a one-line error; a torn last line (a killed bench_wide.py run) is left out
         recs = [r for r in read_records(args.records)
@@ -61,14 +92,29 @@ def main() -> None:
         raise SystemExit(str(exc)) from None
     if not recs:
         raise SystemExit(f"{args.records}: no synthetic records with gt_overlap and ambiguity evidence")
+    must = []
+    if args.must_flag:
+        try:
+            must = [{"id": f"must:{i}", "ambiguity": ev} for i, ev in enumerate(json.loads(args.must_flag))]
+        except (json.JSONDecodeError, TypeError) as exc:
+            raise SystemExit(f"--must-flag: expected a JSON list of evidence dicts, got {args.must_flag!r} ({exc})")
+    low = _arrays([r for r in recs if r["gt_overlap"] < 0.1])
+    solved = _arrays([r for r in recs if r["rot_err_deg"] < 10])
+    need = _arrays(must) if must else None
     best = None
     for values in itertools.product(*GRID.values()):
         th = dict(zip(GRID, values))
-        fl, fs, n_low, n_sol = rates(recs, th)
+        if need is not None and not flags_fast(need, th).all():
+            continue
+        fl, fs = float(flags_fast(low, th).mean()), float(flags_fast(solved, th).mean())
         key = (fs <= args.max_false, fl, -fs)
         if best is None or key > best[0]:
             best = (key, th, fl, fs)
+    if best is None:
+        raise SystemExit("--must-flag: no thresholds of the grid flag every given evidence")
     _, th, fl, fs = best
+    fl_slow, fs_slow = rates(recs, th)[:2]
+    assert abs(fl_slow - fl) < 1e-9 and abs(fs_slow - fs) < 1e-9, "flags_fast disagrees with assess"
     cur = {k: getattr(PostConfig(), k) for k in GRID}
     cfl, cfs, n_low, n_sol = rates(recs, cur)
     print(f"{len(recs)} synthetic pairs: {n_low} share < 0.1 of their surface, {n_sol} under 10 deg")

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from cogpose.errors import InputError
-from cogpose.inference.ambiguity import assess, pose_evidence
+from cogpose.inference.ambiguity import appearance_consensus, assess, pose_evidence
 
 THRESHOLDS = {"min_shared": 0.5, "min_colour": 0.05, "max_runner_up": 0.9, "runner_up_colour": 0.3}
 
@@ -15,6 +15,25 @@ THRESHOLDS = {"min_shared": 0.5, "min_colour": 0.05, "max_runner_up": 0.9, "runn
 def _cloud(n: int = 400, seed: int = 0) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     return torch.rand(n, 3, generator=g, dtype=torch.float64) * torch.tensor([100.0, 60.0, 40.0])
+
+
+def test_appearance_consensus_finds_the_motion_the_features_agree_on():
+    """Features that follow the points: their matches agree on one motion (consensus 1) and on the right pose, not
+    on a half turn of the cloud; features unrelated to the other view's agree on no motion."""
+    P = _cloud().float()
+    F = torch.randn(len(P), 16, generator=torch.Generator().manual_seed(1))
+    t = torch.tensor([3.0, -2.0, 1.0])
+    flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
+    right = appearance_consensus(torch.eye(3), t, P, P + t, F, F)
+    assert right["mutual"] == pytest.approx(1.0) and right["consensus"] == pytest.approx(1.0)
+    assert right["consensus_pose"] == pytest.approx(1.0)
+    flipped = appearance_consensus(flip, t, P, P + t, F, F)
+    assert flipped["consensus"] == pytest.approx(1.0) and flipped["consensus_pose"] < 0.1
+    other = torch.randn(len(P), 16, generator=torch.Generator().manual_seed(2))
+    none = appearance_consensus(torch.eye(3), t, P, P + t, F, other)
+    assert none["consensus"] < 0.2 and none["consensus_pose"] < 0.2
+    with pytest.raises(InputError, match="F_p"):
+        appearance_consensus(torch.eye(3), t, P, P, F[:10], F)
 
 
 def test_evidence_of_a_right_and_of_a_wrong_pose():
@@ -55,6 +74,17 @@ def test_assess_reasons_in_order():
     assert flag and "distinct pose" in reason and ru == pytest.approx(0.96)
     assert assess({"shared": 0.9, "colour_agreement": 0.2}, [{"score": 0.5}, {"score": 0.2}], **THRESHOLDS)[0] is False
     assert assess({"shared": 0.9, "colour_agreement": None}, one, **THRESHOLDS)[0] is False  # no colours: no such test
+    # the second test: a less close runner-up, colours that do not settle it, and feature matches the pose does
+    # not explain; off by default
+    fair = [{"score": 0.5}, {"score": 0.3}]  # runner-up 0.6: under max_runner_up
+    weak = {"shared": 0.9, "colour_agreement": 0.2}
+    second = {"consensus_runner_up": 0.5, "consensus_colour": 0.3, "runner_up_consensus": 0.08}
+    assert assess({**weak, "consensus_pose": 0.02}, fair, **THRESHOLDS)[0] is False
+    flag, reason, _ = assess({**weak, "consensus_pose": 0.02}, fair, **THRESHOLDS, **second)
+    assert flag and "distinct pose" in reason
+    assert assess({**weak, "consensus_pose": 0.3}, fair, **THRESHOLDS, **second)[0] is False  # the matches settle it
+    assert assess(weak, fair, **THRESHOLDS, **second)[0] is True  # no consensus: left open
+    assert assess({**weak, "consensus_pose": 0.02}, [{"score": 0.5}, {"score": 0.2}], **THRESHOLDS, **second)[0] is False
 
 
 def test_view_overlap_and_overlap_summary():

@@ -12,6 +12,9 @@ estimator can see without ground truth, under the pose it returns (:func:`pose_e
   point pairs (mean cosine over the geometric matches minus the mean over all pairs), and the same for the
   points' colours (``colour_agreement``). A flip that lays one textured side onto another fits by shape and not
   by appearance: its agreement is near 0;
+* ``consensus`` / ``consensus_pose`` (:func:`appearance_consensus`): the share of the features' mutual nearest
+  neighbours that one rigid motion, the best RANSAC finds / the returned pose, explains: a flip that fits by
+  shape is not the motion the appearance agrees on;
 * ``runner_up``: the best distinct alternative's verification score over the returned pose's
   (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away).
 
@@ -28,7 +31,7 @@ import torch
 
 from cogpose.errors import InputError
 
-__all__ = ["pose_evidence", "assess", "REMEDY"]
+__all__ = ["pose_evidence", "appearance_consensus", "assess", "REMEDY"]
 
 #: what the user can do about an ambiguous pair (the CLI prints it)
 REMEDY = "add a reference that sees the query's side of the object (--reference several times)"
@@ -84,20 +87,65 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
     return out
 
 
+def appearance_consensus(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Tensor, F_p: torch.Tensor,
+                         F_q: torch.Tensor, tau: float | None = None, iters: int = 300,
+                         seed: int = 0) -> dict[str, float | None]:
+    """Whether the appearance alone points to a rigid motion, and to this one: ONE pair's mutual nearest
+    neighbours of the features, the share of them that the best of ``iters`` rigid motions drawn from three of
+    them brings within ``tau`` (``consensus``, pose-free: the RANSAC consensus of
+    :class:`cogpose.features.inplane.InPlaneSearch`), and the share that the pose ``R [3, 3]``, ``t [3]``
+    (query -> reference, mm) brings within ``tau`` (``consensus_pose``). Two views that share no surface have
+    matches that agree on no motion; a shape-symmetric flip is not the motion the matches agree on.
+
+    Args:
+        P: ``[N, 3]``, Q: ``[M, 3]`` valid points (mm); F_p ``[N, D]``, F_q ``[M, D]`` their features.
+        tau: the distance in mm (None: ``max(0.05 x the reference cloud's extent, 5 mm)``, as in :func:`pose_evidence`).
+
+    Returns:
+        ``{"mutual": L / min(N, M), "consensus": .., "consensus_pose": ..}``, shares of the ``L`` mutual
+        matches (None when fewer than 3).
+    """
+    from cogpose.features.inplane import InPlaneSearch
+
+    if F_p.shape[0] != P.shape[0] or F_q.shape[0] != Q.shape[0]:
+        raise InputError(f"features: F_p {tuple(F_p.shape)} / F_q {tuple(F_q.shape)} do not match the points "
+                         f"P {tuple(P.shape)} / Q {tuple(Q.shape)}")  # fmt: skip
+    if tau is None:
+        size = 2 * (Q - Q.mean(0)).norm(dim=-1).max() if len(Q) else torch.tensor(0.0)
+        tau = max(0.05 * float(size), 5.0)
+    search = InPlaneSearch(angles=1, iters=iters, seed=seed)
+    m = search.mutual_matches(F_p, F_q)
+    L = int(m.shape[0])
+    out: dict[str, float | None] = {"mutual": L / max(min(len(P), len(Q)), 1), "consensus": None,
+                                    "consensus_pose": None}
+    if L < 3:
+        return out
+    gen = torch.Generator().manual_seed(seed)
+    out["consensus"] = search.consensus(P.float(), Q.float(), m, float(tau), gen) / L
+    moved = P[m[:, 0]].double() @ R.double().to(P.device).T + t.double().to(P.device)
+    out["consensus_pose"] = float(((moved - Q[m[:, 1]].double()).norm(dim=-1) <= tau).double().mean())
+    return out
+
+
 def _standardise(c: torch.Tensor) -> torch.Tensor:
     """Colours ``[N, 3]`` -> zero mean, unit variance per channel over the view's points."""
     return (c - c.mean(0)) / c.std(0).clamp_min(1e-6)
 
 
 def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: float, min_colour: float,
-           max_runner_up: float, runner_up_colour: float) -> tuple[bool, str | None, float | None]:
-    """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` and the pose's
-    ``alternatives`` (:attr:`PoseResult.alternatives`, the returned pose first).
+           max_runner_up: float, runner_up_colour: float, consensus_runner_up: float = 9.0,
+           consensus_colour: float = -1.0, runner_up_consensus: float = -1.0) -> tuple[bool, str | None, float | None]:
+    """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` (with
+    :func:`appearance_consensus`'s) and the pose's ``alternatives`` (:attr:`PoseResult.alternatives`, the
+    returned pose first).
 
     Reasons, checked in this order: ``"little shared surface"`` (``shared < min_shared``), ``"the views' colours
     do not agree under the pose"`` (``colour_agreement < min_colour``), ``"a distinct pose fits almost as well"``
     (``runner_up >= max_runner_up`` while ``colour_agreement < runner_up_colour``: a close runner-up matters when
-    the colours do not settle it). Missing evidence (no colours) does not flag.
+    the colours do not settle it; or ``runner_up >= consensus_runner_up`` while ``colour_agreement <
+    consensus_colour`` and ``consensus_pose < runner_up_consensus``: a less close one when neither the colours
+    nor the feature matches settle it). Missing evidence (no colours, no consensus) does not flag by itself and
+    does not settle a runner-up. The defaults of the last three leave that second test off.
     """
     runner_up = None
     if len(alternatives) > 1 and float(alternatives[0]["score"]) > 0:
@@ -107,6 +155,12 @@ def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: f
     col = evidence.get("colour_agreement")
     if col is not None and col < min_colour:
         return True, "the views' colours do not agree under the pose", runner_up
-    if runner_up is not None and runner_up >= max_runner_up and (col is None or col < runner_up_colour):
+    if runner_up is None:
+        return False, None, None
+    if runner_up >= max_runner_up and (col is None or col < runner_up_colour):
+        return True, "a distinct pose fits almost as well", runner_up
+    cons = evidence.get("consensus_pose")
+    if (runner_up >= consensus_runner_up and (col is None or col < consensus_colour)
+            and (cons is None or cons < runner_up_consensus)):
         return True, "a distinct pose fits almost as well", runner_up
     return False, None, runner_up

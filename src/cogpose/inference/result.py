@@ -83,7 +83,7 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
     ``post``: the :class:`~cogpose.inference.post.PostConfig` whose ``amb_*`` thresholds set ``ambiguous`` (None:
     the defaults); ``appearance``: the backbone columns of the appearance evidence (None: geometry only)."""
     from cogpose.geometry.transforms import invert_rt
-    from cogpose.inference.ambiguity import assess, pose_evidence
+    from cogpose.inference.ambiguity import appearance_consensus, assess, pose_evidence
     from cogpose.inference.post import PostConfig
     from cogpose.matching.correspondence import delta_marginal
 
@@ -114,8 +114,12 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
             feats = (batch["q_feats"][b][vq_t][:, appearance], batch["r_feats"][b][vr_t][:, appearance])
         ev = pose_evidence(torch.as_tensor(R_rq[b]), torch.as_tensor(t_rq[b]), batch["q_points"][b][vq_t],
                            batch["r_points"][b][vr_t], *feats, C_p=_colours(batch, "q", b), C_q=_colours(batch, "r", b))
+        if feats[0] is not None:  # does the appearance alone point to a motion, and to this one (evidence only)
+            ev.update(appearance_consensus(torch.as_tensor(R_rq[b]), torch.as_tensor(t_rq[b]),
+                                           batch["q_points"][b][vq_t], batch["r_points"][b][vr_t], *feats))
         amb, reason, runner_up = assess(ev, alts, post.amb_min_shared, post.amb_min_colour, post.amb_max_runner_up,
-                                        post.amb_runner_up_colour)  # fmt: skip
+                                        post.amb_runner_up_colour, post.amb_consensus_runner_up,
+                                        post.amb_consensus_colour, post.amb_runner_up_consensus)  # fmt: skip
         vq = vq_t.cpu().numpy()
         vr = vr_t.cpu().numpy()
         c_p = last["c_p"][b].float().cpu().numpy()

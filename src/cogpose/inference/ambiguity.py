@@ -30,6 +30,7 @@ from typing import Any, Sequence
 import torch
 
 from cogpose.errors import InputError
+from cogpose.features.inplane import InPlaneSearch
 
 __all__ = ["pose_evidence", "appearance_consensus", "assess", "REMEDY"]
 
@@ -105,8 +106,6 @@ def appearance_consensus(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: t
         ``{"mutual": L / min(N, M), "consensus": .., "consensus_pose": ..}``, shares of the ``L`` mutual
         matches (None when fewer than 3).
     """
-    from cogpose.features.inplane import InPlaneSearch
-
     if F_p.shape[0] != P.shape[0] or F_q.shape[0] != Q.shape[0]:
         raise InputError(f"features: F_p {tuple(F_p.shape)} / F_q {tuple(F_q.shape)} do not match the points "
                          f"P {tuple(P.shape)} / Q {tuple(Q.shape)}")  # fmt: skip

@@ -218,7 +218,7 @@ class PoseEstimator:
                 if self.inplane_network:
                     k, _ = self.inplane.choose(rolls, batch["r_feats"], batch["q_points"], batch["r_points"],
                                                batch["q_valid"], batch["r_valid"])  # fmt: skip
-                    batch["q_feats"] = rolls[k.to(rolls.device), torch.arange(B, device=rolls.device)]
+                    batch["q_feats"] = self.inplane.pick(rolls, k)
             timer("features")
             # fine passes when starting from a given pose (init, refine_winner): at least one
             iters_from_pose = None if self.refine_iters is None else max(1, int(self.refine_iters))

@@ -185,6 +185,6 @@ def search_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], rot
         allk = torch.stack([rot[q] for rot in rotated])[:, None].float()  # [K, 1, N, D]
         idx, _ = search.choose(allk, rotated[0][r][None].float(), cache["points"][q][None].float(),
                                cache["points"][r][None].float(), vq[None], vr[None])  # fmt: skip
-        return allk[int(idx[0]), 0][vq], rotated[0][r][vr]
+        return search.pick(allk, idx)[0][vq], rotated[0][r][vr]
 
     return _bin_shares(cache, pairs, describe, threshold)

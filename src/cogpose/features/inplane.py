@@ -171,6 +171,12 @@ class InPlaneSearch:
                 support[k, b] = self.consensus(pq, pr, m, self.inlier_frac * size, gen)
         return support.argmax(0), support  # ties: the smallest angle (k = 0 first)
 
+    @staticmethod
+    def pick(q_feats: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """Per pair the chosen rotation's features: ``q_feats [K, B, N, D]``, ``idx [B]`` (:meth:`choose`) ->
+        ``[B, N, D]``."""
+        return q_feats[idx.to(q_feats.device), torch.arange(q_feats.shape[1], device=q_feats.device)]
+
     def __call__(self, backbone: torch.nn.Module, images: torch.Tensor, uv: torch.Tensor, q_feats: torch.Tensor,
                  r_feats: torch.Tensor, q_points: torch.Tensor, r_points: torch.Tensor, q_valid: torch.Tensor,
                  r_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -180,7 +186,7 @@ class InPlaneSearch:
             return q_feats, torch.zeros(q_feats.shape[0], dtype=torch.long)
         allk = self.describe(backbone, images, uv, q_points, q_valid, first=q_feats)
         idx, _ = self.choose(allk, r_feats, q_points, r_points, q_valid, r_valid)
-        return allk[idx.to(allk.device), torch.arange(allk.shape[1], device=allk.device)], idx
+        return self.pick(allk, idx), idx
 
 
 def choose_in_batch(batch: dict, search: InPlaneSearch) -> torch.Tensor:
@@ -196,6 +202,6 @@ def choose_in_batch(batch: dict, search: InPlaneSearch) -> torch.Tensor:
         idx, _ = search.choose(allk, batch["r_feats"], batch["q_points"], batch["r_points"], batch["q_valid"],
                                batch["r_valid"])  # fmt: skip
     idx = idx.to(allk.device)
-    batch["q_feats"] = allk[idx, torch.arange(allk.shape[1], device=allk.device)]
+    batch["q_feats"] = search.pick(allk, idx)
     batch["inplane_k"] = idx
     return idx

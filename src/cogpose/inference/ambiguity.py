@@ -38,6 +38,15 @@ __all__ = ["pose_evidence", "appearance_consensus", "assess", "REMEDY"]
 REMEDY = "add a reference that sees the query's side of the object (--reference several times)"
 
 
+def overlap_distance(Q: torch.Tensor) -> float:
+    """The evidence's default distance (mm) for points ``Q [M, 3]`` of the reference: ``max(0.05 x size, 5 mm)``,
+    ``size`` twice the largest distance from the cloud's centroid (5 mm for an empty cloud)."""
+    if len(Q) == 0:
+        return 5.0
+    Q = Q.double()
+    return max(0.05 * float(2 * (Q - Q.mean(0)).norm(dim=-1).max()), 5.0)
+
+
 def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Tensor,
                   F_p: torch.Tensor | None = None, F_q: torch.Tensor | None = None,
                   tau: float | torch.Tensor | None = None, C_p: torch.Tensor | None = None,
@@ -62,10 +71,7 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
     if len(P) == 0 or len(Q) == 0:
         return {"shared_query": 0.0, "shared_reference": 0.0, "shared": 0.0, "agreement": None}
     P, Q, R, t = P.double(), Q.double(), R.double().to(P.device), t.double().to(P.device)
-    if tau is None:
-        size = 2 * (Q - Q.mean(0)).norm(dim=-1).max()
-        tau = max(0.05 * float(size), 5.0)
-    tau = float(tau)
+    tau = overlap_distance(Q) if tau is None else float(tau)
     D = torch.cdist(P @ R.T + t, Q)  # [N, M]
     d_p, j = D.min(1)
     d_q, _ = D.min(0)
@@ -110,8 +116,7 @@ def appearance_consensus(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: t
         raise InputError(f"features: F_p {tuple(F_p.shape)} / F_q {tuple(F_q.shape)} do not match the points "
                          f"P {tuple(P.shape)} / Q {tuple(Q.shape)}")  # fmt: skip
     if tau is None:
-        size = 2 * (Q - Q.mean(0)).norm(dim=-1).max() if len(Q) else torch.tensor(0.0)
-        tau = max(0.05 * float(size), 5.0)
+        tau = overlap_distance(Q)
     search = InPlaneSearch(angles=1, iters=iters, seed=seed)
     m = search.mutual_matches(F_p, F_q)
     L = int(m.shape[0])

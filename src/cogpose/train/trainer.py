@@ -880,7 +880,7 @@ class Trainer:
         per_rank = max(math.ceil(n / self.dist.world_size), 1)
         summary = validate_model(
             _unwrap(self.model), self.backbone, self.val_stream.epoch_batches(0), precision=self.precision,
-            max_pairs=per_rank, gather=True, inplane=self._inplane if self._inplane.angles > 1 else None,
+            max_pairs=per_rank, gather=True, inplane=self._inplane,
         )
         if self.dist.is_main:
             self.logger.log_val(self.step, summary)

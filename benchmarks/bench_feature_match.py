@@ -19,6 +19,12 @@ Rows:
 * ``--inplane K ...``: the frozen features with the in-plane rotation search over ``K`` rotations of the query
   crop (:class:`cogpose.features.inplane.InPlaneSearch`: per pair the rotation whose mutual nearest neighbours agree
   on one rigid motion); its time is ``K`` backbone passes of the query plus the choice;
+* ``--novel-views``: the reference re-rendered at a grid of viewpoints and described there, per pair the rendering
+  whose matches agree on one rigid motion (:class:`cogpose.features.novel_view.NovelViewSearch`, candidate f; both
+  views' backgrounds blacked out); its time is the query's (one pass and the choice), the reference's (every
+  rendering, once for all queries) in the JSON; beside it the same with each query's choice refined by a
+  rendering at the chosen candidate's motion (``refine``); ``--novel-gt`` adds the reference rendered under the GT pose (the
+  search's ceiling) and the masked frozen features (the control);
 * ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``); a
   geometry-only one also as ``NAME + xfeat_mnv2`` (both unit vectors concatenated: the mean of the two cosines).
 
@@ -238,6 +244,34 @@ def inplane_row(K: int, cache: dict, pairs, pair_views, shards: str, real, real_
     return {"bins": res, "ms_per_view": K * xfeat_ms + choice_ms, "params": 0}
 
 
+def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pairs, gt: bool) -> dict:
+    """The rows of the reference's novel views (candidate f): the search, and with ``gt`` the reference rendered
+    under the GT pose and the masked frozen features (the search's first candidate alone: its control)."""
+    from cogpose.data.view_cache import cache_shard_views
+    from cogpose.data.view_cache import ROTATION_BINS
+    from cogpose.eval.feature_match import bin_label, novel_view_inlier_shares
+    from cogpose.features import build_backbone
+    from cogpose.features.novel_view import NovelViewSearch
+
+    bb, found = build_backbone("xfeat_mnv2"), cache_shard_views(cache, pair_views, shards)
+    real_views = None
+    if real is not None:
+        real_views = {2 * i + j: p[role] for i, p in enumerate(real_pairs) for j, role in enumerate(("query", "reference"))}
+    variants = [("xfeat_mnv2 + novel views of the reference", NovelViewSearch(), False),
+                ("xfeat_mnv2 + novel views, refined by the query's camera", NovelViewSearch(refine=True), False)]
+    if gt:
+        variants += [("xfeat_mnv2 masked (the control)", NovelViewSearch(tilts=(), rolls=1), False),
+                     ("xfeat_mnv2 + reference rendered under the GT pose", NovelViewSearch(), True)]
+    rows = {}
+    for label, search, gt_render in variants:
+        res = novel_view_inlier_shares(cache, pairs, found, search, bb, gt_render=gt_render)
+        bins = {bin_label(k): res[bin_label(k)] for k in range(len(ROTATION_BINS))}
+        if real is not None:
+            bins["ycbv"] = novel_view_inlier_shares(real[0], real[1], real_views, search, bb, gt_render=gt_render)["all"]
+        rows[label] = {"bins": bins, "ms_per_view": res["ms_query"], "ms_reference": res["ms_reference"], "params": 0}
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", default="data/wide/val/cache_xfeat_mnv2")
@@ -249,6 +283,8 @@ def main() -> None:
     ap.add_argument("--rectified", action="store_true", help="normal-rectified patch rows (candidate c)")
     ap.add_argument("--inplane", nargs="*", type=int, default=[], metavar="K",
                     help="rows of the frozen features with the in-plane rotation search over K rotations")
+    ap.add_argument("--novel-views", action="store_true", help="the row of the reference's novel views (candidate f)")
+    ap.add_argument("--novel-gt", action="store_true", help="with --novel-views: its GT-pose ceiling and masked control")
     ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
                     help="BOP folder whose cross-scene pairs are scored too, as column 'ycbv' ('' = skip)")
@@ -365,6 +401,11 @@ def main() -> None:
         rows[f"xfeat_mnv2 + in-plane search ({K})"] = inplane_row(K, cache, pairs, pair_views, args.shards, real,
                                                                   real_pairs, xfeat_ms)  # fmt: skip
         print(f"in-plane search ({K}) " + " ".join(f"{b} {v:.2f}" for b, v in rows[f"xfeat_mnv2 + in-plane search ({K})"]["bins"].items()))
+    if args.novel_views:
+        for label, row in novel_view_rows(cache, pairs, pair_views, args.shards, real, real_pairs, args.novel_gt).items():
+            rows[label] = row
+            print(f"{label} " + " ".join(f"{b} {v:.2f}" for b, v in row["bins"].items())
+                  + f"  {row['ms_per_view']:.0f} ms/query view, {row['ms_reference']:.0f} ms/reference")  # fmt: skip
     if not args.no_baselines:
         res = measure(lambda p, v, f: f, oracle_cache(cache), oracle_cache(real[0]) if real else None)
         rows["oracle (GT object coords)"] = {"bins": res,

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from torch import nn
 
 from cogpose.errors import InputError
 from cogpose.features.inplane import InPlaneSearch, rotate_crops, rotate_pixels
+from patch_backbone import PatchBackbone
 
 
 @pytest.mark.parametrize("theta", [math.pi / 2, math.pi, 3 * math.pi / 2, -math.pi / 2, 1.0, -0.7, 2.5])
@@ -44,21 +44,6 @@ def test_bad_inputs():
         InPlaneSearch(angles=0)
     with pytest.raises(InputError, match="iters"):
         InPlaneSearch(iters=0)
-
-
-class PatchBackbone(nn.Module):
-    """A backbone that is not invariant to image rotations: each point's 5 x 5 colour patch (nearest pixels)."""
-
-    dim = 75
-
-    def forward(self, images: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-        B, S = images.shape[:2]
-        x = images.float() / 255.0
-        off = torch.arange(-2, 3)
-        u = (uv[..., 0].round().long()[..., None, None] + off[None, :]).clamp(0, S - 1)  # [B, N, 1, 5]
-        v = (uv[..., 1].round().long()[..., None, None] + off[:, None]).clamp(0, S - 1)  # [B, N, 5, 1]
-        b = torch.arange(B)[:, None, None, None]
-        return x[b, v, u].reshape(B, uv.shape[1], -1)
 
 
 def _rolled_pair(roll_quarters: int, S: int = 48, N: int = 200, seed: int = 0):

@@ -15,8 +15,9 @@ so any extractor that maps ``(points, valid, feats)`` to descriptors is measured
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -188,3 +189,73 @@ def search_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], rot
         return search.pick(allk, idx)[0][vq], rotated[0][r][vr]
 
     return _bin_shares(cache, pairs, describe, threshold)
+
+
+def cache_point_pixels(view: Any, name: str, n_store: int, image_size: int = 224, seed: int = 0) -> np.ndarray:
+    """The full-image pixels ``[n_store, 2]`` (u, v) of the points the view cache stores for ``view`` under
+    ``name`` (the cache's seeded sampling, :func:`cogpose.data.view_cache.view_crop`; padding repeats a pixel)."""
+    from cogpose.data.view_cache import view_crop
+    from cogpose.geometry.pointcloud import backproject
+
+    sub, _, _ = view_crop(view, name, n_store, image_size, seed)
+    _, uv = backproject(view.depth, view.K, view.mask)
+    return uv[sub.idx.numpy()].astype(np.float32)
+
+
+def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], views: dict[int, Any], search,
+                             backbone: torch.nn.Module, threshold: float = 0.1,
+                             gt_render: bool = False) -> dict[str, Any]:
+    """:func:`feature_inlier_shares` of ``backbone`` with the novel views of the reference
+    (:class:`cogpose.features.novel_view.NovelViewSearch`): per pair the query's masked features against the
+    reference's at the candidate ``search.choose`` picks. ``views``: ``{cache index: view}`` (``rgb, depth, K,
+    mask``) of every view of ``pairs``; the cache's points are described (its seeded sampling).
+
+    ``gt_render``: instead of the search, the reference rendered by the query's camera under the GT relative
+    pose (what the search would reach with a perfect choice on an infinitely fine grid).
+
+    Returns the per-bin shares (as :func:`feature_inlier_shares`) and ``ms_reference`` (describing one
+    reference's candidates), ``ms_query`` (one query's pass plus one choice), ``chosen`` ``{(q, r): index}``
+    (with ``search.refine``: ``(index, refined)``)."""
+    meta = cache.get("meta", {})
+    n_store = int(meta.get("n_store", cache["points"].shape[1]))
+    size, seed = int(meta.get("image_size", 224)), int(meta.get("seed", 0))
+    pix = {v: cache_point_pixels(views[v], str(cache["name"][v]), n_store, size, seed)
+           for v in sorted({v for p in pairs for v in p[:2]})}  # fmt: skip
+    q_feats, t_q, t_r, t_c, desc, chosen = {}, [], [], [], {}, {}
+    by_ref: dict[int, list[tuple[int, int, int]]] = {}
+    for p in pairs:
+        by_ref.setdefault(p[1], []).append(p)
+    for r, group in by_ref.items():
+        P, val = cache["points"][r].float(), cache["valid"][r]
+        nv = None
+        if not gt_render:
+            t0 = time.perf_counter()
+            nv = search.describe_reference(backbone, views[r], P, pix[r], val)
+            t_r.append(time.perf_counter() - t0)
+        for q, _, _ in group:
+            if q not in q_feats:
+                t0 = time.perf_counter()
+                q_feats[q] = search.describe_query(backbone, views[q], pix[q])
+                t_q.append(time.perf_counter() - t0)
+            vq = cache["valid"][q]
+            if gt_render:
+                T = (cache["pose"][q] @ torch.linalg.inv(cache["pose"][r])).double()
+                own = search.describe_query(backbone, views[r], pix[r])
+                got = search.describe_at(backbone, views[r], P, val, T, K=torch.as_tensor(np.asarray(views[q].K)),
+                                         size_hw=tuple(np.asarray(views[q].depth).shape))  # fmt: skip
+                fr = own if got is None else torch.where(got[1][:, None], got[0][0], own)
+            else:
+                t0 = time.perf_counter()
+                k, support = search.choose(q_feats[q][vq], cache["points"][q][vq].float(), nv, P)
+                fr, chosen[(q, r)] = search.pick(nv, k), k
+                if search.refine:
+                    fr, refined = search.refine_choice(backbone, views[r], views[q], q_feats[q][vq],
+                                                       cache["points"][q][vq].float(), nv, P, k, support)  # fmt: skip
+                    chosen[(q, r)] = (k, refined)
+                t_c.append(time.perf_counter() - t0)
+            desc[(q, r)] = (q_feats[q][vq], fr[val])
+    res: dict[str, Any] = dict(_bin_shares(cache, pairs, lambda q, r: desc[(q, r)], threshold))
+    res["ms_reference"] = 1000 * float(np.mean(t_r)) if t_r else float("nan")
+    res["ms_query"] = 1000 * (float(np.mean(t_q)) + (float(np.mean(t_c)) if t_c else 0.0))
+    res["chosen"] = chosen
+    return res

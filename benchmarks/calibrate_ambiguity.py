@@ -5,8 +5,9 @@
 
 Reads per-pair records of ``bench_wide.py`` (synthetic pairs only: ids starting with ``ycbv:`` are ignored, the
 real pairs are a check, not a target) with ``gt_overlap``, ``rot_err_deg`` and the flag's evidence
-(``ambiguity``: ``shared``, ``colour_agreement``, ``consensus_pose``, ``runner_up``; records without
-``consensus_pose``, written before it existed, leave that condition open), and searches a grid of the flag's thresholds
+(``ambiguity``: ``shared``, ``colour_agreement``, ``consensus_pose``, ``runner_up``, ``rotation_deg``; records
+without ``consensus_pose``, written before it existed, leave that condition open; ``rotation_deg`` is read from
+``est_rotation_deg`` where the evidence lacks it), and searches a grid of the flag's thresholds
 (:class:`cogpose.inference.post.PostConfig` ``amb_*``) for the one that flags the most pairs whose views share less
 than 0.1 of their surface while flagging at most ``--max-false`` of the pairs the pipeline brings under 10 deg
 (ties: fewer false flags). Prints the chosen thresholds, the rates, and the current defaults' rates.
@@ -34,24 +35,39 @@ GRID = {
     "amb_consensus_runner_up": (0.4, 0.5, 0.55, 0.6, 9.0),
     "amb_consensus_colour": (0.15, 0.2, 0.3),
     "amb_runner_up_consensus": (0.03, 0.05, 0.08, 0.1),
+    "amb_close_deg": (0.0, 20.0, 30.0, 45.0, 60.0, 75.0, 90.0),
+    "amb_close_consensus": (0.03, 0.05, 0.08, 0.1, 0.15),
 }
+
+
+def evidence(r: dict) -> dict:
+    """Record ``r``'s evidence; records written before ``rotation_deg`` was part of it carry the same angle as
+    ``est_rotation_deg`` (the returned pose's relative rotation)."""
+    ev = dict(r["ambiguity"])
+    if ev.get("rotation_deg") is None and r.get("est_rotation_deg") is not None:
+        ev["rotation_deg"] = float(r["est_rotation_deg"])
+    return ev
 
 
 def flag(r: dict, th: dict) -> bool:
     """The flag of record ``r`` under thresholds ``th`` (what the estimator computes from the same evidence)."""
     alts = [{"score": 1.0}] + ([{"score": r["ambiguity"]["runner_up"]}] if r["ambiguity"].get("runner_up") else [])
-    return assess(r["ambiguity"], alts, **{k[4:]: v for k, v in th.items()})[0]
+    return assess(evidence(r), alts, **{k[4:]: v for k, v in th.items()})[0]
 
 
 def _arrays(records: list[dict]) -> dict[str, np.ndarray]:
     """The evidence of ``records`` as arrays, missing values as :func:`assess` reads them (no colour / no
     consensus: a test they would take part in is not blocked by them)."""
+    evs = [evidence(r) for r in records]
+
     def col(key: str, missing: float) -> np.ndarray:
-        return np.array([missing if r["ambiguity"].get(key) is None else float(r["ambiguity"][key]) for r in records])
+        return np.array([missing if ev.get(key) is None else float(ev[key]) for ev in evs])
 
     return {"shared": col("shared", 1.0), "colour": col("colour_agreement", -np.inf),
-            "has_colour": np.array([r["ambiguity"].get("colour_agreement") is not None for r in records]),
-            "runner_up": col("runner_up", -np.inf), "consensus": col("consensus_pose", -np.inf)}
+            "has_colour": np.array([ev.get("colour_agreement") is not None for ev in evs]),
+            "runner_up": col("runner_up", -np.inf), "consensus": col("consensus_pose", -np.inf),
+            "has_consensus": np.array([ev.get("consensus_pose") is not None for ev in evs]),
+            "rotation": col("rotation_deg", np.inf)}
 
 
 def flags_fast(a: dict[str, np.ndarray], th: dict) -> np.ndarray:
@@ -61,6 +77,7 @@ def flags_fast(a: dict[str, np.ndarray], th: dict) -> np.ndarray:
     out |= (a["runner_up"] >= th["amb_max_runner_up"]) & (a["colour"] < th["amb_runner_up_colour"])
     out |= ((a["runner_up"] >= th["amb_consensus_runner_up"]) & (a["colour"] < th["amb_consensus_colour"])
             & (a["consensus"] < th["amb_runner_up_consensus"]))
+    out |= a["has_consensus"] & (a["rotation"] < th["amb_close_deg"]) & (a["consensus"] < th["amb_close_consensus"])
     return out
 
 

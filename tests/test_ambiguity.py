@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -44,7 +46,10 @@ def test_evidence_of_a_right_and_of_a_wrong_pose():
     I, z = torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
     right = pose_evidence(I, z, P, P, F, F)
     assert right["shared_query"] == pytest.approx(1.0) and right["shared_reference"] == pytest.approx(1.0)
-    assert right["agreement"] > 0.5
+    assert right["agreement"] > 0.5 and right["rotation_deg"] == pytest.approx(0.0, abs=1e-6)
+    c, s_ = math.cos(math.radians(70.0)), math.sin(math.radians(70.0))
+    turned = torch.tensor([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    assert pose_evidence(turned, z, P, P)["rotation_deg"] == pytest.approx(70.0, abs=1e-6)
     far = pose_evidence(I, torch.tensor([500.0, 0, 0], dtype=torch.float64), P, P, F, F)
     assert far["shared"] == 0.0 and far["agreement"] is None
     shuffled = pose_evidence(I, z, P, P, F, F[torch.randperm(len(F), generator=torch.Generator().manual_seed(2))])
@@ -85,6 +90,15 @@ def test_assess_reasons_in_order():
     assert assess({**weak, "consensus_pose": 0.3}, fair, **THRESHOLDS, **second)[0] is False  # the matches settle it
     assert assess(weak, fair, **THRESHOLDS, **second)[0] is True  # no consensus: left open
     assert assess({**weak, "consensus_pose": 0.02}, [{"score": 0.5}, {"score": 0.2}], **THRESHOLDS, **second)[0] is False
+    # the close-pose test: a pose that turns the views little, whose feature matches do not support it; off by default
+    near = {"shared": 0.9, "colour_agreement": 0.5, "consensus_pose": 0.03, "rotation_deg": 25.0}
+    close = {"close_deg": 60.0, "close_consensus": 0.08}
+    assert assess(near, one, **THRESHOLDS)[0] is False
+    assert assess(near, one, **THRESHOLDS, **close)[:2] == (True, "the feature matches do not support a pose this close")
+    assert assess(near, [{"score": 0.5}, {"score": 0.1}], **THRESHOLDS, **close)[0] is True  # with a runner-up too
+    assert assess({**near, "rotation_deg": 120.0}, one, **THRESHOLDS, **close)[0] is False  # far apart: expected
+    assert assess({**near, "consensus_pose": 0.3}, one, **THRESHOLDS, **close)[0] is False  # the matches support it
+    assert assess({**near, "consensus_pose": None}, one, **THRESHOLDS, **close)[0] is False  # no matches: left open
 
 
 def test_view_overlap_and_overlap_summary():

@@ -16,7 +16,10 @@ estimator can see without ground truth, under the pose it returns (:func:`pose_e
   neighbours that one rigid motion, the best RANSAC finds / the returned pose, explains: a flip that fits by
   shape is not the motion the appearance agrees on;
 * ``runner_up``: the best distinct alternative's verification score over the returned pose's
-  (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away).
+  (:attr:`PoseResult.alternatives`, at least ``alt_min_deg`` away);
+* ``rotation_deg``: the returned pose's relative rotation. Two views less than a few tens of degrees apart are
+  where the frozen features match best (docs/FEATURES.md); a pose that close which the feature matches do not
+  support is the flip of a shape-symmetric object more often than a right pose.
 
 :func:`assess` turns them into ``(ambiguous, reason)`` with the thresholds ``amb_*`` of
 :class:`~cogpose.inference.post.PostConfig`; the defaults are calibrated on the synthetic yardstick
@@ -33,6 +36,9 @@ from cogpose.errors import InputError
 from cogpose.features.inplane import InPlaneSearch
 
 __all__ = ["pose_evidence", "appearance_consensus", "assess", "REMEDY"]
+
+#: the reason of the close-pose test of :func:`assess`
+CLOSE = "the feature matches do not support a pose this close"
 
 #: what the user can do about an ambiguous pair (the CLI prints it)
 REMEDY = "add a reference that sees the query's side of the object (--reference several times)"
@@ -61,15 +67,15 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
         C_p, C_q: ``[N, 3]``, ``[M, 3]`` the points' colours (any range; None: no ``colour_agreement``).
 
     Returns:
-        ``{"shared_query", "shared_reference", "shared", "agreement", "colour_agreement"}`` (``shared`` the mean
-        of the two; ``agreement`` None without features or without matched points; ``colour_agreement``
+        ``{"shared_query", "shared_reference", "shared", "rotation_deg", "agreement", "colour_agreement"}``
+        (``shared`` the mean of the two; ``rotation_deg`` the angle of ``R``; ``agreement`` None without features or without matched points; ``colour_agreement``
         ``1 - d_matched / d_random`` of the colours standardised per view (a global gain or offset of one image
         cancels), 0 at chance, 1 when every matched pair has the same colour; None without colours).
     """
     if P.ndim != 2 or P.shape[-1] != 3 or Q.ndim != 2 or Q.shape[-1] != 3:
         raise InputError(f"points: expected P [N, 3] and Q [M, 3], got {tuple(P.shape)} and {tuple(Q.shape)}")
     if len(P) == 0 or len(Q) == 0:
-        return {"shared_query": 0.0, "shared_reference": 0.0, "shared": 0.0, "agreement": None}
+        return {"shared_query": 0.0, "shared_reference": 0.0, "shared": 0.0, "agreement": None, "rotation_deg": None}
     P, Q, R, t = P.double(), Q.double(), R.double().to(P.device), t.double().to(P.device)
     tau = overlap_distance(Q) if tau is None else float(tau)
     D = torch.cdist(P @ R.T + t, Q)  # [N, M]
@@ -78,6 +84,7 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
     in_p, in_q = d_p <= tau, d_q <= tau
     out = {"shared_query": float(in_p.double().mean()), "shared_reference": float(in_q.double().mean())}
     out["shared"] = 0.5 * (out["shared_query"] + out["shared_reference"])
+    out["rotation_deg"] = float(torch.rad2deg(torch.arccos(((torch.diagonal(R).sum() - 1) / 2).clamp(-1.0, 1.0))))
     out["agreement"] = None
     if F_p is not None and F_q is not None and bool(in_p.any()):
         fp = torch.nn.functional.normalize(F_p.double(), dim=-1)
@@ -138,7 +145,8 @@ def _standardise(c: torch.Tensor) -> torch.Tensor:
 
 def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: float, min_colour: float,
            max_runner_up: float, runner_up_colour: float, consensus_runner_up: float = 9.0,
-           consensus_colour: float = -1.0, runner_up_consensus: float = -1.0) -> tuple[bool, str | None, float | None]:
+           consensus_colour: float = -1.0, runner_up_consensus: float = -1.0, close_deg: float = 0.0,
+           close_consensus: float = -1.0) -> tuple[bool, str | None, float | None]:
     """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` (with
     :func:`appearance_consensus`'s) and the pose's ``alternatives`` (:attr:`PoseResult.alternatives`, the
     returned pose first).
@@ -148,8 +156,10 @@ def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: f
     (``runner_up >= max_runner_up`` while ``colour_agreement < runner_up_colour``: a close runner-up matters when
     the colours do not settle it; or ``runner_up >= consensus_runner_up`` while ``colour_agreement <
     consensus_colour`` and ``consensus_pose < runner_up_consensus``: a less close one when neither the colours
-    nor the feature matches settle it). Missing evidence (no colours, no consensus) does not flag by itself and
-    does not settle a runner-up. The defaults of the last three leave that second test off.
+    nor the feature matches settle it), ``"the feature matches do not support a pose this close"``
+    (``rotation_deg < close_deg`` while ``consensus_pose < close_consensus``). Missing evidence (no colours, no
+    consensus) does not flag by itself and does not settle a runner-up. The defaults of the last five leave the
+    second runner-up test and the close-pose test off.
     """
     runner_up = None
     if len(alternatives) > 1 and float(alternatives[0]["score"]) > 0:
@@ -159,12 +169,16 @@ def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: f
     col = evidence.get("colour_agreement")
     if col is not None and col < min_colour:
         return True, "the views' colours do not agree under the pose", runner_up
+    cons = evidence.get("consensus_pose")
+    rot = evidence.get("rotation_deg")
+    close = rot is not None and cons is not None and rot < close_deg and cons < close_consensus
     if runner_up is None:
-        return False, None, None
+        return (True, CLOSE, None) if close else (False, None, None)
     if runner_up >= max_runner_up and (col is None or col < runner_up_colour):
         return True, "a distinct pose fits almost as well", runner_up
-    cons = evidence.get("consensus_pose")
     if (runner_up >= consensus_runner_up and (col is None or col < consensus_colour)
             and (cons is None or cons < runner_up_consensus)):
         return True, "a distinct pose fits almost as well", runner_up
+    if close:
+        return True, CLOSE, runner_up
     return False, None, runner_up

@@ -86,14 +86,16 @@ class PostConfig:
     # (2026-12-24, seeds 0-3 with --opposite 6 --procedural 12, 1856 pairs; benchmarks/calibrate_ambiguity.py: the
     # most low-overlap pairs flagged with <= 10 % of the solved pairs, among the thresholds that flag the box of
     # tests/test_ambiguity.py seen from opposite sides: the unconstrained best leaves it unflagged; seed 4 checked
-    # after the choice, docs/RESULTS.md)
+    # after the choice, docs/RESULTS.md; the close-pose test chosen the same way, 2026-12-24)
     amb_min_shared: float = 0.3  #: flag when the pose explains less than this share of the views' points
     amb_min_colour: float = -1.0  #: flag when the matched points' colours agree less than this (-1: never)
     amb_max_runner_up: float = 0.8  #: flag when a distinct alternative scores this share of the winner ...
     amb_runner_up_colour: float = 0.0  #: ... and the matched points' colours agree less than this
-    amb_consensus_runner_up: float = 0.55  #: or when it scores this share (9: never) ...
-    amb_consensus_colour: float = 0.2  #: ... the colours agree less than this ...
-    amb_runner_up_consensus: float = 0.1  #: ... and the pose explains less than this share of the feature matches
+    amb_consensus_runner_up: float = 0.5  #: or when it scores this share (9: never) ...
+    amb_consensus_colour: float = 0.15  #: ... the colours agree less than this ...
+    amb_runner_up_consensus: float = 0.05  #: ... and the pose explains less than this share of the feature matches
+    amb_close_deg: float = 60.0  #: or when the pose turns the views by less than this (deg; 0: never) ...
+    amb_close_consensus: float = 0.08  #: ... and explains less than this share of the feature matches
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -119,7 +119,8 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
                                            batch["q_points"][b][vq_t], batch["r_points"][b][vr_t], *feats))
         amb, reason, runner_up = assess(ev, alts, post.amb_min_shared, post.amb_min_colour, post.amb_max_runner_up,
                                         post.amb_runner_up_colour, post.amb_consensus_runner_up,
-                                        post.amb_consensus_colour, post.amb_runner_up_consensus)  # fmt: skip
+                                        post.amb_consensus_colour, post.amb_runner_up_consensus,
+                                        post.amb_close_deg, post.amb_close_consensus)  # fmt: skip
         vq = vq_t.cpu().numpy()
         vr = vr_t.cpu().numpy()
         c_p = last["c_p"][b].float().cpu().numpy()

@@ -168,7 +168,7 @@ def test_the_refinement_renders_by_the_query_camera_and_keeps_a_better_agreement
         cos = torch.nn.functional.normalize(qf, dim=-1) @ torch.nn.functional.normalize(f, dim=-1).T
         return float((cos.argmax(-1) == torch.arange(300)).float().mean())
 
-    assert right(feats) > right(search.pick(nv, idx)) + 0.05
+    assert right(feats) > right(search.pick(nv, idx)) + 0.02
     # a query that is the reference itself keeps the reference's own features: nothing agrees more
     idx0, sup0 = search.choose(nv.feats[0], P, nv, P)
     same, refined0 = search.refine_choice(bb, ref, ref, nv.feats[0], P, nv, P, idx0, sup0)

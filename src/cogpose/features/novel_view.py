@@ -110,9 +110,13 @@ def splat_points(points: torch.Tensor, colours: torch.Tensor, normals: torch.Ten
     depth = torch.full((H * W,), float("inf"))
     if len(lin_t):
         depth.scatter_reduce_(0, lin_t, z_t, reduce="amin")
-    front = z_t <= depth[lin_t]  # the nearest splat of each pixel (ties: any of them)
+    front = z_t <= depth[lin_t]  # the nearest splats of each pixel
+    # one of them per pixel, the first in splat order (deterministic: an indexed write with repeated indices is not)
+    first = torch.full((H * W,), len(lin_t), dtype=torch.long)
+    first.scatter_reduce_(0, lin_t[front], torch.nonzero(front)[:, 0], reduce="amin")
+    hit = first < len(lin_t)
     rgb = torch.zeros(H * W, 3, dtype=torch.float32)
-    rgb[lin_t[front]] = c_t[front].float()
+    rgb[hit] = c_t[first[hit]].float()
     m = torch.isfinite(depth).reshape(H, W)
     rgb, depth = rgb.reshape(H, W, 3), depth.reshape(H, W)
     if close > 0 and bool(m.any()):

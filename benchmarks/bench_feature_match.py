@@ -24,7 +24,9 @@ Rows:
   views' backgrounds blacked out); its time is the query's (one pass and the choice), the reference's (every
   rendering, once for all queries) in the JSON; beside it the same with each query's choice refined by a
   rendering at the chosen candidate's motion (``refine``); ``--novel-gt`` adds the reference rendered under the GT pose (the
-  search's ceiling) and the masked frozen features (the control);
+  search's ceiling) and the masked frozen features (the control); with ``--network`` each of these rows also has
+  that network's plan inlier share given the row's features (each pair as a two-view cache of its own, and the
+  frozen features the same way: the row "the network's own input");
 * ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``); a
   geometry-only one also as ``NAME + xfeat_mnv2`` (both unit vectors concatenated: the mean of the two cosines).
 
@@ -153,11 +155,12 @@ def rolled_caches(cache_dir: str, K: int) -> list[dict] | None:
     return [load_view_cache(d) for d in dirs] if all((d / "cache_meta.json").is_file() for d in dirs) else None
 
 
-def network_plan_inliers(name: str, cache_dir: str, pairs, n_fine: int = 1024, n_coarse: int = 256,
-                         rolled: list[dict] | None = None) -> dict:
+def network_plan_inliers(name: str, cache_dir: str | dict, pairs, n_fine: int = 1024, n_coarse: int = 256,
+                         rolled: list[dict] | None = None, per_pair: dict | None = None) -> dict:
     """The COG network's plan inlier share per bin on the yardstick pairs (its cached inputs, as training sees);
     ``rolled`` (:func:`rolled_caches`): each query at its in-plane rotation chosen by the search, as the trainer's
-    ``data.cache.inplane`` gives it."""
+    ``data.cache.inplane`` gives it; ``per_pair`` ``{(q, r): (query feats [N, D], reference feats [M, D])}``: the
+    pair's features in place of the cache's (the novel views' rows)."""
     from cogpose.data.view_cache import CachedPairDataset
     from cogpose.estimator import PoseEstimator
     from cogpose.eval.feature_match import bin_label
@@ -167,12 +170,26 @@ def network_plan_inliers(name: str, cache_dir: str, pairs, n_fine: int = 1024, n
     ds = CachedPairDataset(cache_dir, n_fine=n_fine, n_coarse=n_coarse, pairs_per_epoch=1, seed=0, rolled=rolled or [])
     search = InPlaneSearch(angles=1 + len(rolled or []))
     model = PoseEstimator.from_pretrained(name, device="cpu").model.eval()
+
+    def samples(sel: list[tuple[int, int]]) -> list[dict]:
+        if per_pair is None:
+            return ds.samples(sel, torch.Generator().manual_seed(0))
+        out = []
+        for q, r in sel:  # a two-view cache of the pair with its own features, the same points and sampling
+            c = ds.data
+            two = {k: c[k][[q, r]] for k in ("points", "valid", "pose", "obj_id")}
+            two["feats"] = torch.stack([f.to(c["feats"].dtype) for f in per_pair[(q, r)]])
+            two["name"] = [c["name"][q], c["name"][r]]
+            one = CachedPairDataset(two, n_fine=n_fine, n_coarse=n_coarse, pairs_per_epoch=1, seed=0)
+            out += one.samples([(0, 1)], torch.Generator().manual_seed(0))
+        return out
+
     res = {}
     for k in sorted({b for _, _, b in pairs}):
         sel = [(q, r) for q, r, b in pairs if b == k]
         vals = []
         for s in range(0, len(sel), 8):
-            batch = torch.utils.data.default_collate(ds.samples(sel[s : s + 8], torch.Generator().manual_seed(0)))
+            batch = torch.utils.data.default_collate(samples(sel[s : s + 8]))
             if rolled:
                 choose_in_batch(batch, search)
             with torch.inference_mode():
@@ -244,9 +261,11 @@ def inplane_row(K: int, cache: dict, pairs, pair_views, shards: str, real, real_
     return {"bins": res, "ms_per_view": K * xfeat_ms + choice_ms, "params": 0}
 
 
-def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pairs, gt: bool) -> dict:
+def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pairs, gt: bool,
+                    network: str = "") -> dict:
     """The rows of the reference's novel views (candidate f): the search, and with ``gt`` the reference rendered
-    under the GT pose and the masked frozen features (the search's first candidate alone: its control)."""
+    under the GT pose and the masked frozen features (the search's first candidate alone: its control); with
+    ``network`` each row's ``network_plan``: that network's plan inlier share given the row's features."""
     from cogpose.data.view_cache import cache_shard_views
     from cogpose.data.view_cache import ROTATION_BINS
     from cogpose.eval.feature_match import bin_label, novel_view_inlier_shares
@@ -269,6 +288,13 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
         if real is not None:
             bins["ycbv"] = novel_view_inlier_shares(real[0], real[1], real_views, search, bb, gt_render=gt_render)["all"]
         rows[label] = {"bins": bins, "ms_per_view": res["ms_query"], "ms_reference": res["ms_reference"], "params": 0}
+        if network:
+            rows[label]["network_plan"] = network_plan_inliers(network, cache, pairs, per_pair=res["features"])
+    if network:  # the frozen features the same way (each pair its own two-view cache: the same point sampling)
+        own = {(q, r): (cache["feats"][q], cache["feats"][r]) for q, r, _ in pairs}
+        rows["xfeat_mnv2 (frozen), the network's own input"] = {
+            "bins": {bin_label(k): float("nan") for k in range(len(ROTATION_BINS))}, "ms_per_view": float("nan"),
+            "params": 0, "network_plan": network_plan_inliers(network, cache, pairs, per_pair=own)}  # fmt: skip
     return rows
 
 
@@ -402,10 +428,12 @@ def main() -> None:
                                                                   real_pairs, xfeat_ms)  # fmt: skip
         print(f"in-plane search ({K}) " + " ".join(f"{b} {v:.2f}" for b, v in rows[f"xfeat_mnv2 + in-plane search ({K})"]["bins"].items()))
     if args.novel_views:
-        for label, row in novel_view_rows(cache, pairs, pair_views, args.shards, real, real_pairs, args.novel_gt).items():
+        for label, row in novel_view_rows(cache, pairs, pair_views, args.shards, real, real_pairs, args.novel_gt,
+                                          args.network).items():  # fmt: skip
             rows[label] = row
             print(f"{label} " + " ".join(f"{b} {v:.2f}" for b, v in row["bins"].items())
-                  + f"  {row['ms_per_view']:.0f} ms/query view, {row['ms_reference']:.0f} ms/reference")  # fmt: skip
+                  + f"  {row['ms_per_view']:.0f} ms/query view, {row.get('ms_reference', float('nan')):.0f} ms/reference"
+                  + (f"  network plan {row['network_plan']}" if "network_plan" in row else ""))  # fmt: skip
     if not args.no_baselines:
         res = measure(lambda p, v, f: f, oracle_cache(cache), oracle_cache(real[0]) if real else None)
         rows["oracle (GT object coords)"] = {"bins": res,

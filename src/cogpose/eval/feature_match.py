@@ -215,7 +215,8 @@ def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]],
 
     Returns the per-bin shares (as :func:`feature_inlier_shares`) and ``ms_reference`` (describing one
     reference's candidates), ``ms_query`` (one query's pass plus one choice), ``chosen`` ``{(q, r): index}``
-    (with ``search.refine``: ``(index, refined)``)."""
+    (with ``search.refine``: ``(index, refined)``), ``features`` ``{(q, r): (query [N, D], reference [M, D])}`` (all
+    stored points, as the cache's ``feats``)."""
     meta = cache.get("meta", {})
     n_store = int(meta.get("n_store", cache["points"].shape[1]))
     size, seed = int(meta.get("image_size", 224)), int(meta.get("seed", 0))
@@ -253,9 +254,10 @@ def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]],
                                                        cache["points"][q][vq].float(), nv, P, k, support)  # fmt: skip
                     chosen[(q, r)] = (k, refined)
                 t_c.append(time.perf_counter() - t0)
-            desc[(q, r)] = (q_feats[q][vq], fr[val])
-    res: dict[str, Any] = dict(_bin_shares(cache, pairs, lambda q, r: desc[(q, r)], threshold))
+            desc[(q, r)] = (q_feats[q], fr)
+    res: dict[str, Any] = dict(_bin_shares(cache, pairs, lambda q, r: (desc[(q, r)][0][cache["valid"][q]],
+                                                                       desc[(q, r)][1][cache["valid"][r]]), threshold))
     res["ms_reference"] = 1000 * float(np.mean(t_r)) if t_r else float("nan")
     res["ms_query"] = 1000 * (float(np.mean(t_q)) + (float(np.mean(t_c)) if t_c else 0.0))
-    res["chosen"] = chosen
+    res["chosen"], res["features"] = chosen, desc
     return res

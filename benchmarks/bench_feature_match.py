@@ -266,8 +266,7 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
     """The rows of the reference's novel views (candidate f): the search, and with ``gt`` the reference rendered
     under the GT pose and the masked frozen features (the search's first candidate alone: its control); with
     ``network`` each row's ``network_plan``: that network's plan inlier share given the row's features."""
-    from cogpose.data.view_cache import cache_shard_views
-    from cogpose.data.view_cache import ROTATION_BINS
+    from cogpose.data.view_cache import ROTATION_BINS, cache_shard_views
     from cogpose.eval.feature_match import bin_label, novel_view_inlier_shares
     from cogpose.features import build_backbone
     from cogpose.features.novel_view import NovelViewSearch

@@ -35,7 +35,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from cogpose.errors import InputError
 from cogpose.geometry.transforms import invert, rotation_angle_deg
 
-__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop",
+__all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop", "view_sample",
            "cache_shard_views", "CachedPairDataset", "cache_dir_for", "rolled_name"]
 
 CACHE_VERSION = 1
@@ -129,17 +129,25 @@ def _missing_targets(items: list[tuple[Any, Path]], desc: str, unit: str, progre
         bar.close()
 
 
-def view_crop(view: Any, name: str, n_store: int, image_size: int, seed: int) -> tuple[Any, np.ndarray, np.ndarray]:
-    """The cache's sampling of a view (``rgb, depth, K, mask``): the ``n_store`` points drawn with a seed from
+def view_sample(view: Any, name: str, n_store: int, seed: int) -> tuple[Any, np.ndarray]:
+    """The cache's sampling of a view (``depth, K, mask``): the ``n_store`` points drawn with a seed from
     ``(seed, name)`` (a :func:`cogpose.geometry.pointcloud.random_subsample` result: ``points [n_store, 3]`` mm,
-    ``valid``, ``idx``), the mask's square crop ``[S, S, 3]`` uint8 and the points' crop pixels ``[n_store, 2]``."""
-    from cogpose.data.sampling import crop_around_mask
+    ``valid``, ``idx``) and their full-image pixels ``[n_store, 2]`` int64 (u, v; padding repeats a pixel)."""
     from cogpose.geometry.pointcloud import backproject, random_subsample
 
     pts, uv = backproject(view.depth, view.K, view.mask)
     gen = torch.Generator().manual_seed(_stable_seed(int(seed), name))
     sub = random_subsample(torch.from_numpy(pts), int(n_store), generator=gen)
-    crop, uv_crop = crop_around_mask(view.rgb, view.mask, uv[sub.idx.numpy()], size=int(image_size))
+    return sub, uv[sub.idx.numpy()]
+
+
+def view_crop(view: Any, name: str, n_store: int, image_size: int, seed: int) -> tuple[Any, np.ndarray, np.ndarray]:
+    """:func:`view_sample` of a view (``rgb, depth, K, mask``) with the mask's square crop ``[S, S, 3]`` uint8 and
+    the points' crop pixels ``[n_store, 2]``: ``(sample, crop, crop pixels)``."""
+    from cogpose.data.sampling import crop_around_mask
+
+    sub, uv = view_sample(view, name, n_store, seed)
+    crop, uv_crop = crop_around_mask(view.rgb, view.mask, uv, size=int(image_size))
     return sub, crop, uv_crop
 
 

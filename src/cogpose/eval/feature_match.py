@@ -191,15 +191,12 @@ def search_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], rot
     return _bin_shares(cache, pairs, describe, threshold)
 
 
-def cache_point_pixels(view: Any, name: str, n_store: int, image_size: int = 224, seed: int = 0) -> np.ndarray:
-    """The full-image pixels ``[n_store, 2]`` (u, v) of the points the view cache stores for ``view`` under
-    ``name`` (the cache's seeded sampling, :func:`cogpose.data.view_cache.view_crop`; padding repeats a pixel)."""
-    from cogpose.data.view_cache import view_crop
-    from cogpose.geometry.pointcloud import backproject
+def cache_point_pixels(view: Any, name: str, n_store: int, seed: int = 0) -> np.ndarray:
+    """The full-image pixels ``[n_store, 2]`` float32 (u, v) of the points the view cache stores for ``view`` under
+    ``name`` (the cache's seeded sampling, :func:`cogpose.data.view_cache.view_sample`; padding repeats a pixel)."""
+    from cogpose.data.view_cache import view_sample
 
-    sub, _, _ = view_crop(view, name, n_store, image_size, seed)
-    _, uv = backproject(view.depth, view.K, view.mask)
-    return uv[sub.idx.numpy()].astype(np.float32)
+    return view_sample(view, name, n_store, seed)[1].astype(np.float32)
 
 
 def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], views: dict[int, Any], search,
@@ -219,8 +216,8 @@ def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]],
     stored points, as the cache's ``feats``)."""
     meta = cache.get("meta", {})
     n_store = int(meta.get("n_store", cache["points"].shape[1]))
-    size, seed = int(meta.get("image_size", 224)), int(meta.get("seed", 0))
-    pix = {v: cache_point_pixels(views[v], str(cache["name"][v]), n_store, size, seed)
+    seed = int(meta.get("seed", 0))
+    pix = {v: cache_point_pixels(views[v], str(cache["name"][v]), n_store, seed)
            for v in sorted({v for p in pairs for v in p[:2]})}  # fmt: skip
     q_feats, t_q, t_r, t_c, desc, chosen = {}, [], [], [], {}, {}
     by_ref: dict[int, list[tuple[int, int, int]]] = {}
@@ -228,8 +225,10 @@ def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]],
         by_ref.setdefault(p[1], []).append(p)
     for r, group in by_ref.items():
         P, val = cache["points"][r].float(), cache["valid"][r]
-        nv = None
-        if not gt_render:
+        nv = own = cloud = None
+        if gt_render:  # the reference's own features and its splatted cloud, once for all its queries
+            own, cloud = search.describe_query(backbone, views[r], pix[r]), search.cloud(views[r])
+        else:
             t0 = time.perf_counter()
             nv = search.describe_reference(backbone, views[r], P, pix[r], val)
             t_r.append(time.perf_counter() - t0)
@@ -241,9 +240,8 @@ def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]],
             vq = cache["valid"][q]
             if gt_render:
                 T = (cache["pose"][q] @ torch.linalg.inv(cache["pose"][r])).double()
-                own = search.describe_query(backbone, views[r], pix[r])
                 got = search.describe_at(backbone, views[r], P, val, T, K=torch.as_tensor(np.asarray(views[q].K)),
-                                         size_hw=tuple(np.asarray(views[q].depth).shape))  # fmt: skip
+                                         size_hw=tuple(np.asarray(views[q].depth).shape), cloud=cloud)  # fmt: skip
                 fr = own if got is None else torch.where(got[1][:, None], got[0][0], own)
             else:
                 t0 = time.perf_counter()

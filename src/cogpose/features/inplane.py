@@ -128,20 +128,37 @@ class InPlaneSearch:
         keep = S.argmax(0)[a] == torch.arange(S.shape[0], device=S.device)
         return torch.stack([torch.nonzero(keep)[:, 0], a[keep]], -1)
 
-    def consensus(self, pq: torch.Tensor, pr: torch.Tensor, matches: torch.Tensor, tau: float,
-                  generator: torch.Generator) -> int:
-        """The largest number of ``matches [L, 2]`` between ``pq [N, 3]`` and ``pr [M, 3]`` that one rigid motion
-        of ``iters`` drawn from 3 matches brings within ``tau`` (the RANSAC consensus)."""
+    def draw_inliers(self, pq: torch.Tensor, pr: torch.Tensor, matches: torch.Tensor, tau: float,
+                     generator: torch.Generator) -> torch.Tensor:
+        """For each of ``iters`` rigid motions drawn from 3 of the ``matches [L, 2]`` (``L >= 3``) between
+        ``pq [N, 3]`` and ``pr [M, 3]``, which matches it brings within ``tau``: ``[iters, L]`` bool."""
         L = matches.shape[0]
-        if L < 3:
-            return int(L)
         X, Y = pq[matches[:, 0]].float(), pr[matches[:, 1]].float()
         idx = torch.randint(0, L, (self.iters, 3), generator=generator).to(X.device)
         fit = weighted_umeyama(X[idx], Y[idx])
         # squared distances in float32 (mm-sized clouds: far finer than tau); no norm pass over [iters, L, 3]
         moved = torch.baddbmm(fit.t[:, None, :], X.expand(self.iters, L, 3), fit.R.transpose(1, 2))
-        d2 = (moved - Y).square_().sum(-1)
-        return int((d2 < tau * tau).sum(1).max())
+        return (moved - Y).square_().sum(-1) < tau * tau
+
+    def consensus(self, pq: torch.Tensor, pr: torch.Tensor, matches: torch.Tensor, tau: float,
+                  generator: torch.Generator) -> int:
+        """The largest number of ``matches [L, 2]`` between ``pq [N, 3]`` and ``pr [M, 3]`` that one rigid motion
+        of ``iters`` drawn from 3 matches brings within ``tau`` (the RANSAC consensus)."""
+        if matches.shape[0] < 3:
+            return int(matches.shape[0])
+        return int(self.draw_inliers(pq, pr, matches, tau, generator).sum(1).max())
+
+    def motion(self, pq: torch.Tensor, pr: torch.Tensor, matches: torch.Tensor, tau: float,
+               generator: torch.Generator) -> tuple[int, tuple[torch.Tensor, torch.Tensor] | None]:
+        """:meth:`consensus` and the best draw's motion re-fitted on its inliers: ``(consensus, (R [3, 3],
+        t [3]))``, ``pq`` -> ``pr``, float64 (None with fewer than 3 matches)."""
+        if matches.shape[0] < 3:
+            return int(matches.shape[0]), None
+        inl = self.draw_inliers(pq, pr, matches, tau, generator)
+        best = inl[int(inl.sum(1).argmax())]
+        X, Y = pq[matches[:, 0]].double(), pr[matches[:, 1]].double()
+        fit = weighted_umeyama(X[None], Y[None], best[None].double())
+        return int(best.sum()), (fit.R[0], fit.t[0])
 
     def choose(self, q_feats: torch.Tensor, r_feats: torch.Tensor, q_points: torch.Tensor, r_points: torch.Tensor,
                q_valid: torch.Tensor, r_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -35,7 +35,8 @@ import torch.nn.functional as F
 
 from cogpose.errors import InputError
 from cogpose.features.inplane import InPlaneSearch, RotatedBackbone
-from cogpose.geometry.alignment import weighted_umeyama
+from cogpose.geometry.pointcloud import project
+from cogpose.geometry.transforms import axis_angle_to_matrix, invert_rt, make_transform
 
 __all__ = ["depth_normals", "splat_points", "viewpoint_rotations", "masked_crop_features", "NovelViews", "NovelViewSearch"]
 
@@ -142,14 +143,11 @@ def splat_points(points: torch.Tensor, colours: torch.Tensor, normals: torch.Ten
     return rgb.round().clamp(0, 255).to(torch.uint8), depth, m
 
 
-def _rot_x(a: float) -> torch.Tensor:
-    c, s = math.cos(a), math.sin(a)
-    return torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], dtype=torch.float64)
-
-
-def _rot_z(a: float) -> torch.Tensor:
-    c, s = math.cos(a), math.sin(a)
-    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+def _rot(axis: int, angle: float) -> torch.Tensor:
+    """The rotation ``[3, 3]`` float64 by ``angle`` (rad) about the camera's ``axis`` (0: x, 2: z)."""
+    v = torch.zeros(3, dtype=torch.float64)
+    v[axis] = angle
+    return axis_angle_to_matrix(v)
 
 
 def viewpoint_rotations(tilts: tuple[float, ...] = (40.0, 80.0), azimuths: int = 8) -> torch.Tensor:
@@ -165,7 +163,7 @@ def viewpoint_rotations(tilts: tuple[float, ...] = (40.0, 80.0), azimuths: int =
             raise InputError(f"tilts: each must be in (0, 180] deg, got {t}")
         for j in range(azimuths):
             a = 2 * math.pi * j / azimuths
-            out.append(_rot_z(a) @ _rot_x(math.radians(float(t))) @ _rot_z(-a))
+            out.append(_rot(2, a) @ _rot(0, math.radians(float(t))) @ _rot(2, -a))
     return torch.stack(out)
 
 
@@ -277,15 +275,15 @@ class NovelViewSearch:
         size = 2 * float((P[valid] - P[valid].mean(0)).norm(dim=-1).max())
         img, zbuf, m = splat_points(pts_all, colours, normals, T, K, (H, W))
         X = P @ T[:3, :3].T + T[:3, 3]
-        z = X[:, 2].clamp_min(1e-6)
-        u, v = K[0, 0] * X[:, 0] / z + K[0, 2], K[1, 1] * X[:, 1] / z + K[1, 2]
+        uv = project(X, K)
+        u, v = uv[:, 0], uv[:, 1]
         ui, vi = u.round().long().clamp(0, W - 1), v.round().long().clamp(0, H - 1)
         inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
         tol = max(self.visible_tol * size, 5.0)
         seen = valid & inside & m[vi, ui] & ((zbuf[vi, ui].double() - X[:, 2]).abs() < tol)
         if int(m.sum()) < 50 or int(seen.sum()) < self.min_visible:
             return None
-        f = masked_crop_features(backbone, img, m, torch.stack([u, v], -1).float(), self.image_size, thetas)
+        f = masked_crop_features(backbone, img, m, uv.float(), self.image_size, thetas)
         return f, seen
 
     @staticmethod
@@ -323,8 +321,7 @@ class NovelViewSearch:
             if i == 0:
                 f, seen = masked_crop_features(backbone, view.rgb, view.mask, uv, self.image_size, self.thetas), valid
             else:
-                T = torch.eye(4, dtype=torch.float64)
-                T[:3, :3], T[:3, 3] = Rv, c - Rv @ c  # the object turned about its centroid
+                T = make_transform(Rv, c - Rv @ c)  # the object turned about its centroid
                 got = self.describe_at(backbone, view, points, valid, T, thetas=self.thetas, cloud=cloud)
                 if got is None:
                     continue
@@ -332,7 +329,7 @@ class NovelViewSearch:
             for k, th in enumerate(self.thetas):
                 feats.append(f[k])
                 vis.append(seen)
-                rots.append(_rot_z(th) @ Rv)
+                rots.append(_rot(2, th) @ Rv)
         feats_t = torch.stack(feats)
         return NovelViews(feats_t, F.normalize(feats_t, dim=-1), torch.stack(vis), torch.stack(rots))
 
@@ -353,10 +350,8 @@ class NovelViewSearch:
                              f"{tuple(q_points.shape)} and feats {tuple(views.feats.shape)} / r_points "
                              f"{tuple(r_points.shape)} disagree")  # fmt: skip
         fq, fr, vis = F.normalize(q_feats.float(), dim=-1), views.unit, views.visible
-        g = torch.Generator().manual_seed(self.seed)
-        order = torch.randperm(len(fq), generator=g).to(fq.device)  # one seeded draw: its prefixes are the samples
         if self.prefilter and self.prefilter < C:
-            few = fq[order[: self.prefilter_points]] if self.prefilter_points else fq
+            few = fq[self._sample(len(fq)).to(fq.device)[: self.prefilter_points]] if self.prefilter_points else fq
             cos = (fr.reshape(-1, fr.shape[-1]) @ few.T).reshape(C, -1, few.shape[0])  # [C, M, n]: one product
             best_cos = cos.masked_fill(~vis[..., None], -2.0).max(1).values.mean(-1)  # [C] mean best cosine
             tried = torch.argsort(best_cos, descending=True)[: self.prefilter]
@@ -367,32 +362,26 @@ class NovelViewSearch:
             support[c] = self._consensus(fq, q_points, fr[c], vis[c], r_points, vis[0])[0]
         return int(support.argmax()), support  # ties: the earliest candidate (the reference itself first)
 
+    def _sample(self, n: int) -> torch.Tensor:
+        """The seeded draw of the query's ``n`` points (its prefixes are the prefilter's and the choice's samples)."""
+        return torch.randperm(n, generator=torch.Generator().manual_seed(self.seed))
+
     def _consensus(self, fq: torch.Tensor, q_points: torch.Tensor, fr: torch.Tensor, seen: torch.Tensor,
                    r_points: torch.Tensor, r_valid: torch.Tensor, motion: bool = False):
         """``(consensus, motion)`` of unit query features ``fq [N, D]`` against the reference's ``fr [M, D]`` at
         its ``seen`` points: the RANSAC consensus of the mutual nearest neighbours from the seeded sample of
         ``choice_points`` query points, and with ``motion`` the best draw's pose re-fitted on its inliers
-        (``(R [3, 3], t [3])`` query -> reference, float64; None with fewer than 3 matches)."""
-        g = torch.Generator().manual_seed(self.seed)
-        order = torch.randperm(len(fq), generator=g).to(fq.device)  # the same draw as choose's
+        (:meth:`cogpose.features.inplane.InPlaneSearch.motion`: query -> reference; None otherwise)."""
+        order = self._sample(len(fq)).to(fq.device)
         sel = order[: self.choice_points] if 0 < self.choice_points < len(fq) else order
         pq, pr = q_points.float()[sel], r_points.float()
         size = 2 * float((pr[r_valid] - pr[r_valid].mean(0)).norm(dim=-1).max())
-        tau = self.inlier_frac * size
         idx = torch.nonzero(seen)[:, 0]
         m = self._ransac.mutual_matches(fq[sel], fr[idx])
-        if not motion:
-            return self._ransac.consensus(pq, pr[idx], m, tau, torch.Generator().manual_seed(self.seed)), None
-        if m.shape[0] < 3:
-            return int(m.shape[0]), None
-        X, Y = pq[m[:, 0]], pr[idx][m[:, 1]]
-        draws = torch.randint(0, len(m), (self.iters, 3), generator=torch.Generator().manual_seed(self.seed))
-        fit = weighted_umeyama(X[draws], Y[draws])
-        moved = torch.baddbmm(fit.t[:, None, :], X.expand(self.iters, -1, 3), fit.R.transpose(1, 2))
-        inl = (moved - Y).square().sum(-1) < tau * tau
-        best = int(inl.sum(1).argmax())
-        refit = weighted_umeyama(X[None].double(), Y[None].double(), inl[best][None].double())
-        return int(inl[best].sum()), (refit.R[0], refit.t[0])
+        gen = torch.Generator().manual_seed(self.seed)
+        if motion:
+            return self._ransac.motion(pq, pr[idx], m, self.inlier_frac * size, gen)
+        return self._ransac.consensus(pq, pr[idx], m, self.inlier_frac * size, gen), None
 
     def refine_choice(self, backbone: torch.nn.Module, reference: Any, query: Any, q_feats: torch.Tensor,
                       q_points: torch.Tensor, views: NovelViews, r_points: torch.Tensor, index: int,
@@ -407,9 +396,7 @@ class NovelViewSearch:
         _, motion = self._consensus(fq, q_points, views.unit[index], views.visible[index], r_points, valid, True)
         if motion is None:
             return base, False
-        R, t = motion  # query -> reference; the rendering camera is the query's: reference -> query
-        T = torch.eye(4, dtype=torch.float64)
-        T[:3, :3], T[:3, 3] = R.T, -R.T @ t
+        T = make_transform(*invert_rt(*motion))  # the motion is query -> reference; the camera the query's
         got = self.describe_at(backbone, reference, r_points, valid, T, K=torch.as_tensor(np.asarray(query.K)),
                                size_hw=tuple(np.asarray(query.depth).shape))  # fmt: skip
         if got is None:

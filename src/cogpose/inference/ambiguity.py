@@ -34,6 +34,7 @@ import torch
 
 from cogpose.errors import InputError
 from cogpose.features.inplane import InPlaneSearch
+from cogpose.geometry.transforms import rotation_angle_deg
 
 __all__ = ["pose_evidence", "appearance_consensus", "assess", "REMEDY"]
 
@@ -84,7 +85,7 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
     in_p, in_q = d_p <= tau, d_q <= tau
     out = {"shared_query": float(in_p.double().mean()), "shared_reference": float(in_q.double().mean())}
     out["shared"] = 0.5 * (out["shared_query"] + out["shared_reference"])
-    out["rotation_deg"] = float(torch.rad2deg(torch.arccos(((torch.diagonal(R).sum() - 1) / 2).clamp(-1.0, 1.0))))
+    out["rotation_deg"] = float(rotation_angle_deg(R))
     out["agreement"] = None
     if F_p is not None and F_q is not None and bool(in_p.any()):
         fp = torch.nn.functional.normalize(F_p.double(), dim=-1)

@@ -632,3 +632,15 @@ def test_documented_ycbv_example(capsys, ycbv_root, tmp_path, tiny_checkpoint):
     np.testing.assert_allclose(np.asarray(doc["object_pose"]["T_cam_model"]),
                                np.asarray(doc["T_query_reference"]) @ ds.pose(1, 1, 3), atol=1e-3)
     assert doc["checks"]["scale_ratio"] < 2.0 and (tmp_path / "o.png").stat().st_size > 1000
+
+
+def test_estimate_novel_views_option_reports_the_rendering(capsys, pair, tiny_checkpoint):
+    """``--novel-views on``: the JSON says which rendering of the reference the query was matched to; a model
+    without image features refuses it in one line."""
+    q, r = pair
+    assert main(_est(q, r, "--novel-views", "on", "--points", "256,64")) == 0
+    doc = json.loads(capsys.readouterr().out)
+    nv = doc["novel_view"]
+    assert set(nv) >= {"candidate", "support", "tilt_deg", "rotation", "refined", "cached"}
+    assert nv["refined"] is False and np.asarray(nv["rotation"]).shape == (3, 3)
+    _err(capsys, _est(q, r, "--checkpoint", str(tiny_checkpoint), "--novel-views", "on"), "--novel-views", "feat_dim")

@@ -173,3 +173,62 @@ def test_the_refinement_renders_by_the_query_camera_and_keeps_a_better_agreement
     idx0, sup0 = search.choose(nv.feats[0], P, nv, P)
     same, refined0 = search.refine_choice(bb, ref, ref, nv.feats[0], P, nv, P, idx0, sup0)
     assert idx0 == 0 and not refined0 and torch.equal(same, nv.feats[0])
+
+
+def test_the_estimator_uses_the_novel_views_and_caches_them_per_reference():
+    """``PoseEstimator(novel_views=...)``: the rendering the query was taken from is chosen, the reference's
+    renderings are made once (its points drawn alike for every query) and a cached answer equals a fresh one."""
+    from cogpose.data.views import RGBDView
+    from cogpose.estimator import PoseEstimator
+    from cogpose.model import COG
+    from tiny_model import TINY
+
+    def rgbd(v: SimpleNamespace) -> RGBDView:
+        return RGBDView(rgb=v.rgb, depth=v.depth.astype(np.float32), K=v.K, mask=v.mask)
+
+    ref = _plane_view(seed=3, tilt_deg=0.0)
+    P, _ = _points(ref)
+    Rv = viewpoint_rotations((60.0,), 4)[1]  # seen 60 deg from the side: the texture foreshortened by half
+    q60 = rgbd(_seen_from(ref, P, Rv)[0])
+    q0 = rgbd(_seen_from(ref, P, torch.eye(3, dtype=torch.float64))[0])
+    reference = rgbd(ref)
+    opts = {"tilts": (60.0,), "azimuths": 4, "rolls": 1, "iters": 100, "prefilter": 0}
+
+    def make() -> PoseEstimator:
+        torch.manual_seed(0)
+        return PoseEstimator(COG({**TINY, "feat_dim": 75}), backbone=PatchBackbone(), n_fine=1024, n_coarse=128,
+                             novel_views=opts)
+
+    est = make()
+    first = est.estimate(q60, reference)
+    info = first.extra["novel_view"]
+    assert not info["cached"] and abs(info["tilt_deg"] - 60.0) < 1e-6
+    np.testing.assert_allclose(info["rotation"], Rv.numpy(), atol=1e-9)
+    again = est.estimate(q0, reference)
+    assert again.extra["novel_view"]["cached"] and again.extra["novel_view"]["candidate"] == 0
+    assert len(est._novel_cache) == 1
+    fresh = make().estimate(q0, reference)  # no cache: the same answer
+    assert not fresh.extra["novel_view"]["cached"]
+    np.testing.assert_allclose(again.T, fresh.T, atol=1e-6)
+    assert again.score == pytest.approx(fresh.score, abs=1e-6)
+    with pytest.raises(InputError, match="novel_views: not with inplane"):
+        PoseEstimator(COG({**TINY, "feat_dim": 75}), backbone=PatchBackbone(), inplane=4, novel_views=True)
+    with pytest.raises(InputError, match="novel_views: expected"):
+        PoseEstimator(COG({**TINY, "feat_dim": 75}), backbone=PatchBackbone(), novel_views="sideways")
+
+
+def test_a_reference_generator_draws_the_reference_alike_for_every_query():
+    from cogpose.data.sampling import make_pair_sample
+    from cogpose.data.views import RGBDView
+
+    views = [_plane_view(seed=s, tilt_deg=t) for s, t in ((0, 20.0), (1, 35.0), (2, 10.0))]
+    q1, q2, r = (RGBDView(rgb=v.rgb, depth=v.depth.astype(np.float32), K=v.K, mask=v.mask) for v in views)
+
+    def sample(q: RGBDView) -> dict:
+        return make_pair_sample(q, r, 128, 32, 64, generator=torch.Generator().manual_seed(0),
+                                reference_generator=torch.Generator().manual_seed(0))
+
+    a, b = sample(q1), sample(q2)
+    for k in ("r_points", "r_pix", "r_coarse_idx"):
+        assert torch.equal(a[k], b[k]), k
+    assert not torch.equal(a["q_points"], b["q_points"])

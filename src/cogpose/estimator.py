@@ -49,7 +49,7 @@ DEFAULT_POST: Mapping[str, Any] = MappingProxyType(PostConfig().to_dict())
 PIPELINES = ("full", "paper")
 #: keyword arguments of :meth:`PoseEstimator.from_pretrained` that configure the estimator, not the model
 _ESTIMATOR_KEYS = ("n_fine", "n_coarse", "image_size", "seed", "refine_iters", "autocast", "backbone_opts", "name",
-                   "pipeline", "post", "inplane", "inplane_network")
+                   "pipeline", "post", "inplane", "inplane_network", "novel_views")
 
 
 class PoseEstimator:
@@ -74,7 +74,18 @@ class PoseEstimator:
             hypothesis with the rotation nearest its own roll (:attr:`PostConfig.roll_appearance`), and with
             ``inplane_network`` the network is given the rotation whose matches to the reference agree on one pose.
         inplane_network: see ``inplane``.
+        novel_views: describe the reference from novel viewpoints
+            (:class:`cogpose.features.novel_view.NovelViewSearch`): ``True`` (its defaults), ``"refine"`` (also its
+            refinement by the query's camera), a mapping of its options or an instance; ``False`` (default): off.
+            The reference is re-rendered at a grid of viewpoints and described there once (cached for the last
+            few references: its points are then drawn with their own seeded generator, alike for every query);
+            per pair the network and the verification get the query's masked features and the reference's at the
+            rendering whose matches agree on one motion (``extra["novel_view"]``). Adds ~3 s per new reference
+            and ~0.1 s per pair on one CPU thread (docs/FEATURES.md); not with ``inplane``.
     """
+
+    #: how many references' novel views are kept (a reference's renderings serve all its queries)
+    novel_cache_size = 4
 
     name = "cog"
 
@@ -83,7 +94,7 @@ class PoseEstimator:
                  refine_iters: int | None = None, autocast: bool = True, backbone_name: str | None = None,
                  checkpoint: str | Path | None = None, pipeline: str = "full",
                  post: PostConfig | Mapping[str, Any] | None = None, inplane: int = 1,
-                 inplane_network: bool = True):  # fmt: skip
+                 inplane_network: bool = True, novel_views: Any = False):  # fmt: skip
         feat_dim = int(model.conf.feat_dim)
         if backbone is None:
             from cogpose.features import build_backbone
@@ -112,6 +123,12 @@ class PoseEstimator:
         self.post = PostConfig.from_overrides(post)
         self.inplane = InPlaneSearch(angles=int(inplane), seed=self.seed)
         self.inplane_network = bool(inplane_network)
+        self.novel = self._novel_search(novel_views)
+        if self.novel is not None and feat_dim == 0:
+            raise InputError("novel_views: the model uses no image features (feat_dim = 0): nothing to render for")
+        if self.novel is not None and self.inplane.angles > 1:
+            raise InputError("novel_views: not with inplane > 1 (the renderings have their own rolls)")
+        self._novel_cache: list[tuple[Any, bytes, Any]] = []  # (reference view, its points' key, NovelViews)
         if pipeline == "paper":  # the paper's inference whatever the overrides say
             self.post = dataclasses.replace(self.post, hypotheses=False, verify=False, polish=False)
         appearance = appearance_columns(self.post.appearance, self.backbone, self.device)
@@ -152,6 +169,39 @@ class PoseEstimator:
         est.name = "cog_untrained"
         return est
 
+    def _novel_search(self, option: Any):
+        """The :class:`NovelViewSearch` of the ``novel_views`` option (None: off)."""
+        from cogpose.features.novel_view import NovelViewSearch
+
+        if isinstance(option, NovelViewSearch) or option is None or option is False:
+            return option or None
+        if option is True or option == "refine":
+            return NovelViewSearch(refine=option == "refine", image_size=self.image_size, seed=self.seed)
+        if isinstance(option, Mapping):
+            return NovelViewSearch(**{"image_size": self.image_size, "seed": self.seed, **option})
+        raise InputError(f"novel_views: expected a bool, 'refine', a mapping of NovelViewSearch options or one, "
+                         f"got {option!r}")  # fmt: skip
+
+    def _novel_features(self, batch: dict, views: Sequence[tuple[Any, Any]]) -> tuple[torch.Tensor, torch.Tensor, list]:
+        """Every pair's query and reference features from the novel views of its reference
+        (:meth:`NovelViewSearch.pair_features`, the references' renderings cached): ``[B, N, D]``, ``[B, M, D]`` and
+        per pair the choice (``candidate``, ``support``, ``tilt_deg``, ``refined``)."""
+        qf, rf, infos = [], [], []
+        for b, (qv, rv) in enumerate(views):
+            key = b"".join(batch[k][b].cpu().numpy().tobytes() for k in ("r_points", "r_valid"))
+            # the cache holds the view itself: an ``is`` test, and the view cannot be freed and its id reused
+            hit = next((e[2] for e in self._novel_cache if e[0] is rv and e[1] == key), None)
+            fq, fr, info = self.novel.pair_features(self.backbone, qv, rv, batch["q_points"][b], batch["q_pix"][b],
+                                                    batch["q_valid"][b], batch["r_points"][b], batch["r_pix"][b],
+                                                    batch["r_valid"][b], views=hit)  # fmt: skip
+            if hit is None:
+                self._novel_cache = [(rv, key, info["views"]), *self._novel_cache][: self.novel_cache_size]
+            info.pop("views")
+            qf.append(fq)
+            rf.append(fr)
+            infos.append({**info, "cached": hit is not None})
+        return torch.stack(qf), torch.stack(rf), infos
+
     # ------------------------------------------------------------------ inference steps
     def _autocast(self):
         if self.device.type == "cuda" and self.autocast:
@@ -167,7 +217,10 @@ class PoseEstimator:
         check_view(query, "query")
         check_view(reference, "reference")
         gen = torch.Generator().manual_seed(self.seed)
-        sample = make_pair_sample(query, reference, self.n_fine, self.n_coarse, self.image_size, generator=gen)
+        # with novel views the reference is drawn alike for every query (its renderings are cached)
+        r_gen = torch.Generator().manual_seed(self.seed) if self.novel is not None else None
+        sample = make_pair_sample(query, reference, self.n_fine, self.n_coarse, self.image_size, generator=gen,
+                                  reference_generator=r_gen)
         if self.post.needs_dense:
             sample.update(dense_clouds(query, reference, self.post.dense_points, self.seed))
         return sample
@@ -205,20 +258,27 @@ class PoseEstimator:
             marks[stage] = time.perf_counter()
 
         timer("start")
+        novel_info: list[dict] | None = None
         with self._autocast():
-            feats = backbone_features(self.backbone, torch.cat([batch["q_image"], batch["r_image"]], 0),
-                                      torch.cat([batch["q_uv"], batch["r_uv"]], 0),
-                                      torch.cat([batch["q_points"], batch["r_points"]], 0),
-                                      torch.cat([batch["q_valid"], batch["r_valid"]], 0))  # fmt: skip
-            batch["q_feats"], batch["r_feats"] = feats[:B].float(), feats[B:].float()
-            if self.inplane.angles > 1:  # the query at every in-plane rotation; the network's is the chosen one
-                rolls = self.inplane.describe(self.backbone, batch["q_image"], batch["q_uv"], batch["q_points"],
-                                              batch["q_valid"], first=batch["q_feats"])  # [K, B, N, D]  # fmt: skip
-                batch["q_feats_rolls"] = rolls.transpose(0, 1)
-                if self.inplane_network:
-                    k, _ = self.inplane.choose(rolls, batch["r_feats"], batch["q_points"], batch["r_points"],
-                                               batch["q_valid"], batch["r_valid"])  # fmt: skip
-                    batch["q_feats"] = self.inplane.pick(rolls, k)
+            if self.novel is not None:  # both views' features from the reference's novel views
+                if views is None:
+                    raise InputError("novel_views: the views of each pair are needed")
+                q_f, r_f, novel_info = self._novel_features(batch, views)
+                batch["q_feats"], batch["r_feats"] = q_f.to(dev).float(), r_f.to(dev).float()
+            else:
+                feats = backbone_features(self.backbone, torch.cat([batch["q_image"], batch["r_image"]], 0),
+                                          torch.cat([batch["q_uv"], batch["r_uv"]], 0),
+                                          torch.cat([batch["q_points"], batch["r_points"]], 0),
+                                          torch.cat([batch["q_valid"], batch["r_valid"]], 0))  # fmt: skip
+                batch["q_feats"], batch["r_feats"] = feats[:B].float(), feats[B:].float()
+                if self.inplane.angles > 1:  # the query at every in-plane rotation; the network's is the chosen one
+                    rolls = self.inplane.describe(self.backbone, batch["q_image"], batch["q_uv"], batch["q_points"],
+                                                  batch["q_valid"], first=batch["q_feats"])  # [K, B, N, D]  # fmt: skip
+                    batch["q_feats_rolls"] = rolls.transpose(0, 1)
+                    if self.inplane_network:
+                        k, _ = self.inplane.choose(rolls, batch["r_feats"], batch["q_points"], batch["r_points"],
+                                                   batch["q_valid"], batch["r_valid"])  # fmt: skip
+                        batch["q_feats"] = self.inplane.pick(rolls, k)
             timer("features")
             # fine passes when starting from a given pose (init, refine_winner): at least one
             iters_from_pose = None if self.refine_iters is None else max(1, int(self.refine_iters))
@@ -243,6 +303,8 @@ class PoseEstimator:
                    "fine": (t2 - marks.get("coarse", t1)) / B, "post": (marks["post"] - t2) / B}  # fmt: skip
         timings["total"] = sum(timings.values())
         R_rq, t_rq, scores, post_info = chosen
+        if novel_info is not None:
+            post_info = [{**p, "novel_view": n} for p, n in zip(post_info, novel_info)]
         return results_from_outputs(out, batch, R_rq, t_rq, scores, post_info, timings, post=self.post,
                                     appearance=self.postprocessor.appearance, device=str(dev), pipeline=self.pipeline)
 

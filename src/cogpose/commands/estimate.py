@@ -52,6 +52,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pipeline", choices=["full", "paper"], default="full",
                         help="full (default): the network, then hypotheses, verification and an ICP polish; "
                              "paper: exactly the paper's inference (one coarse and one fine pass)")
+    parser.add_argument("--novel-views", choices=["off", "on", "refine"], default="off",
+                        help="describe the reference from re-rendered viewpoints and match the query to the one that "
+                             "agrees (cogpose.features.novel_view; ~3 s more per reference on a CPU): for views far "
+                             "apart; refine: also render it by the query's camera (default: off)")
     parser.add_argument("--checkpoint", metavar="PATH", default=None,
                         help="model checkpoint (default: the shipped cogpose/assets/cog_default.pt)")
     parser.add_argument("--reference-pose", metavar="JSON", default=None,
@@ -131,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed, pipeline=args.pipeline,
+                                              novel_views={"off": False, "on": True}.get(args.novel_views, "refine"),
                                               **parse_points(args.points))  # fmt: skip
     t_load = time.perf_counter() - t0
     result = estimator.estimate(query, reference)

@@ -207,6 +207,9 @@ def build_result_json(query: Any, reference: Any, result: Any, estimator: Any, d
         },
         "warnings": list(report.warnings),
     }
+    novel = (getattr(result, "extra", None) or {}).get("novel_view")
+    if novel is not None:  # --novel-views: the rendering of the reference the query was matched to
+        doc["novel_view"] = to_jsonable(novel)
     if T_r_model is not None:
         T_q_model = T @ np.asarray(T_r_model, dtype=np.float64)
         doc["object_pose"] = {

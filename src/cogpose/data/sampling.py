@@ -115,8 +115,12 @@ def make_pair_sample(
     n_coarse: int = 256,
     image_size: int = 224,
     generator: torch.Generator | None = None,
+    reference_generator: torch.Generator | None = None,
 ) -> dict:
     """Build the (unbatched) pair dict consumed by the model from two :class:`~cogpose.data.views.RGBDView`.
+
+    ``generator`` draws both views' points (the query's first); with ``reference_generator`` the reference's are
+    drawn by that one instead, so that a reference is sampled alike whatever the query (its per-reference caches).
 
     Keys for side ``s`` in ``("q", "r")``: ``{s}_points [n,3]`` float32 mm, ``{s}_valid [n]`` bool,
     ``{s}_coarse_idx [n_coarse]`` int64, ``{s}_image [S,S,3]`` uint8, ``{s}_uv [n,2]`` float32 crop coords;
@@ -125,7 +129,8 @@ def make_pair_sample(
     """
     out: dict = {}
     for s, view, nm in (("q", query, "query"), ("r", reference, "reference")):
-        ps = prepare_points(view.depth, view.K, view.mask, n_fine, n_coarse, generator=generator, name=view.name or nm)
+        gen = reference_generator if s == "r" and reference_generator is not None else generator
+        ps = prepare_points(view.depth, view.K, view.mask, n_fine, n_coarse, generator=gen, name=view.name or nm)
         crop, uv_crop = crop_around_mask(view.rgb, view.mask, ps.uv, size=image_size)
         out[f"{s}_points"] = torch.from_numpy(ps.points)
         out[f"{s}_valid"] = torch.from_numpy(ps.valid)

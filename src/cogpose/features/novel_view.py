@@ -352,8 +352,9 @@ class NovelViewSearch:
         fq, fr, vis = F.normalize(q_feats.float(), dim=-1), views.unit, views.visible
         if self.prefilter and self.prefilter < C:
             few = fq[self._sample(len(fq)).to(fq.device)[: self.prefilter_points]] if self.prefilter_points else fq
-            cos = (fr.reshape(-1, fr.shape[-1]) @ few.T).reshape(C, -1, few.shape[0])  # [C, M, n]: one product
-            best_cos = cos.masked_fill(~vis[..., None], -2.0).max(1).values.mean(-1)  # [C] mean best cosine
+            # [n, C, M]: one product, the reduction over the reference's points along the contiguous last axis
+            cos = (few @ fr.reshape(-1, fr.shape[-1]).T).reshape(few.shape[0], C, -1)
+            best_cos = cos.masked_fill_(~vis[None], -2.0).amax(-1).mean(0)  # [C] mean best cosine
             tried = torch.argsort(best_cos, descending=True)[: self.prefilter]
         else:
             tried = torch.arange(C)
@@ -406,6 +407,37 @@ class NovelViewSearch:
         if s <= int(support[index]):
             return base, False
         return torch.where(seen[:, None], f, base), True
+
+    def pair_features(self, backbone: torch.nn.Module, query: Any, reference: Any, q_points: torch.Tensor,
+                      q_pix: torch.Tensor, q_valid: torch.Tensor, r_points: torch.Tensor, r_pix: torch.Tensor,
+                      r_valid: torch.Tensor, views: NovelViews | None = None) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """One pair's features for the network: the query's (masked) and the reference's at the chosen candidate
+        (refined with :attr:`refine`).
+
+        Args:
+            query, reference: the views (``rgb, depth, K, mask``); q_points ``[N, 3]``, q_pix ``[N, 2]`` (full-image
+                pixels), q_valid ``[N]``; r_points ``[M, 3]``, r_pix ``[M, 2]``, r_valid ``[M]``: the sampled points.
+            views: :meth:`describe_reference` of these reference points when already computed (a cache).
+
+        Returns:
+            ``(q_feats [N, D], r_feats [M, D], info)``; info: ``views`` (for a cache), ``candidate`` (index),
+            ``support`` (its consensus), ``rotation`` (``[3, 3]`` numpy: the reference camera -> the candidate's,
+            about the centroid), ``tilt_deg`` (the angle of its optical axis to the reference's), ``refined``.
+        """
+        qv, rv = q_valid.bool().cpu(), r_valid.bool().cpu()
+        qp, rp = q_points.float().cpu(), r_points.float().cpu()
+        if views is None:
+            views = self.describe_reference(backbone, reference, rp, r_pix.cpu(), rv)
+        fq = self.describe_query(backbone, query, q_pix.cpu())
+        k, support = self.choose(fq[qv], qp[qv], views, rp)
+        fr, refined = self.pick(views, k), False
+        if self.refine:
+            fr, refined = self.refine_choice(backbone, reference, query, fq[qv], qp[qv], views, rp, k, support)
+        Rv = views.rotations[k]
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(Rv[2, 2])))))  # the optical axis' turn
+        info = {"views": views, "candidate": k, "support": int(support[k]), "rotation": Rv.numpy(), "tilt_deg": tilt,
+                "refined": refined}
+        return fq, fr, info
 
     @staticmethod
     def pick(views: NovelViews, index: int) -> torch.Tensor:

@@ -107,20 +107,27 @@ def test_cached_pairs_deterministic_binned_and_consistent(cache):
         CachedPairDataset(data, n_fine=128, n_coarse=32, bin_weights=[1, 1])
 
 
-def test_training_from_the_cache_runs_and_logs_the_inlier_ratio(shards, cache, tmp_path):
-    from cogpose.train.logging import read_metrics
-    from cogpose.train.trainer import load_run_config, train
+def _tiny_run_config(source: Path, run: Path, pairs: int, val_pairs: int, steps: int) -> dict:
+    """A tiny network trained and validated on the cache(s) of ``source`` (a shard or cache folder)."""
+    from cogpose.train.trainer import load_run_config
 
     repo = Path(__file__).resolve().parents[1]
-    run = tmp_path / "run"
-    cfg = load_run_config(repo / "configs" / "train_cpu_small.yaml", [
-        f"data.train=[{shards}]", f"data.val=[{shards}]", "data.num_workers=0",
-        "data.cache={enabled: true, pairs_per_epoch: 6, val_pairs: 4}",
+    return load_run_config(repo / "configs" / "train_cpu_small.yaml", [
+        f"data.train=[{source}]", f"data.val=[{source}]", "data.num_workers=0",
+        f"data.cache={{enabled: true, pairs_per_epoch: {pairs}, val_pairs: {val_pairs}}}",
         "data.reader={n_fine: 128, n_coarse: 32}", "model.hidden_dim=16", "model.embedding.dim=16",
         "model.local_k=8", "model.coarse.num_blocks=1", "model.fine.num_blocks=1", "model.semantic.dim=8",
-        "train.threads=1", "train.batch_size=2", "train.progress=false", "train.max_steps=4", "train.val_every=2",
-        "train.val_pairs=4", "train.val_batch_size=2", f"run.dir={run}",
+        "train.threads=1", "train.batch_size=2", "train.progress=false", f"train.max_steps={steps}", "train.val_every=2",
+        f"train.val_pairs={val_pairs}", "train.val_batch_size=2", f"run.dir={run}",
     ])  # fmt: skip
+
+
+def test_training_from_the_cache_runs_and_logs_the_inlier_ratio(shards, cache, tmp_path):
+    from cogpose.train.logging import read_metrics
+    from cogpose.train.trainer import train
+
+    run = tmp_path / "run"
+    cfg = _tiny_run_config(shards, run, pairs=6, val_pairs=4, steps=4)
     summary = train(cfg, run)
     assert summary["step"] == 4
     m = read_metrics(run / "metrics.csv")
@@ -511,3 +518,42 @@ def test_validation_gives_the_network_the_chosen_rotation(monkeypatch):
     model_pose_fn(Probe(), None)(make())
     assert torch.equal(seen[0], r_feats)
     assert torch.equal(seen[1], q_feats)
+
+
+def test_novel_pair_cache_renders_the_reference_resumes_and_trains(shards, cache, xfeat, tmp_path):
+    """``cache-views --novel-pairs``: every pair two views of an object of its own, the query's features masked,
+    the reference's from a rendering (or its own); resumable per file; the trainer reads it as a cache."""
+    from cogpose.data.view_cache import cache_shard_views, load_view_cache, view_sample
+    from cogpose.features.novel_view import masked_crop_features
+    from cogpose.train.novel_pairs import NovelPairConfig, build_novel_pair_cache
+    from cogpose.train.trainer import train
+
+    out = tmp_path / "pairs"
+    conf = NovelPairConfig(pairs=6, per_file=4, own_share=0.0, jitter_deg=10.0)
+    build_novel_pair_cache(cache, shards, out, xfeat, config=conf, progress=False)
+    data, base = load_view_cache(out), load_view_cache(cache)
+    assert len(data["name"]) == 12 and data["feats"].shape == (12, 256, xfeat.dim)
+    assert data["obj_id"].tolist() == [i // 2 for i in range(12)]
+    index = {n: i for i, n in enumerate(base["name"])}
+    used = cache_shard_views(base, [index[n.split(":", 2)[2]] for n in data["name"]], shards)
+    views = {base["name"][k]: v for k, v in used.items()}
+    for i in range(0, 12, 2):
+        (tq, nq), (tr, nr) = (data["name"][i].split(":", 2)[1:], data["name"][i + 1].split(":", 2)[1:])
+        assert (tq, tr) == ("query", "reference") and nq != nr
+        q, r = index[nq], index[nr]
+        assert torch.equal(data["points"][i], base["points"][q]) and torch.equal(data["pose"][i + 1], base["pose"][r].double())
+        masked = masked_crop_features(xfeat, views[nq].rgb, views[nq].mask, view_sample(views[nq], nq, 256, 0)[1], 112)[0]
+        assert torch.allclose(data["feats"][i].float(), masked, atol=2e-2)  # float16 storage
+    own = [masked_crop_features(xfeat, views[n].rgb, views[n].mask, view_sample(views[n], n, 256, 0)[1], 112)[0]
+           for n in (data["name"][i].split(":", 2)[2] for i in range(1, 12, 2))]
+    assert any(not torch.allclose(data["feats"][2 * k + 1].float(), f, atol=2e-2) for k, f in enumerate(own))
+    # resume: a lost file is written again, identically; other parameters are refused
+    first = torch.load(out / "shard-000001.pt", weights_only=False)
+    (out / "shard-000001.pt").unlink()
+    build_novel_pair_cache(cache, shards, out, xfeat, config=conf, progress=False)
+    again = torch.load(out / "shard-000001.pt", weights_only=False)
+    assert again["name"] == first["name"] and torch.equal(again["feats"], first["feats"])
+    with pytest.raises(InputError, match="other parameters"):
+        build_novel_pair_cache(cache, shards, out, xfeat, config=NovelPairConfig(pairs=6, per_file=4), progress=False)
+    # the trainer reads the folder as a training source
+    assert train(_tiny_run_config(out, tmp_path / "run", pairs=4, val_pairs=2, steps=2), tmp_path / "run")["step"] == 2

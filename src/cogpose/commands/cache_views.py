@@ -22,7 +22,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="describe every crop rotated by DEG about its centre (the same points; "
                              "cogpose.features.inplane): writes SHARDS/cache_<backbone>+rollDDD/, what the in-plane "
                              "rotation search trains on (data.cache.inplane)")
+    parser.add_argument("--novel-pairs", type=int, default=0, metavar="N",
+                        help="instead: write SHARDS/pairs_<backbone>+novel/, N training pairs whose reference is "
+                             "described in a re-rendering near the query's viewpoint and whose query has its "
+                             "background blacked out (what PoseEstimator(novel_views=...) gives the network; "
+                             "cogpose.train.novel_pairs); needs SHARDS/cache_<backbone>/ first")
+    parser.add_argument("--jitter", type=float, default=30.0, metavar="DEG",
+                        help="with --novel-pairs: the rendering's viewpoint is off the GT one by up to DEG (default 30)")
+    parser.add_argument("--seed", type=int, default=0, help="with --novel-pairs: the pair list and jitters")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def novel_pairs_dir(shards: str, backbone: str) -> str:
+    """Where ``--novel-pairs`` writes the pair cache of a shard folder (a training source: ``data.train``)."""
+    return f"{str(shards).rstrip('/')}/pairs_{backbone}+novel"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,6 +57,20 @@ def run(args: argparse.Namespace) -> int:
         if args.point_descriptor:
             raise SystemExit("cache-views: --roll and --point-descriptor do not go together")
         backbone, name = RotatedBackbone(backbone, math.radians(args.roll)), rolled_name(args.backbone, args.roll)
+    if args.novel_pairs:
+        from pathlib import Path
+
+        from cogpose.data.view_cache import cache_dir_for
+        from cogpose.train.novel_pairs import NovelPairConfig, build_novel_pair_cache
+
+        if args.roll or args.point_descriptor:
+            raise SystemExit("cache-views: --novel-pairs goes with neither --roll nor --point-descriptor")
+        config = NovelPairConfig(pairs=args.novel_pairs, jitter_deg=args.jitter, seed=args.seed)
+        for shards in args.shards:
+            out = build_novel_pair_cache(cache_dir_for(shards, name), shards, novel_pairs_dir(shards, name), backbone,
+                                         name, config, progress=not args.no_progress)  # fmt: skip
+            print(json.dumps({"shards": shards, "pairs": str(out), "files": sum(1 for _ in Path(out).glob("shard-*.pt"))}))
+        return 0
     for shards in args.shards:
         out = build_view_cache(shards, backbone, name, n_store=args.n_store, image_size=args.image_size,
                                progress=not args.no_progress)

@@ -1,0 +1,29 @@
+# The shipped network fine-tuned on the inputs the novel views of the reference give it
+# (PoseEstimator(novel_views=True), cogpose.features.novel_view): the query with its background blacked out, the
+# reference described in a re-rendering near the query's viewpoint. The shipped cog_default.pt was trained on the
+# frozen features of the views as captured; given the novel views untrained its plan already matches better at
+# 90-180 deg (docs/FEATURES.md), and the masked-background control cost it 0.02-0.08 in the wide bins: here it learns
+# these inputs. The pairs are written once (~25 minutes on one thread; cogpose.train.novel_pairs):
+#   cogpose cache-views data/wide/val --novel-pairs 400
+#   cogpose cache-views data/wide/train --novel-pairs 4000
+#   cogpose train --config configs/train_cpu_novel.yaml                  # add --resume after a stop
+#   cogpose train --config configs/train_cpu_novel.yaml --export PATH
+# The whole-range recipe of the shipped checkpoint otherwise (train_cpu_wide_full.yaml: GT pose loss, 512 / 128
+# points, every bin, the widest weighted 1.5 in the pair list), warm-started from it.
+base: train_cpu_wide_full.yaml
+run:
+  dir: runs/cpu_novel
+  seed: 6
+data:
+  train: [data/wide/train/pairs_xfeat_mnv2+novel]
+  val: [data/wide/val/pairs_xfeat_mnv2+novel]
+  cache:
+    bin_weights: [1.0, 1.0, 1.0, 1.0, 1.0]   # each pair is an object of its own: the pair list sets the bins
+train:
+  init_from: cog_default
+  max_steps: 3000
+  lr: 1.0e-4
+  warmup_steps: 50
+  ckpt_every: 100
+  keep_last: 2
+  val_every: 500

@@ -1,0 +1,211 @@
+"""Training pairs for a network that reads the reference's novel views (:mod:`cogpose.features.novel_view`).
+
+With ``PoseEstimator(novel_views=...)`` the network is given the query's features with its background blacked out
+and the reference's features in a re-rendering of the reference near the query's viewpoint; the shipped network
+was trained on neither. This module writes a *pair cache* of such inputs from a view cache and its shards, in the
+view-cache format (:mod:`cogpose.data.view_cache`), so that the trainer reads it as any other cache
+(``data.train: [that folder]``): every pair is stored as two views of an object of its own (``obj_id`` = the
+pair's index), the query with its masked features and the reference with the features of its rendering.
+
+The rendering: the search (:class:`~cogpose.features.novel_view.NovelViewSearch`) picks, per pair, one of 68
+viewpoints 40 deg apart (and quarter-turn rolls), so its choice is off the true viewpoint by up to a few tens of
+degrees, or is the reference itself. Running that search per training pair costs ~3 s (68 renderings); instead
+each pair renders the reference once, by the query's camera under the GT relative pose turned about the object's
+centroid by a random rotation of up to ``jitter_deg`` (uniform angle, random axis), and a share ``own_share`` of
+the pairs keeps the reference's own masked features (the search's candidate 0). Points the rendering does not see
+keep the reference's own features, as :meth:`NovelViewSearch.pick` does. ~0.1 s per pair on one CPU thread.
+
+The trainer draws either view of a pair as the query (the cached sampler flips pairs at random): half the samples
+have the rendered view as the query. Left so on purpose: both are views of one surface described from nearby
+viewpoints, the GT pose is exact either way, and the sampler stays the one every recipe uses.
+
+Written in files of ``per_file`` pairs, each atomically; a run that stops resumes at the first missing file (the
+pair list is a pure function of the seed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from cogpose.errors import InputError
+
+__all__ = ["NovelPairConfig", "draw_pairs", "build_novel_pair_cache"]
+
+
+@dataclass(frozen=True)
+class NovelPairConfig:
+    """Options of :func:`build_novel_pair_cache`.
+
+    Attributes:
+        pairs: how many pairs to write.
+        bin_weights: share of the pairs per GT-rotation bin (0-30, 30-60, 60-90, 90-120, 120-180 deg); the
+            default weights the widest bin 1.5 as the shipped recipe (configs/train_cpu_wide_full.yaml) does.
+        jitter_deg: the rendering's viewpoint is the GT one turned by up to this angle (deg) about a random axis.
+        own_share: share of the pairs whose reference keeps its own features (no rendering).
+        per_file: pairs per output file (the unit of resumption).
+        seed: the pair list, the jitters and the choice of ``own_share`` pairs.
+    """
+
+    pairs: int = 2400
+    bin_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.5)
+    jitter_deg: float = 30.0
+    own_share: float = 0.1
+    per_file: int = 200
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.pairs < 1 or self.per_file < 1:
+            raise InputError(f"novel pairs: pairs and per_file must be >= 1, got {self.pairs} / {self.per_file}")
+        if not 0.0 <= self.own_share <= 1.0:
+            raise InputError(f"novel pairs: own_share must be in [0, 1], got {self.own_share}")
+        if not 0.0 <= self.jitter_deg <= 180.0:
+            raise InputError(f"novel pairs: jitter_deg must be in [0, 180], got {self.jitter_deg}")
+
+
+def draw_pairs(cache: dict, n: int, bin_weights: Sequence[float], seed: int) -> np.ndarray:
+    """``n`` pairs ``[n, 3]`` (query view, reference view, bin) of views of one object from ``cache``
+    (:func:`cogpose.data.view_cache.load_view_cache`), the bins drawn with ``bin_weights`` (bins without pairs are
+    left out), each pair uniformly among the bin's; sorted by reference view (a file's references are rendered
+    from few views)."""
+    from cogpose.data.view_cache import ROTATION_BINS
+    from cogpose.geometry.transforms import rotation_angle_deg
+
+    if len(bin_weights) != len(ROTATION_BINS):
+        raise InputError(f"novel pairs: bin_weights needs {len(ROTATION_BINS)} weights, got {len(bin_weights)}")
+    R = cache["pose"][:, :3, :3].double().numpy()
+    obj = cache["obj_id"].numpy()
+    ok = (cache["valid"].sum(1) >= 32).numpy()
+    per_bin: list[list[np.ndarray]] = [[] for _ in ROTATION_BINS]
+    for o in np.unique(obj):
+        idx = np.nonzero((obj == o) & ok)[0]
+        if len(idx) < 2:
+            continue
+        a, b = np.triu_indices(len(idx), 1)
+        ang = np.asarray(rotation_angle_deg(np.einsum("aik,bjk->abij", R[idx], R[idx])))[a, b]
+        for k, (lo, hi) in enumerate(ROTATION_BINS):
+            m = (ang >= lo) & (ang < hi)
+            if m.any():
+                per_bin[k].append(np.stack([idx[a[m]], idx[b[m]]], 1))
+    pools = [np.concatenate(p) if p else np.zeros((0, 2), np.int64) for p in per_bin]
+    w = np.asarray(bin_weights, dtype=np.float64) * np.array([len(p) > 0 for p in pools])
+    if w.sum() <= 0:
+        raise InputError("novel pairs: the cache has no two views of one object")
+    rng = np.random.default_rng(int(seed))
+    bins = rng.choice(len(w), size=int(n), p=w / w.sum())
+    out = np.zeros((int(n), 3), np.int64)
+    for i, k in enumerate(bins):
+        q, r = pools[k][int(rng.integers(len(pools[k])))]
+        out[i] = (q, r, k) if rng.random() < 0.5 else (r, q, k)
+    return out[np.argsort(out[:, 1], kind="stable")]
+
+
+def _random_rotation(rng: np.random.Generator, max_deg: float) -> torch.Tensor:
+    """A rotation ``[3, 3]`` float64 by a uniform angle in ``[0, max_deg]`` about a uniformly random axis."""
+    from cogpose.geometry.transforms import axis_angle_to_matrix
+
+    axis = rng.normal(size=3)
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    return axis_angle_to_matrix(torch.from_numpy(axis * math.radians(float(rng.uniform(0.0, max_deg)))))
+
+
+def _pair_views(backbone: torch.nn.Module, cache: dict, views: dict[int, Any], q: int, r: int,
+                rng: np.random.Generator, config: NovelPairConfig, image_size: int,
+                own: dict[int, torch.Tensor], pix: dict[int, np.ndarray], clouds: dict[int, tuple]) -> tuple:
+    """The query's masked features and the reference's rendered ones ``([n_store, D], [n_store, D], rendered)``."""
+    from cogpose.features.novel_view import NovelViewSearch, masked_crop_features
+    from cogpose.geometry.transforms import make_transform
+
+    for v in (q, r):
+        if v not in own:
+            own[v] = masked_crop_features(backbone, views[v].rgb, views[v].mask, pix[v], image_size)[0]
+    if rng.random() < config.own_share:
+        return own[q], own[r], False
+    search = NovelViewSearch(image_size=image_size)
+    if r not in clouds:
+        clouds[r] = search.cloud(views[r])
+    P, val = cache["points"][r].double(), cache["valid"][r].bool()
+    T_gt = (cache["pose"][q].double() @ torch.linalg.inv(cache["pose"][r].double()))  # reference cam -> query cam
+    c = T_gt[:3, :3] @ P[val].mean(0) + T_gt[:3, 3]  # the centroid in the query camera
+    Rj = _random_rotation(rng, config.jitter_deg)
+    T = make_transform(Rj, c - Rj @ c) @ T_gt
+    qv = views[q]
+    got = search.describe_at(backbone, views[r], P.float(), val, T, K=torch.as_tensor(np.asarray(qv.K)),
+                             size_hw=tuple(np.asarray(qv.depth).shape), cloud=clouds[r])  # fmt: skip
+    if got is None:
+        return own[q], own[r], False
+    f, seen = got
+    return own[q], torch.where(seen[:, None], f[0], own[r]), True
+
+
+def build_novel_pair_cache(cache_dir: str | Path, shards: str | Path, out: str | Path, backbone: torch.nn.Module,
+                           backbone_name: str = "xfeat_mnv2", config: NovelPairConfig | None = None,
+                           progress: bool = True) -> Path:
+    """Write the pair cache of the view cache ``cache_dir`` (built from the synth folder ``shards``) to ``out``
+    (see the module docstring); returns ``out``. Existing files of an earlier run with the same parameters are
+    kept (resume); other parameters are an error."""
+    from cogpose.data.view_cache import CACHE_VERSION, _cache_meta, cache_shard_views, load_view_cache, view_sample
+    from cogpose.io import atomic_write_bytes
+
+    config = config or NovelPairConfig()
+    cache = load_view_cache(cache_dir)
+    meta = cache["meta"]
+    if meta["backbone"] != backbone_name:
+        raise InputError(f"novel pairs: the view cache {cache_dir} is of backbone {meta['backbone']}, not {backbone_name}")
+    out = Path(out)
+    params = {"version": CACHE_VERSION, "backbone": backbone_name, "n_store": int(meta["n_store"]),
+              "image_size": int(meta["image_size"]), "seed": int(meta["seed"]),
+              "novel_pairs": {**dataclasses.asdict(config), "bin_weights": list(config.bin_weights),
+                              "source": str(cache_dir)}}  # fmt: skip
+    _cache_meta(out, params)
+    pairs = draw_pairs(cache, config.pairs, config.bin_weights, config.seed)
+    n_files = math.ceil(len(pairs) / config.per_file)
+    todo = [k for k in range(n_files) if not (out / f"shard-{k:06d}.pt").is_file()]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(pairs), initial=(n_files - len(todo)) * config.per_file, desc="novel pairs", unit="pair")
+    n_store, image_size, seed = int(meta["n_store"]), int(meta["image_size"]), int(meta["seed"])
+    rendered = 0
+    for k in todo:
+        chunk = pairs[k * config.per_file : (k + 1) * config.per_file]
+        views = cache_shard_views(cache, sorted({int(v) for v in chunk[:, :2].ravel()}), shards)
+        pix = {v: view_sample(views[v], str(cache["name"][v]), n_store, seed)[1] for v in views}
+        own: dict[int, torch.Tensor] = {}
+        clouds: dict[int, tuple] = {}
+        rec: dict[str, list] = {"points": [], "valid": [], "feats": [], "pose": [], "obj_id": [], "name": []}
+        for j, (q, r, _) in enumerate(chunk.tolist()):
+            i = k * config.per_file + j
+            rng = np.random.default_rng([config.seed, i])
+            fq, fr, did = _pair_views(backbone, cache, views, q, r, rng, config, image_size, own, pix, clouds)
+            rendered += int(did)
+            for v, f, tag in ((q, fq, "query"), (r, fr, "reference")):
+                rec["points"].append(cache["points"][v])
+                rec["valid"].append(cache["valid"][v])
+                rec["feats"].append(f.to(torch.float16))
+                rec["pose"].append(cache["pose"][v].double())
+                rec["obj_id"].append(i)
+                rec["name"].append(f"pair{i:06d}:{tag}:{cache['name'][v]}")
+            if bar is not None:
+                bar.update(1)
+        obj = {key: torch.stack(val) for key, val in rec.items() if key not in ("obj_id", "name")}
+        obj["obj_id"] = torch.tensor(rec["obj_id"], dtype=torch.int64)
+        obj["name"] = rec["name"]
+        buf = io.BytesIO()
+        torch.save(obj, buf)
+        atomic_write_bytes(buf.getvalue(), out / f"shard-{k:06d}.pt")
+    if bar is not None:
+        bar.close()
+    summary = {"pairs": int(len(pairs)), "files": n_files, "written_now": len(todo),
+               "rendered_now": rendered, "bins": np.bincount(pairs[:, 2], minlength=5).tolist()}  # fmt: skip
+    (out / "pairs_summary.json").write_text(json.dumps(summary, indent=1))
+    return out

@@ -19,9 +19,12 @@ data:
   val: [data/wide/val/pairs_xfeat_mnv2+novel]
   cache:
     bin_weights: [1.0, 1.0, 1.0, 1.0, 1.0]   # each pair is an object of its own: the pair list sets the bins
+export:
+  # the network reads the novel views' inputs: PoseEstimator.from_pretrained(<this checkpoint>) renders them
+  inference: {n_fine: 1024, n_coarse: 256, novel_views: true}
 train:
   init_from: cog_default
-  max_steps: 3000
+  max_steps: 2000
   lr: 1.0e-4
   warmup_steps: 50
   ckpt_every: 100

@@ -409,6 +409,17 @@ def test_export_inference_sampling_is_the_estimators_default(tiny_shards, tmp_pa
             check_inference(bad)
     with pytest.raises(InputError, match="unknown key"):
         export_for_inference(run, tmp_path / "bad.pt", inference={"n_points": 5})
+    # the novel views option is a choice, not a count: a checkpoint may name it, the estimator then uses it
+    from cogpose.inference.checkpoint import checkpoint_sampling
+
+    assert check_inference({"novel_views": True, "n_fine": 96}) == {"novel_views": True, "n_fine": 96}
+    assert check_inference({"novel_views": "refine"}) == {"novel_views": "refine"}
+    for bad in (1, "yes", None):
+        with pytest.raises(InputError, match="novel_views: expected one of"):
+            check_inference({"novel_views": bad})
+    assert checkpoint_sampling({"inference": {"novel_views": "refine", "n_fine": 96}}) == {"n_fine": 96,
+                                                                                           "novel_views": "refine"}
+    assert checkpoint_sampling({"inference": {"novel_views": 1}, "novel_views": True}) == {}
 
 
 def test_trainable_prefixes_freeze_the_rest(tiny_shards, tmp_path):

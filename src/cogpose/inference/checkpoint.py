@@ -53,7 +53,9 @@ CHECKPOINT_FORMAT = "cogpose-checkpoint"
 CHECKPOINT_FORMAT_VERSION = 1
 #: the estimator's sampling options a checkpoint records (training: ``meta[key]``; inference: ``meta["inference"]``);
 #: ``inplane``: the in-plane rotation search's angles (a network trained on searched queries should use it)
-SAMPLING_KEYS = ("n_fine", "n_coarse", "image_size", "inplane")
+SAMPLING_KEYS = ("n_fine", "n_coarse", "image_size", "inplane", "novel_views")
+#: the estimator options of :data:`SAMPLING_KEYS` that are not counts, with the values a checkpoint may name
+CHOICE_KEYS: dict[str, tuple[Any, ...]] = {"novel_views": (True, False, "refine")}
 
 
 def _named_checkpoints() -> dict[str, Path]:
@@ -186,15 +188,23 @@ def read_checkpoint_info(path: str | Path) -> dict:
     }
 
 
-def checkpoint_sampling(meta: Mapping[str, Any] | None) -> dict[str, int]:
+def is_choice(key: str, value: Any) -> bool:
+    """Whether ``value`` is one of :data:`CHOICE_KEYS` ``[key]`` (booleans by identity: 1 is not True)."""
+    return any(value is c if isinstance(c, bool) else value == c for c in CHOICE_KEYS.get(key, ()))
+
+
+def checkpoint_sampling(meta: Mapping[str, Any] | None) -> dict[str, Any]:
     """The sampling an estimator uses by default for a checkpoint's ``meta``: its own inference sampling
     (``meta["inference"]``, written from the training config's ``export.inference``) where it names one, else the
     sampling it was trained with (``meta["n_fine"]`` ...); keys it names neither way are left out."""
     meta = meta or {}
     inference = meta.get("inference") if isinstance(meta.get("inference"), Mapping) else {}
-    out: dict[str, int] = {}
+    out: dict[str, Any] = {}
     for key in SAMPLING_KEYS:
-        if isinstance(inference.get(key), int):
+        if key in CHOICE_KEYS:  # e.g. novel_views: from the inference meta only
+            if key in inference and is_choice(key, inference[key]):
+                out[key] = inference[key]
+        elif isinstance(inference.get(key), int):
             out[key] = int(inference[key])
         elif isinstance(meta.get(key), int):
             out[key] = int(meta[key])

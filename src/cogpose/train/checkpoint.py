@@ -148,14 +148,20 @@ def find_resume_checkpoint(ckpt_dir: str | Path) -> Path | None:
     return None
 
 
-def check_inference(inference: Mapping[str, Any] | None) -> dict[str, int]:
-    """``{n_fine, n_coarse, image_size}`` (any subset) as positive ints; InputError naming a bad entry."""
-    from cogpose.inference.checkpoint import SAMPLING_KEYS
+def check_inference(inference: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``{n_fine, n_coarse, image_size, inplane}`` (any subset) as positive ints and ``novel_views`` as one of
+    its values (true, false, "refine"); InputError naming a bad entry."""
+    from cogpose.inference.checkpoint import CHOICE_KEYS, SAMPLING_KEYS, is_choice
 
-    out: dict[str, int] = {}
+    out: dict[str, Any] = {}
     for k, v in dict(inference or {}).items():
         if k not in SAMPLING_KEYS:
             raise InputError(f"export.inference: unknown key '{k}' (known: {', '.join(SAMPLING_KEYS)})")
+        if k in CHOICE_KEYS:
+            if not is_choice(k, v):
+                raise InputError(f"export.inference.{k}: expected one of {list(CHOICE_KEYS[k])}, got {v!r}")
+            out[k] = v
+            continue
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise InputError(f"export.inference.{k}: expected a positive integer, got {v!r}")
         out[k] = int(v)

@@ -17,7 +17,9 @@
 #                    --workers 2, 3 minutes of caching)
 # and the per-view caches of points + frozen backbone features beside them (cogpose cache-views; ~5 minutes,
 # 1.5 GB for train). ROLLED=1 adds the caches of the crops turned by 90 / 180 / 270 deg that the in-plane rotation
-# search trains on (configs/train_cpu_wide_inplane.yaml; ~4 minutes and 1.5 GB each for train).
+# search trains on (configs/train_cpu_wide_inplane.yaml; ~4 minutes and 1.5 GB each for train). NOVEL=1 adds the
+# pair caches of the novel views' inputs (data/wide/{val,train}/pairs_xfeat_mnv2+novel, 400 / 4000 pairs:
+# configs/train_cpu_novel.yaml; ~20 minutes and 3.5 GB for train).
 # Every step skips what is already there, so an interrupted run just continues.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,6 +32,10 @@ $PY -m cogpose synth --meshes $M --split train --out data/wide/train --num-image
 $PY -m cogpose cache-views data/wide/val data/wide/train
 if [ "${ROLLED:-0}" = 1 ]; then
     for d in 90 180 270; do $PY -m cogpose cache-views data/wide/val data/wide/train --roll $d; done
+fi
+if [ "${NOVEL:-0}" = 1 ]; then
+    $PY -m cogpose cache-views data/wide/val --novel-pairs 400
+    $PY -m cogpose cache-views data/wide/train --novel-pairs 4000
 fi
 if [ "${TRAIN2:-0}" = 1 ]; then
     $PY -m cogpose synth --meshes $M --split train --out data/wide/train2 --num-images 1376 --views-per-object 16 \

@@ -569,6 +569,10 @@ def test_historical_checkpoints_load_by_name_from_a_checkout():
         path = resolve_checkpoint(name)
         assert path == CHECKOUT_CHECKPOINTS / f"{name}.pt"
         assert load_checkpoint(path)["backbone"] == "xfeat_mnv2"
+    # the network trained on the novel views' inputs runs with them by default
+    est = PoseEstimator.from_pretrained("cog_novel")
+    assert est.novel is not None and not est.novel.refine and (est.n_fine, est.n_coarse) == (1024, 256)
+    assert PoseEstimator.from_pretrained("cog_novel", novel_views=False).novel is None
 
 
 def test_alternatives_are_distinct_poses_best_first(views):

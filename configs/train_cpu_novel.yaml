@@ -30,3 +30,11 @@ train:
   ckpt_every: 100
   keep_last: 2
   val_every: 500
+#
+# Measured (2026-12-25): 2000 steps in 35 minutes on one thread beside other jobs, exported as
+# checkpoints/cog_novel.pt (resumable state state/cpu_novel/last.pt). Training rotation error of the network alone
+# 53.0 -> 46.5 deg, plan inlier ratio 0.52 -> 0.57 (per 400 steps); validation (200 of the val pairs, network alone)
+# median 26.0 / 24.6 / 24.0 / 23.3 deg at steps 500-2000. Yardstick wide bins, five draws pooled (372 pairs, with the
+# search's own renderings): the network alone 171 vs 165 under 10 deg for the shipped network given the same inputs
+# (p 0.39), the default pipeline 252 vs 258 (p 0.38); ycbv_real cross-scene 14 vs 22 of 40 under 15 deg. Not kept
+# (docs/FEATURES.md, "A network trained on these inputs").

@@ -557,3 +557,35 @@ def test_novel_pair_cache_renders_the_reference_resumes_and_trains(shards, cache
         build_novel_pair_cache(cache, shards, out, xfeat, config=NovelPairConfig(pairs=6, per_file=4), progress=False)
     # the trainer reads the folder as a training source
     assert train(_tiny_run_config(out, tmp_path / "run", pairs=4, val_pairs=2, steps=2), tmp_path / "run")["step"] == 2
+
+
+def test_novel_pairs_of_the_search_share_their_reference_and_give_what_the_estimator_gives(shards, cache, xfeat,
+                                                                                           tmp_path):
+    """``mode="search"``: pairs in groups of one reference; its features are the candidate the search picks."""
+    from cogpose.data.view_cache import cache_shard_views, load_view_cache, view_sample
+    from cogpose.features.novel_view import NovelViewSearch
+    from cogpose.train.novel_pairs import NovelPairConfig, build_novel_pair_cache, draw_grouped_pairs
+
+    base = load_view_cache(cache)
+    grouped = draw_grouped_pairs(base, 7, 3, (1, 1, 1, 1, 1), seed=2)
+    assert grouped.shape == (7, 3) and len(set(grouped[:3, 1])) == 1 and len(set(grouped[3:6, 1])) == 1
+    obj = base["obj_id"].numpy()
+    assert all(obj[q] == obj[r] and q != r for q, r, _ in grouped)
+    out = tmp_path / "search"
+    conf = NovelPairConfig(pairs=4, per_file=3, mode="search", per_reference=2)  # files of 4 pairs: whole groups
+    build_novel_pair_cache(cache, shards, out, xfeat, config=conf, progress=False)
+    assert len(list(out.glob("shard-*.pt"))) == 1
+    data = load_view_cache(out)
+    names = [n.split(":", 2)[2] for n in data["name"]]
+    assert names[1] == names[3] and data["name"][1].split(":")[1] == "reference"
+    index = {n: i for i, n in enumerate(base["name"])}
+    q, r = index[names[0]], index[names[1]]
+    views = cache_shard_views(base, [q, r], shards)
+    search = NovelViewSearch(image_size=112)
+    nv = search.describe_reference(xfeat, views[r], base["points"][r].float(), view_sample(views[r], names[1], 256, 0)[1],
+                                   base["valid"][r].bool())  # fmt: skip
+    fq = search.describe_query(xfeat, views[q], view_sample(views[q], names[0], 256, 0)[1])
+    vq = base["valid"][q].bool()
+    k, _ = search.choose(fq[vq], base["points"][q][vq].float(), nv, base["points"][r].float())
+    assert torch.allclose(data["feats"][1].float(), search.pick(nv, k), atol=2e-2)
+    assert torch.allclose(data["feats"][0].float(), fq, atol=2e-2)

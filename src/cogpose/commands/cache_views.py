@@ -29,13 +29,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "cogpose.train.novel_pairs); needs SHARDS/cache_<backbone>/ first")
     parser.add_argument("--jitter", type=float, default=30.0, metavar="DEG",
                         help="with --novel-pairs: the rendering's viewpoint is off the GT one by up to DEG (default 30)")
+    parser.add_argument("--novel-mode", choices=["jitter", "search"], default="jitter",
+                        help="with --novel-pairs: the reference rendered near the GT viewpoint (jitter, default, "
+                             "~0.2 s per pair) or at the candidate the estimator's search picks (search: ~3 s per "
+                             "reference, --per-reference queries each); writes pairs_<backbone>+novel-search/")
+    parser.add_argument("--per-reference", type=int, default=4, metavar="K",
+                        help="with --novel-mode search: queries per reference (default 4)")
     parser.add_argument("--seed", type=int, default=0, help="with --novel-pairs: the pair list and jitters")
     parser.add_argument("--no-progress", action="store_true")
 
 
-def novel_pairs_dir(shards: str, backbone: str) -> str:
+def novel_pairs_dir(shards: str, backbone: str, mode: str = "jitter") -> str:
     """Where ``--novel-pairs`` writes the pair cache of a shard folder (a training source: ``data.train``)."""
-    return f"{str(shards).rstrip('/')}/pairs_{backbone}+novel"
+    return f"{str(shards).rstrip('/')}/pairs_{backbone}+novel" + ("" if mode == "jitter" else f"-{mode}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -65,10 +71,12 @@ def run(args: argparse.Namespace) -> int:
 
         if args.roll or args.point_descriptor:
             raise SystemExit("cache-views: --novel-pairs goes with neither --roll nor --point-descriptor")
-        config = NovelPairConfig(pairs=args.novel_pairs, jitter_deg=args.jitter, seed=args.seed)
+        config = NovelPairConfig(pairs=args.novel_pairs, jitter_deg=args.jitter, seed=args.seed, mode=args.novel_mode,
+                                 per_reference=args.per_reference)  # fmt: skip
         for shards in args.shards:
-            out = build_novel_pair_cache(cache_dir_for(shards, name), shards, novel_pairs_dir(shards, name), backbone,
-                                         name, config, progress=not args.no_progress)  # fmt: skip
+            out = build_novel_pair_cache(cache_dir_for(shards, name), shards,
+                                         novel_pairs_dir(shards, name, args.novel_mode), backbone, name, config,
+                                         progress=not args.no_progress)  # fmt: skip
             print(json.dumps({"shards": shards, "pairs": str(out), "files": sum(1 for _ in Path(out).glob("shard-*.pt"))}))
         return 0
     for shards in args.shards:

@@ -15,6 +15,11 @@ centroid by a random rotation of up to ``jitter_deg`` (uniform angle, random axi
 the pairs keeps the reference's own masked features (the search's candidate 0). Points the rendering does not see
 keep the reference's own features, as :meth:`NovelViewSearch.pick` does. ~0.1 s per pair on one CPU thread.
 
+``mode="search"`` instead gives the network exactly what the estimator gives it: each reference's 68 candidate
+renderings (:meth:`NovelViewSearch.describe_reference`) and per query the one :meth:`NovelViewSearch.choose` picks.
+It costs ~3 s per reference, so the pairs come in groups of ``per_reference`` queries of one reference
+(:func:`draw_grouped_pairs`).
+
 The trainer draws either view of a pair as the query (the cached sampler flips pairs at random): half the samples
 have the rendered view as the query. Left so on purpose: both are views of one surface described from nearby
 viewpoints, the GT pose is exact either way, and the sampler stays the one every recipe uses.
@@ -38,7 +43,7 @@ import torch
 
 from cogpose.errors import InputError
 
-__all__ = ["NovelPairConfig", "draw_pairs", "build_novel_pair_cache"]
+__all__ = ["NovelPairConfig", "draw_pairs", "draw_grouped_pairs", "build_novel_pair_cache"]
 
 
 @dataclass(frozen=True)
@@ -51,8 +56,12 @@ class NovelPairConfig:
             default weights the widest bin 1.5 as the shipped recipe (configs/train_cpu_wide_full.yaml) does.
         jitter_deg: the rendering's viewpoint is the GT one turned by up to this angle (deg) about a random axis.
         own_share: share of the pairs whose reference keeps its own features (no rendering).
-        per_file: pairs per output file (the unit of resumption).
+        per_file: pairs per output file (the unit of resumption; with ``mode="search"`` rounded up to whole
+            groups of ``per_reference``).
         seed: the pair list, the jitters and the choice of ``own_share`` pairs.
+        mode: ``"jitter"`` (the rendering near the GT viewpoint, above) or ``"search"`` (the estimator's own choice
+            among the reference's candidate renderings; ``jitter_deg`` and ``own_share`` unused).
+        per_reference: with ``mode="search"``, the queries drawn per reference (its renderings serve them all).
     """
 
     pairs: int = 2400
@@ -61,8 +70,14 @@ class NovelPairConfig:
     own_share: float = 0.1
     per_file: int = 200
     seed: int = 0
+    mode: str = "jitter"
+    per_reference: int = 4
 
     def __post_init__(self) -> None:
+        if self.mode not in ("jitter", "search"):
+            raise InputError(f"novel pairs: mode must be 'jitter' or 'search', got {self.mode!r}")
+        if self.per_reference < 1:
+            raise InputError(f"novel pairs: per_reference must be >= 1, got {self.per_reference}")
         if self.pairs < 1 or self.per_file < 1:
             raise InputError(f"novel pairs: pairs and per_file must be >= 1, got {self.pairs} / {self.per_file}")
         if not 0.0 <= self.own_share <= 1.0:
@@ -108,6 +123,44 @@ def draw_pairs(cache: dict, n: int, bin_weights: Sequence[float], seed: int) -> 
     return out[np.argsort(out[:, 1], kind="stable")]
 
 
+def draw_grouped_pairs(cache: dict, n: int, per_reference: int, bin_weights: Sequence[float], seed: int) -> np.ndarray:
+    """``n`` pairs ``[n, 3]`` (query view, reference view, bin) in groups of ``per_reference`` that share their
+    reference: a reference drawn uniformly among the views with a partner, then each query's bin by
+    ``bin_weights`` among the bins where it has partners and the query uniformly in it (repeats allowed)."""
+    from cogpose.data.view_cache import ROTATION_BINS
+    from cogpose.geometry.transforms import rotation_angle_deg
+
+    if len(bin_weights) != len(ROTATION_BINS):
+        raise InputError(f"novel pairs: bin_weights needs {len(ROTATION_BINS)} weights, got {len(bin_weights)}")
+    R = cache["pose"][:, :3, :3].double().numpy()
+    obj = cache["obj_id"].numpy()
+    ok = (cache["valid"].sum(1) >= 32).numpy()
+    partners: dict[int, list[np.ndarray]] = {}  # view -> per bin, its partner views
+    for o in np.unique(obj):
+        idx = np.nonzero((obj == o) & ok)[0]
+        if len(idx) < 2:
+            continue
+        ang = np.asarray(rotation_angle_deg(np.einsum("aik,bjk->abij", R[idx], R[idx])))
+        for a, v in enumerate(idx):
+            other = np.arange(len(idx)) != a
+            partners[int(v)] = [idx[other & (ang[a] >= lo) & (ang[a] < hi)] for lo, hi in ROTATION_BINS]
+    refs = sorted(partners)
+    if not refs:
+        raise InputError("novel pairs: the cache has no two views of one object")
+    rng = np.random.default_rng(int(seed))
+    w0 = np.asarray(bin_weights, dtype=np.float64)
+    out = []
+    while len(out) < n:
+        r = refs[int(rng.integers(len(refs)))]
+        w = w0 * np.array([len(p) > 0 for p in partners[r]])
+        if w.sum() <= 0:
+            continue
+        for _ in range(min(per_reference, n - len(out))):
+            k = int(rng.choice(len(w), p=w / w.sum()))
+            out.append((int(partners[r][k][int(rng.integers(len(partners[r][k])))]), r, k))
+    return np.asarray(out, dtype=np.int64).reshape(-1, 3)
+
+
 def _random_rotation(rng: np.random.Generator, max_deg: float) -> torch.Tensor:
     """A rotation ``[3, 3]`` float64 by a uniform angle in ``[0, max_deg]`` about a uniformly random axis."""
     from cogpose.geometry.transforms import axis_angle_to_matrix
@@ -115,6 +168,22 @@ def _random_rotation(rng: np.random.Generator, max_deg: float) -> torch.Tensor:
     axis = rng.normal(size=3)
     axis /= max(np.linalg.norm(axis), 1e-12)
     return axis_angle_to_matrix(torch.from_numpy(axis * math.radians(float(rng.uniform(0.0, max_deg)))))
+
+
+def _search_views(backbone: torch.nn.Module, cache: dict, views: dict[int, Any], q: int, r: int,
+                  search: Any, own: dict[int, torch.Tensor], pix: dict[int, np.ndarray],
+                  candidates: dict[int, Any]) -> tuple:
+    """``mode="search"``: the query's masked features and the reference's at the candidate the search picks
+    ``([n_store, D], [n_store, D], not the reference itself)``."""
+    if q not in own:
+        own[q] = search.describe_query(backbone, views[q], pix[q])
+    P, val = cache["points"][r].float(), cache["valid"][r].bool()
+    if r not in candidates:
+        candidates.clear()  # the pairs come grouped by reference: one reference's renderings at a time
+        candidates[r] = search.describe_reference(backbone, views[r], P, pix[r], val)
+    vq = cache["valid"][q].bool()
+    k, _ = search.choose(own[q][vq], cache["points"][q][vq].float(), candidates[r], P)
+    return own[q], search.pick(candidates[r], k), k != 0
 
 
 def _pair_views(backbone: torch.nn.Module, cache: dict, views: dict[int, Any], q: int, r: int,
@@ -153,6 +222,7 @@ def build_novel_pair_cache(cache_dir: str | Path, shards: str | Path, out: str |
     (see the module docstring); returns ``out``. Existing files of an earlier run with the same parameters are
     kept (resume); other parameters are an error."""
     from cogpose.data.view_cache import CACHE_VERSION, _cache_meta, cache_shard_views, load_view_cache, view_sample
+    from cogpose.features.novel_view import NovelViewSearch
     from cogpose.io import atomic_write_bytes
 
     config = config or NovelPairConfig()
@@ -166,27 +236,38 @@ def build_novel_pair_cache(cache_dir: str | Path, shards: str | Path, out: str |
               "novel_pairs": {**dataclasses.asdict(config), "bin_weights": list(config.bin_weights),
                               "source": str(cache_dir)}}  # fmt: skip
     _cache_meta(out, params)
-    pairs = draw_pairs(cache, config.pairs, config.bin_weights, config.seed)
-    n_files = math.ceil(len(pairs) / config.per_file)
+    per_file = config.per_file
+    if config.mode == "search":
+        pairs = draw_grouped_pairs(cache, config.pairs, config.per_reference, config.bin_weights, config.seed)
+        per_file = math.ceil(per_file / config.per_reference) * config.per_reference  # whole groups per file
+    else:
+        pairs = draw_pairs(cache, config.pairs, config.bin_weights, config.seed)
+    n_files = math.ceil(len(pairs) / per_file)
     todo = [k for k in range(n_files) if not (out / f"shard-{k:06d}.pt").is_file()]
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(pairs), initial=(n_files - len(todo)) * config.per_file, desc="novel pairs", unit="pair")
+        done = sum(len(pairs[k * per_file : (k + 1) * per_file]) for k in range(n_files) if k not in todo)
+        bar = tqdm(total=len(pairs), initial=done, desc="novel pairs", unit="pair")
     n_store, image_size, seed = int(meta["n_store"]), int(meta["image_size"]), int(meta["seed"])
     rendered = 0
+    search = NovelViewSearch(image_size=image_size)
     for k in todo:
-        chunk = pairs[k * config.per_file : (k + 1) * config.per_file]
+        chunk = pairs[k * per_file : (k + 1) * per_file]
         views = cache_shard_views(cache, sorted({int(v) for v in chunk[:, :2].ravel()}), shards)
         pix = {v: view_sample(views[v], str(cache["name"][v]), n_store, seed)[1] for v in views}
         own: dict[int, torch.Tensor] = {}
         clouds: dict[int, tuple] = {}
+        candidates: dict[int, Any] = {}
         rec: dict[str, list] = {"points": [], "valid": [], "feats": [], "pose": [], "obj_id": [], "name": []}
         for j, (q, r, _) in enumerate(chunk.tolist()):
-            i = k * config.per_file + j
-            rng = np.random.default_rng([config.seed, i])
-            fq, fr, did = _pair_views(backbone, cache, views, q, r, rng, config, image_size, own, pix, clouds)
+            i = k * per_file + j
+            if config.mode == "search":
+                fq, fr, did = _search_views(backbone, cache, views, q, r, search, own, pix, candidates)
+            else:
+                rng = np.random.default_rng([config.seed, i])
+                fq, fr, did = _pair_views(backbone, cache, views, q, r, rng, config, image_size, own, pix, clouds)
             rendered += int(did)
             for v, f, tag in ((q, fq, "query"), (r, fr, "reference")):
                 rec["points"].append(cache["points"][v])

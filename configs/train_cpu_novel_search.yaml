@@ -14,3 +14,9 @@ data:
 train:
   max_steps: 1000
   val_every: 500
+#
+# Measured (2026-12-25): 1000 steps in 15 minutes on one thread, exported as checkpoints/cog_novel_search.pt. Flat:
+# the training rotation error of the network alone 89.0 -> 88.0 deg, plan inlier ratio 0.45 -> 0.46 (per 250 steps;
+# the pairs include the search's wrong choices: 87 % of the references described at a rendering, not at
+# themselves). Yardstick wide bins: the network alone 135 vs 134 of 303 pairs under 10 deg for the
+# shipped network given the same inputs (seeds 0-3, p 1.0; docs/FEATURES.md). Not kept.

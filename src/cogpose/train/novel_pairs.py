@@ -187,18 +187,16 @@ def _search_views(backbone: torch.nn.Module, cache: dict, views: dict[int, Any],
 
 
 def _pair_views(backbone: torch.nn.Module, cache: dict, views: dict[int, Any], q: int, r: int,
-                rng: np.random.Generator, config: NovelPairConfig, image_size: int,
+                rng: np.random.Generator, config: NovelPairConfig, search: Any,
                 own: dict[int, torch.Tensor], pix: dict[int, np.ndarray], clouds: dict[int, tuple]) -> tuple:
     """The query's masked features and the reference's rendered ones ``([n_store, D], [n_store, D], rendered)``."""
-    from cogpose.features.novel_view import NovelViewSearch, masked_crop_features
     from cogpose.geometry.transforms import make_transform
 
     for v in (q, r):
         if v not in own:
-            own[v] = masked_crop_features(backbone, views[v].rgb, views[v].mask, pix[v], image_size)[0]
+            own[v] = search.describe_query(backbone, views[v], pix[v])  # the view masked, as the estimator's query
     if rng.random() < config.own_share:
         return own[q], own[r], False
-    search = NovelViewSearch(image_size=image_size)
     if r not in clouds:
         clouds[r] = search.cloud(views[r])
     P, val = cache["points"][r].double(), cache["valid"][r].bool()
@@ -267,7 +265,7 @@ def build_novel_pair_cache(cache_dir: str | Path, shards: str | Path, out: str |
                 fq, fr, did = _search_views(backbone, cache, views, q, r, search, own, pix, candidates)
             else:
                 rng = np.random.default_rng([config.seed, i])
-                fq, fr, did = _pair_views(backbone, cache, views, q, r, rng, config, image_size, own, pix, clouds)
+                fq, fr, did = _pair_views(backbone, cache, views, q, r, rng, config, search, own, pix, clouds)
             rendered += int(did)
             for v, f, tag in ((q, fq, "query"), (r, fr, "reference")):
                 rec["points"].append(cache["points"][v])

@@ -75,6 +75,8 @@ def build(spec: str):
     for k, _, v in (o.partition("=") for o in opts.split("+") if o):
         if k.startswith("post."):  # estimator post-processing switches, e.g. post.polish=false
             kwargs.setdefault("post", {})[k[5:]] = _value(v)
+        elif k.startswith("novel."):  # novel-view options (NovelViewSearch), e.g. novel.rerender=1
+            kwargs["novel_views"] = {**(kwargs.get("novel_views") or {}), k[6:]: _value(v)}
         else:
             kwargs[k] = _value(v)
     if ckpt:

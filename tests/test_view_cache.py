@@ -589,3 +589,16 @@ def test_novel_pairs_of_the_search_share_their_reference_and_give_what_the_estim
     k, _ = search.choose(fq[vq], base["points"][q][vq].float(), nv, base["points"][r].float())
     assert torch.allclose(data["feats"][1].float(), search.pick(nv, k), atol=2e-2)
     assert torch.allclose(data["feats"][0].float(), fq, atol=2e-2)
+
+
+def test_object_views_and_view_pair_angles():
+    from cogpose.data.view_cache import object_views, view_pair_angles
+    from cogpose.geometry.transforms import axis_angle_to_matrix
+
+    obj = np.array([3, 3, 5, 7, 7, 7])
+    usable = np.array([True, True, True, True, False, True])
+    assert [(o, idx.tolist()) for o, idx in object_views(obj, usable)] == [(3, [0, 1]), (7, [3, 5])]  # 5: one view
+    R = torch.stack([axis_angle_to_matrix(torch.tensor([0.0, 0.0, math.radians(a)], dtype=torch.float64))
+                     for a in (0.0, 30.0, 100.0)]).numpy()  # fmt: skip
+    ang = view_pair_angles(R)
+    np.testing.assert_allclose(ang, [[0, 30, 100], [30, 0, 70], [100, 70, 0]], atol=1e-4)

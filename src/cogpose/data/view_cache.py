@@ -36,7 +36,7 @@ from cogpose.errors import InputError
 from cogpose.geometry.transforms import invert, rotation_angle_deg
 
 __all__ = ["CACHE_VERSION", "ROTATION_BINS", "build_view_cache", "load_view_cache", "view_records", "view_crop", "view_sample",
-           "cache_shard_views", "CachedPairDataset", "cache_dir_for", "rolled_name"]
+           "cache_shard_views", "CachedPairDataset", "cache_dir_for", "rolled_name", "object_views", "view_pair_angles"]
 
 CACHE_VERSION = 1
 #: GT relative rotation bins (deg, [lo, hi)) of the pair sampler; the wide-baseline yardstick uses the same ones
@@ -356,6 +356,21 @@ def _load_targets(targets: Any, data: dict) -> dict[tuple[int, int], torch.Tenso
     return out
 
 
+def object_views(obj: np.ndarray, usable: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+    """``(object id, its usable view indices)`` for every object of ``obj [V]`` (a cache's ``obj_id``) with at least
+    two views where ``usable [V]`` is True: the objects a pair sampler can draw from."""
+    for o in np.unique(obj):
+        idx = np.nonzero((obj == o) & usable)[0]
+        if len(idx) >= 2:
+            yield int(o), idx
+
+
+def view_pair_angles(R: np.ndarray) -> np.ndarray:
+    """The GT relative rotation (deg) ``[n, n]`` of every two views whose model -> camera rotations are
+    ``R [n, 3, 3]``: the angle of ``R_a R_b^T``, what :data:`ROTATION_BINS` bin."""
+    return np.asarray(rotation_angle_deg(np.einsum("aik,bjk->abij", R, R)))
+
+
 def _by_bin(pairs: np.ndarray, angles: np.ndarray) -> list[np.ndarray]:
     """``pairs [P, 2]`` split by the :data:`ROTATION_BINS` of their rotation ``angles [P]`` (deg), order kept."""
     return [pairs[(angles >= lo) & (angles < hi)] for lo, hi in ROTATION_BINS]
@@ -467,10 +482,7 @@ class CachedPairDataset(IterableDataset):
                 for o in np.unique(obj[tp[:, 0]]):
                     m = obj[tp[:, 0]] == o
                     self.by_obj_bin[int(o)] = _by_bin(tp[m], tang[m])
-        for o in np.unique(obj) if self.targets is None else []:
-            idx = np.nonzero((obj == o) & ok)[0]
-            if len(idx) < 2:
-                continue
+        for o, idx in object_views(obj, ok) if self.targets is None else []:
             a, b = np.triu_indices(len(idx), 1)
             if self.ignore_poses:  # one list of all pairs, in the first bin (always allowed by draw)
                 if self.max_index_gap:  # positions among all the object's views (dropped views keep theirs)
@@ -478,11 +490,9 @@ class CachedPairDataset(IterableDataset):
                     keep = pos[b] - pos[a] <= self.max_index_gap
                     a, b = a[keep], b[keep]
                 pairs = np.stack([idx[a], idx[b]], 1)
-                self.by_obj_bin[int(o)] = [pairs] + [pairs[:0]] * (len(ROTATION_BINS) - 1)
+                self.by_obj_bin[o] = [pairs] + [pairs[:0]] * (len(ROTATION_BINS) - 1)
                 continue
-            Ro = R[idx]
-            ang = rotation_angle_deg(np.einsum("aik,bjk->abij", Ro, Ro))  # angle of R_a R_b^T
-            self.by_obj_bin[int(o)] = _by_bin(np.stack([idx[a], idx[b]], 1), ang[a, b])
+            self.by_obj_bin[o] = _by_bin(np.stack([idx[a], idx[b]], 1), view_pair_angles(R[idx])[a, b])
         if not self.by_obj_bin:
             raise InputError("view cache: no object has two usable views")
         self.objects = sorted(self.by_obj_bin)

@@ -91,21 +91,15 @@ def draw_pairs(cache: dict, n: int, bin_weights: Sequence[float], seed: int) -> 
     (:func:`cogpose.data.view_cache.load_view_cache`), the bins drawn with ``bin_weights`` (bins without pairs are
     left out), each pair uniformly among the bin's; sorted by reference view (a file's references are rendered
     from few views)."""
-    from cogpose.data.view_cache import ROTATION_BINS
-    from cogpose.geometry.transforms import rotation_angle_deg
+    from cogpose.data.view_cache import ROTATION_BINS, object_views, view_pair_angles
 
     if len(bin_weights) != len(ROTATION_BINS):
         raise InputError(f"novel pairs: bin_weights needs {len(ROTATION_BINS)} weights, got {len(bin_weights)}")
     R = cache["pose"][:, :3, :3].double().numpy()
-    obj = cache["obj_id"].numpy()
-    ok = (cache["valid"].sum(1) >= 32).numpy()
     per_bin: list[list[np.ndarray]] = [[] for _ in ROTATION_BINS]
-    for o in np.unique(obj):
-        idx = np.nonzero((obj == o) & ok)[0]
-        if len(idx) < 2:
-            continue
+    for _, idx in object_views(cache["obj_id"].numpy(), (cache["valid"].sum(1) >= 32).numpy()):
         a, b = np.triu_indices(len(idx), 1)
-        ang = np.asarray(rotation_angle_deg(np.einsum("aik,bjk->abij", R[idx], R[idx])))[a, b]
+        ang = view_pair_angles(R[idx])[a, b]
         for k, (lo, hi) in enumerate(ROTATION_BINS):
             m = (ang >= lo) & (ang < hi)
             if m.any():
@@ -127,20 +121,14 @@ def draw_grouped_pairs(cache: dict, n: int, per_reference: int, bin_weights: Seq
     """``n`` pairs ``[n, 3]`` (query view, reference view, bin) in groups of ``per_reference`` that share their
     reference: a reference drawn uniformly among the views with a partner, then each query's bin by
     ``bin_weights`` among the bins where it has partners and the query uniformly in it (repeats allowed)."""
-    from cogpose.data.view_cache import ROTATION_BINS
-    from cogpose.geometry.transforms import rotation_angle_deg
+    from cogpose.data.view_cache import ROTATION_BINS, object_views, view_pair_angles
 
     if len(bin_weights) != len(ROTATION_BINS):
         raise InputError(f"novel pairs: bin_weights needs {len(ROTATION_BINS)} weights, got {len(bin_weights)}")
     R = cache["pose"][:, :3, :3].double().numpy()
-    obj = cache["obj_id"].numpy()
-    ok = (cache["valid"].sum(1) >= 32).numpy()
     partners: dict[int, list[np.ndarray]] = {}  # view -> per bin, its partner views
-    for o in np.unique(obj):
-        idx = np.nonzero((obj == o) & ok)[0]
-        if len(idx) < 2:
-            continue
-        ang = np.asarray(rotation_angle_deg(np.einsum("aik,bjk->abij", R[idx], R[idx])))
+    for _, idx in object_views(cache["obj_id"].numpy(), (cache["valid"].sum(1) >= 32).numpy()):
+        ang = view_pair_angles(R[idx])
         for a, v in enumerate(idx):
             other = np.arange(len(idx)) != a
             partners[int(v)] = [idx[other & (ang[a] >= lo) & (ang[a] < hi)] for lo, hi in ROTATION_BINS]

@@ -22,7 +22,8 @@ protocol's pairs whose reference is in another scene), pair by pair, with BOP's 
 Writes ``OUT/wide.md`` (the tables), ``OUT/wide.json``, ``OUT/error_vs_rotation.png`` and per-method records
 ``OUT/records/<method>.jsonl``, appended pair by pair: a rerun skips the pairs already recorded (``--fresh``
 starts over). A method spec may carry estimator options: ``cog:pipeline=paper``,
-``cog:post.polish=false+post.verify=false`` (options joined by ``+``; :class:`cogpose.inference.post.PostConfig`)
+``cog:post.polish=false+post.verify=false`` (options joined by ``+``; :class:`cogpose.inference.post.PostConfig`),
+``cog:novel.refine=true`` (the novel views with options of :class:`cogpose.features.novel_view.NovelViewSearch`)
 or ``cog@runs/x.pt`` (checkpoint path).
 """
 

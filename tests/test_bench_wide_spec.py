@@ -1,0 +1,22 @@
+"""benchmarks/bench_wide.py's method specs: ``name[@checkpoint][:key=value+...]`` with ``post.`` and ``novel.``
+options reach the estimator."""
+
+from __future__ import annotations
+
+import runpy
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_wide.py"
+
+
+@pytest.mark.skipif(not SCRIPT.is_file(), reason="benchmarks/ is not part of an installed package")
+def test_a_spec_sets_post_and_novel_view_options():
+    build = runpy.run_path(str(SCRIPT), run_name="bench_wide")["build"]
+    label, est = build("cog_untrained:pipeline=paper+post.tau=0.05+novel.refine=true+novel.prefilter=8")
+    assert label.startswith("cog_untrained:")
+    assert est.pipeline == "paper" and est.post.tau == pytest.approx(0.05)
+    assert est.novel is not None and est.novel.refine and est.novel.prefilter == 8
+    _, plain = build("cog_untrained")
+    assert plain.novel is None

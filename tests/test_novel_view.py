@@ -232,3 +232,139 @@ def test_a_reference_generator_draws_the_reference_alike_for_every_query():
     for k in ("r_points", "r_pix", "r_coarse_idx"):
         assert torch.equal(a[k], b[k]), k
     assert not torch.equal(a["q_points"], b["q_points"])
+
+
+def test_view_index_picks_the_rendering_nearest_each_hypothesis():
+    from cogpose.geometry.transforms import axis_angle_to_matrix
+    from cogpose.matching.hypotheses import view_index
+
+    views = viewpoint_rotations((40.0, 80.0), 8).float()  # reference camera -> rendering
+    # a hypothesis R is query -> reference: the reference camera -> the query's is R^T, so R = view^T is view c
+    for c in (0, 3, 12):
+        wobble = axis_angle_to_matrix(torch.tensor([0.05, -0.04, 0.03]))
+        R = (wobble @ views[c]).T
+        assert int(view_index(R[None], views)[0]) == c
+
+
+def test_each_hypothesis_is_verified_with_the_rendering_nearest_its_viewpoint():
+    """A cloud symmetric under a half turn: geometry cannot tell the turn from the identity, one set of reference
+    features judges the turn wrong; per-rendering features (the reference seen half turned) judge each pose by
+    the rendering at its own viewpoint. With every rendering alike the score is the single set's."""
+    from cogpose.geometry.transforms import axis_angle_to_matrix
+    from cogpose.matching.hypotheses import score_hypotheses
+
+    g = torch.Generator().manual_seed(0)
+    half = torch.rand(50, 3, generator=g) * 40 - 20
+    P = torch.cat([half, half * torch.tensor([-1.0, -1.0, 1.0])])
+    P[:, 2] += 400
+    partner = torch.cat([torch.arange(50, 100), torch.arange(50)])
+    F = torch.nn.functional.normalize(torch.randn(100, 8, generator=g), dim=-1)
+    turn = axis_angle_to_matrix(torch.tensor([0.0, 0.0, math.pi]))
+    R = torch.stack([torch.eye(3), turn])
+    t = torch.stack([torch.zeros(3), (P.mean(0) - turn @ P.mean(0))])
+    c, tau = torch.ones(100), torch.tensor(1.0)
+    plain = score_hypotheses(R, t, P, P, c, c, F, F, tau)
+    assert plain[0] > 0.99 and plain[1] < 0.5
+    view_R = torch.stack([torch.eye(3), turn.T])
+    per_view = score_hypotheses(R, t, P, P, c, c, F, torch.stack([F, F[partner]]), tau, view_R=view_R)
+    assert per_view[0] == pytest.approx(float(plain[0]), abs=1e-6) and per_view[1] > 0.99
+    alike = score_hypotheses(R, t, P, P, c, c, F, torch.stack([F, F]), tau, view_R=view_R)
+    assert torch.allclose(alike, plain, atol=1e-6)
+    with pytest.raises(InputError, match="view_R"):
+        score_hypotheses(R, t, P, P, c, c, F, torch.stack([F, F]), tau)
+
+
+def test_the_verification_reads_every_rendering_with_view_appearance(monkeypatch):
+    """``post.view_appearance``: the estimator hands the verification the reference's features in every rendering;
+    a reference seen from where the query was taken still gives that query's pose."""
+    from cogpose.data.views import RGBDView
+    from cogpose.estimator import PoseEstimator
+    from cogpose.inference import post as post_mod
+    from cogpose.model import COG
+    from tiny_model import TINY
+
+    def rgbd(v: SimpleNamespace) -> RGBDView:
+        return RGBDView(rgb=v.rgb, depth=v.depth.astype(np.float32), K=v.K, mask=v.mask)
+
+    ref = _plane_view(seed=3, tilt_deg=0.0)
+    P, _ = _points(ref)
+    q = rgbd(_seen_from(ref, P, torch.eye(3, dtype=torch.float64))[0])
+    opts = {"tilts": (60.0,), "azimuths": 4, "rolls": 1, "iters": 100, "prefilter": 0}
+    seen: list = []
+    real = post_mod.PostProcessor._evidence
+
+    def spy(self, batch, b, *a):
+        out = real(self, batch, b, *a)
+        seen.append((out[1].shape, None if out[3] is None else out[3].shape))
+        return out
+
+    monkeypatch.setattr(post_mod.PostProcessor, "_evidence", spy)
+    torch.manual_seed(0)
+    est = PoseEstimator(COG({**TINY, "feat_dim": 75}), backbone=PatchBackbone(), n_fine=1024, n_coarse=128,
+                        novel_views=opts, post={"view_appearance": True})  # fmt: skip
+    res = est.estimate(q, rgbd(ref))
+    C = 1 + 4  # the reference itself and four renderings at 60 deg
+    assert seen and seen[0][0][0] == C and seen[0][1] == (C, 3, 3)
+    from cogpose.geometry.transforms import rotation_angle_deg
+
+    assert float(rotation_angle_deg(torch.as_tensor(res.T[:3, :3]))) < 5.0
+
+
+def test_rerender_features_describe_the_reference_as_the_query_camera_sees_it():
+    """The query seen 60 deg from the side: the reference rendered by the query's camera under the true pose
+    describes its points as the query does; under no pose at all nothing is seen and the features stay."""
+    bb = PatchBackbone()
+    ref = _plane_view(seed=6, tilt_deg=0.0)
+    P, uv = _points(ref)
+    Rv = viewpoint_rotations((60.0,), 4)[1]
+    query, X, q_uv = _seen_from(ref, P, Rv)
+    search = NovelViewSearch(tilts=(60.0,), azimuths=4, rolls=1)
+    qf = search.describe_query(bb, query, q_uv)
+    own = search.describe_query(bb, ref, uv)
+    c = P.double().mean(0)
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3], T[:3, 3] = Rv, c - Rv @ c  # reference camera -> query camera
+    from cogpose.geometry.transforms import invert_rt
+
+    R_qr, t_qr = invert_rt(T[:3, :3], T[:3, 3])  # the estimator's direction: query -> reference
+    valid = torch.ones(len(P), dtype=torch.bool)
+    f, seen = search.rerender_features(bb, ref, query, P, valid, R_qr, t_qr, own)
+    assert f.shape == own.shape and seen > 0.8 * len(P)
+
+    def right(g: torch.Tensor) -> float:  # the share of query points whose nearest neighbour is their own point
+        cos = torch.nn.functional.normalize(qf, dim=-1) @ torch.nn.functional.normalize(g, dim=-1).T
+        return float((cos.argmax(-1) == torch.arange(len(P))).float().mean())
+
+    assert right(f) > right(own) + 0.2
+    behind = (torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.0, 5000.0], dtype=torch.float64))  # z - 5000
+    same, none = search.rerender_features(bb, ref, query, P, valid, *behind, own)  # the object behind the camera
+    assert none == 0 and torch.equal(same, own)
+    with pytest.raises(InputError, match="rerender"):
+        NovelViewSearch(rerender=-1)
+    with pytest.raises(InputError, match="rerender_from"):
+        NovelViewSearch(rerender_from="sideways")
+
+
+@pytest.mark.parametrize("start", ["scratch", "pose"])
+@pytest.mark.parametrize("pipeline", ["paper", "full"])
+def test_the_estimator_runs_the_network_again_on_the_rerendered_reference(start, pipeline):
+    from cogpose.data.views import RGBDView
+    from cogpose.estimator import PoseEstimator
+    from cogpose.model import COG
+    from tiny_model import TINY
+
+    def rgbd(v: SimpleNamespace) -> RGBDView:
+        return RGBDView(rgb=v.rgb, depth=v.depth.astype(np.float32), K=v.K, mask=v.mask)
+
+    ref = _plane_view(seed=3, tilt_deg=0.0)
+    P, _ = _points(ref)
+    q = rgbd(_seen_from(ref, P, viewpoint_rotations((30.0,), 4)[2])[0])
+    opts = {"tilts": (30.0,), "azimuths": 4, "rolls": 1, "iters": 100, "prefilter": 0, "rerender": 2,
+            "rerender_from": start}
+    torch.manual_seed(0)
+    est = PoseEstimator(COG({**TINY, "feat_dim": 75}), backbone=PatchBackbone(), n_fine=1024, n_coarse=128,
+                        novel_views=opts, pipeline=pipeline)  # fmt: skip
+    res = est.estimate(q, rgbd(ref))
+    seen = res.extra["novel_view"]["rerendered"]
+    assert len(seen) == 2 and all(isinstance(s, int) and s >= 0 for s in seen)
+    assert np.isfinite(res.T).all() and 0.0 <= res.score <= 1.0

@@ -107,24 +107,3 @@ def test_knn_and_distances_match_brute_force():
     assert torch.allclose(chamfer_distance(x, x), torch.zeros(2, dtype=torch.float64))
     c = chamfer_distance(x, y)
     assert torch.allclose(c, 0.5 * (brute.min(-1).values.sqrt().mean(-1) + brute.min(-2).values.sqrt().mean(-1)))
-
-
-def test_drop_mask_outliers_leaves_out_the_background_a_mask_takes_in():
-    from types import SimpleNamespace
-
-    from cogpose.geometry.pointcloud import drop_mask_outliers
-
-    H, W = 60, 80
-    K = np.array([[100.0, 0.0, 39.5], [0.0, 100.0, 29.5], [0.0, 0.0, 1.0]])
-    depth = np.full((H, W), 3000.0, np.float32)  # the wall behind
-    mask = np.zeros((H, W), bool)
-    mask[20:40, 30:50] = True
-    depth[20:40, 30:50] = 600.0 + np.arange(20, dtype=np.float32)[None, :]  # the object, 20 mm deep
-    mask[19, 30:50] = True  # a dilated border row on the wall, 2.4 m behind
-    view = SimpleNamespace(depth=depth, K=K, mask=mask)
-    clean = drop_mask_outliers(view)
-    assert clean is not view and view.mask[19, 30:50].all()  # a copy; the view itself unchanged
-    assert not clean.mask[19].any() and clean.mask[20:40, 30:50].all()
-    assert drop_mask_outliers(clean) is clean  # nothing left to drop
-    with pytest.raises(InputError, match="factor"):
-        drop_mask_outliers(view, 0.0)

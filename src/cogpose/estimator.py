@@ -49,7 +49,7 @@ DEFAULT_POST: Mapping[str, Any] = MappingProxyType(PostConfig().to_dict())
 PIPELINES = ("full", "paper")
 #: keyword arguments of :meth:`PoseEstimator.from_pretrained` that configure the estimator, not the model
 _ESTIMATOR_KEYS = ("n_fine", "n_coarse", "image_size", "seed", "refine_iters", "autocast", "backbone_opts", "name",
-                   "pipeline", "post", "inplane", "inplane_network", "novel_views", "mask_outliers")
+                   "pipeline", "post", "inplane", "inplane_network", "novel_views")
 
 
 class PoseEstimator:
@@ -94,7 +94,7 @@ class PoseEstimator:
                  refine_iters: int | None = None, autocast: bool = True, backbone_name: str | None = None,
                  checkpoint: str | Path | None = None, pipeline: str = "full",
                  post: PostConfig | Mapping[str, Any] | None = None, inplane: int = 1,
-                 inplane_network: bool = True, novel_views: Any = False, mask_outliers: float = 0.0):  # fmt: skip
+                 inplane_network: bool = True, novel_views: Any = False):  # fmt: skip
         feat_dim = int(model.conf.feat_dim)
         if backbone is None:
             from cogpose.features import build_backbone
@@ -124,9 +124,6 @@ class PoseEstimator:
         self.inplane = InPlaneSearch(angles=int(inplane), seed=self.seed)
         self.inplane_network = bool(inplane_network)
         self.novel = self._novel_search(novel_views)
-        if mask_outliers < 0:
-            raise InputError(f"mask_outliers: must be >= 0 (0: off), got {mask_outliers}")
-        self.mask_outliers = float(mask_outliers)
         if self.novel is not None and feat_dim == 0:
             raise InputError("novel_views: the model uses no image features (feat_dim = 0): nothing to render for")
         if self.novel is not None and self.inplane.angles > 1:
@@ -188,13 +185,8 @@ class PoseEstimator:
     def _novel_features(self, batch: dict, views: Sequence[tuple[Any, Any]]) -> tuple[torch.Tensor, torch.Tensor, list]:
         """Every pair's query and reference features from the novel views of its reference
         (:meth:`NovelViewSearch.pair_features`, the references' renderings cached): ``[B, N, D]``, ``[B, M, D]`` and
-        per pair the choice (``candidate``, ``support``, ``tilt_deg``, ``refined``). With ``post.view_appearance``
-        also ``batch["r_feats_views"]``: per pair the reference's features in every rendering ``[C, M, D]``
-        (:meth:`NovelViewSearch.pick`'s: its own where a rendering does not see a point) and their rotations
-        ``[C, 3, 3]``, for the verification."""
-        from cogpose.features.novel_view import NovelViewSearch
-
-        qf, rf, infos, per_view = [], [], [], []
+        per pair the choice (``candidate``, ``support``, ``tilt_deg``, ``refined``)."""
+        qf, rf, infos = [], [], []
         for b, (qv, rv) in enumerate(views):
             key = b"".join(batch[k][b].cpu().numpy().tobytes() for k in ("r_points", "r_valid"))
             # the cache holds the view itself: an ``is`` test, and the view cannot be freed and its id reused
@@ -204,41 +196,11 @@ class PoseEstimator:
                                                     batch["r_valid"][b], views=hit)  # fmt: skip
             if hit is None:
                 self._novel_cache = [(rv, key, info["views"]), *self._novel_cache][: self.novel_cache_size]
-            nv = info.pop("views")
-            if self.post.view_appearance:
-                per_view.append((NovelViewSearch.pick_all(nv), nv.rotations.float()))
+            info.pop("views")
             qf.append(fq)
             rf.append(fr)
             infos.append({**info, "cached": hit is not None})
-        if per_view:
-            batch["r_feats_views"] = per_view
         return torch.stack(qf), torch.stack(rf), infos
-
-    def _rerender(self, batch: dict, views: Sequence[tuple[Any, Any]], out: dict, novel_info: list[dict],
-                  iters_from_pose: int | None, timer) -> dict:
-        """The network again, ``novel.rerender`` times, each pass given the reference rendered by the query's camera
-        under the previous pass's pose (:meth:`NovelViewSearch.rerender_features`); the last pass's output.
-        ``novel_info[b]["rerendered"]``: the reference points each rendering saw."""
-        for info in novel_info:
-            info["rerendered"] = []
-        for _ in range(self.novel.rerender):
-            feats = []
-            for b, (qv, rv) in enumerate(views):
-                f, seen = self.novel.rerender_features(self.backbone, rv, qv, batch["r_points"][b], batch["r_valid"][b],
-                                                       out["R"][b], out["t"][b], batch["r_feats"][b])  # fmt: skip
-                feats.append(f)
-                novel_info[b]["rerendered"].append(seen)
-            batch["r_feats"] = torch.stack(feats)
-            if self.novel.rerender_from == "pose":
-                init = (out["R"].double(), out["t"].double())
-                first = out
-                out = self.model(batch, refine_iters=iters_from_pose, timer=timer, init=init)
-                out["start"] = {"R_mm": init[0], "t_mm": init[1]}
-                if out.get("coarse") is None:  # the full pipeline's hypotheses also read the first coarse plan
-                    out["coarse"] = first["coarse"]
-            else:
-                out = self.model(batch, refine_iters=self.refine_iters, timer=timer)
-        return out
 
     # ------------------------------------------------------------------ inference steps
     def _autocast(self):
@@ -247,16 +209,6 @@ class PoseEstimator:
             # and the score run in float32 inside the model anyway
             return torch.autocast("cuda", dtype=torch.float16)
         return torch.autocast("cpu", enabled=False)
-
-    def _cleaned(self, query: Any, reference: Any) -> tuple[Any, Any]:
-        """Both views with the mask's far outliers left out (``mask_outliers``; off: as they are)."""
-        if not self.mask_outliers:
-            return query, reference
-        from cogpose.geometry.pointcloud import drop_mask_outliers
-
-        check_view(query, "query")
-        check_view(reference, "reference")
-        return drop_mask_outliers(query, self.mask_outliers), drop_mask_outliers(reference, self.mask_outliers)
 
     def prepare(self, query: Any, reference: Any) -> dict:
         """One pair's network input (sampled points, crops; the dense clouds when the post-processing uses them)."""
@@ -332,8 +284,6 @@ class PoseEstimator:
             iters_from_pose = None if self.refine_iters is None else max(1, int(self.refine_iters))
             if init is None:
                 out = self.model(batch, refine_iters=self.refine_iters, timer=timer)
-                if self.novel is not None and self.novel.rerender > 0:
-                    out = self._rerender(batch, views, out, novel_info, iters_from_pose, timer)
             else:
                 init = (init[0].to(dev).double(), init[1].to(dev).double())
                 out = self.model(batch, refine_iters=iters_from_pose, timer=timer, init=init)
@@ -368,7 +318,6 @@ class PoseEstimator:
 
         t0 = time.perf_counter()
         query = mask_query(self, query, reference)
-        query, reference = self._cleaned(query, reference)
         result = self._run([self.prepare(query, reference)], time.perf_counter() - t0, [(query, reference)])[0]
         if getattr(query, "detection", None) is not None:
             result.extra["detection"] = query.detection.summary()
@@ -390,8 +339,7 @@ class PoseEstimator:
             for i, pair in enumerate(chunk):
                 if not isinstance(pair, (tuple, list)) or len(pair) != 2:
                     raise InputError(f"pairs[{s + i}]: expected a (query, reference) tuple")
-                chunk[i] = self._cleaned(pair[0], pair[1])
-                samples.append(self.prepare(*chunk[i]))
+                samples.append(self.prepare(pair[0], pair[1]))
             results.extend(self._run(samples, time.perf_counter() - t0, [tuple(p) for p in chunk]))
         return results
 
@@ -410,7 +358,6 @@ class PoseEstimator:
         T_rq = np.linalg.inv(T)  # the network's direction: query -> reference
         init = (torch.from_numpy(T_rq[None, :3, :3].copy()), torch.from_numpy(T_rq[None, :3, 3].copy()))
         t0 = time.perf_counter()
-        query, reference = self._cleaned(query, reference)
         sample = self.prepare(query, reference)
         return self._run([sample], time.perf_counter() - t0, [(query, reference)], init=init)[0]
 

@@ -227,11 +227,6 @@ class NovelViewSearch:
         refine: per query, also render the reference by the query's own camera under the chosen candidate's
             RANSAC motion and keep that rendering when its consensus is larger (:meth:`refine_choice`; one more
             rendering and backbone pass per query).
-        rerender: passes of the network after its first, each with the reference rendered by the query's camera
-            under the previous pass's pose (:meth:`rerender_features`; the estimator's loop): render and compare,
-            as FoundationPose's refiner does with a CAD model (0: off).
-        rerender_from: ``"scratch"`` (each pass matches anew, coarse and fine) or ``"pose"`` (the fine phase from
-            the previous pass's pose).
         seed: the RANSAC draws' seed (deterministic).
     """
 
@@ -247,15 +242,9 @@ class NovelViewSearch:
     visible_tol: float = 0.03
     min_visible: int = 16
     refine: bool = False
-    rerender: int = 0
-    rerender_from: str = "scratch"
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.rerender < 0:
-            raise InputError(f"novel views rerender: must be >= 0, got {self.rerender}")
-        if self.rerender_from not in ("scratch", "pose"):
-            raise InputError(f"novel views rerender_from: expected 'scratch' or 'pose', got {self.rerender_from!r}")
         if self.rolls not in (1, 2, 4):
             raise InputError(f"novel views rolls: must be 1, 2 or 4 (exact quarter turns), got {self.rolls}")
         if self.prefilter < 0:
@@ -455,23 +444,3 @@ class NovelViewSearch:
         """The reference's features ``[M, D]`` at candidate ``index``: the rendering's where it sees the point,
         the reference's own (candidate 0) elsewhere."""
         return torch.where(views.visible[index][:, None], views.feats[index], views.feats[0])
-
-    @staticmethod
-    def pick_all(views: NovelViews) -> torch.Tensor:
-        """:meth:`pick` for every candidate: ``[C, M, D]``."""
-        return torch.where(views.visible[..., None], views.feats, views.feats[:1])
-
-    def rerender_features(self, backbone: torch.nn.Module, reference: Any, query: Any, r_points: torch.Tensor,
-                          r_valid: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-                          r_feats: torch.Tensor) -> tuple[torch.Tensor, int]:
-        """The reference's points described in the reference rendered by the ``query`` view's camera (its ``K`` and
-        image size) under the pose ``R [3, 3]``, ``t [3]`` (query -> reference, mm): ``(features [M, D], seen)``,
-        ``r_feats [M, D]`` (the features before) where the rendering does not see a point (all of them, ``seen``
-        0, when it sees too little)."""
-        T = make_transform(*invert_rt(R.double().cpu(), t.double().cpu()))  # reference camera -> query camera
-        got = self.describe_at(backbone, reference, r_points.cpu(), r_valid.bool().cpu(), T,
-                               K=torch.as_tensor(np.asarray(query.K)), size_hw=tuple(np.asarray(query.depth).shape))  # fmt: skip
-        if got is None:
-            return r_feats, 0
-        f, seen = got[0][0].to(r_feats), got[1].to(r_feats.device)
-        return torch.where(seen[:, None], f, r_feats), int(seen.sum())

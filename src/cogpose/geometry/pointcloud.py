@@ -7,7 +7,7 @@ Shapes follow ``[B, N, 3]`` (batched) unless stated. Pixel convention (OpenCV / 
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -25,7 +25,6 @@ __all__ = [
     "knn",
     "nn_distance",
     "chamfer_distance",
-    "drop_mask_outliers",
 ]
 
 
@@ -228,27 +227,3 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     dx, _ = nn_distance(x, y)
     dy, _ = nn_distance(y, x)
     return 0.5 * (dx.mean(-1) + dy.mean(-1))
-
-
-def drop_mask_outliers(view: Any, factor: float = 4.0) -> Any:
-    """A copy of ``view`` (``depth``, ``K``, ``mask``) whose mask leaves out the pixels whose back-projected point is
-    farther than ``factor`` x the median distance from the points' per-axis median: the background a mask
-    takes in at the object's border, metres behind it, which would otherwise set the object's extent (and every
-    tolerance drawn from it) and give points no other view of the object has. The view itself is unchanged; a
-    view with fewer than 32 points, or none to drop, is returned as it is."""
-    import copy
-
-    if factor <= 0:
-        raise InputError(f"mask outlier factor: must be > 0, got {factor}")
-    pts, uv = backproject(np.asarray(view.depth), np.asarray(view.K), np.asarray(view.mask).astype(bool))
-    if len(pts) < 32:
-        return view
-    d = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
-    far = d > factor * max(float(np.median(d)), 1e-6)
-    if not far.any():
-        return view
-    mask = np.asarray(view.mask).astype(bool).copy()
-    mask[uv[far, 1], uv[far, 0]] = False
-    out = copy.copy(view)
-    out.mask = mask
-    return out

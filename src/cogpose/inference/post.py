@@ -75,10 +75,6 @@ class PostConfig:
     #: with the query's in-plane rolls in the batch (the estimator's ``inplane`` > 1), each hypothesis's appearance
     #: term compares the roll nearest its own in-plane rotation (:func:`~cogpose.matching.hypotheses.roll_index`)
     roll_appearance: bool = True
-    #: with the reference's novel views in the batch (the estimator's ``novel_views``), each hypothesis's appearance
-    #: term compares the reference's features in the rendering nearest its own viewpoint
-    #: (:func:`~cogpose.matching.hypotheses.view_index`) instead of the one rendering the network was given
-    view_appearance: bool = False
     visibility_window: int = 5  #: the free-space test uses the nearest surface in this many pixels (1: the pixel)
     visibility_power: float = 3.0  #: the free-space factor (share of non-violating points) enters to this power
     n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
@@ -255,8 +251,7 @@ class _Points:
     c_p: torch.Tensor  # [N] confidences
     c_q: torch.Tensor  # [M]
     F_p: torch.Tensor | None  # [N, D] unit appearance features (None: geometry only)
-    F_q: torch.Tensor | None  # [M, D], or [C, M, D] per rendering of the reference (PostConfig.view_appearance)
-    view_R: torch.Tensor | None = None  # [C, 3, 3] the renderings' rotations (reference camera -> rendering)
+    F_q: torch.Tensor | None  # [M, D]
 
 
 @dataclass
@@ -373,10 +368,9 @@ class PostProcessor:
         if from_plans and o.hypotheses:
             self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,
                             cands_R, cands_t, source, geo=not staged)  # fmt: skip
-        F_p, F_q, vis, view_R = self._evidence(batch, b, views, caches[b], size)
+        F_p, F_q, vis = self._evidence(batch, b, views, caches[b], size)
         pts = _Points(P[b][vp], q, fine["c_p"][b].float()[vp], fine["c_q"][b].float()[vq],
-                      None if F_p is None else F_p[..., vp, :], None if F_q is None else F_q[..., vq, :],
-                      view_R)  # fmt: skip
+                      None if F_p is None else F_p[..., vp, :], None if F_q is None else F_q[vq])  # fmt: skip
         first = None
         if from_plans:
             vcp, vcq = coarse["valid_p"][b], coarse["valid_q"][b]
@@ -385,8 +379,7 @@ class PostProcessor:
                 vcq = vcq & (torch.arange(len(vcq), device=vcq.device) < o.first_points)
             first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
                             None if F_p is None else F_p[..., batch["q_coarse_idx"][b], :][..., vcp, :],
-                            None if F_q is None else F_q[..., batch["r_coarse_idx"][b], :][..., vcq, :],
-                            view_R)  # fmt: skip
+                            None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip
         tau = o.tau * size
         Rc, tc = torch.cat(cands_R), torch.cat(cands_t)
         memo = _Scored() if staged else None
@@ -466,19 +459,14 @@ class PostProcessor:
         """Pair ``b``'s appearance features ``F_p [N, D]``, ``F_q [M, D]`` (all fine points; None: geometry only) and
         the free-space inputs of :func:`~cogpose.matching.hypotheses.score_hypotheses` (None without views)."""
         if not self.config.verify:
-            return None, None, None, None
-        F_p = F_q = vis = view_R = None
+            return None, None, None
+        F_p = F_q = vis = None
         sl = self.appearance
         if sl is not None:  # geometry-only models (feat_dim 0) verify by geometry alone
             rolls = batch.get("q_feats_rolls") if self.config.roll_appearance else None
             q_feats = batch["q_feats"][b] if rolls is None else rolls[b]  # [N, D] or [K, N, D]
             F_p = torch.nn.functional.normalize(q_feats.float()[..., sl], dim=-1)
-            r_views = batch.get("r_feats_views") if self.config.view_appearance else None
-            if r_views is not None:  # [C, M, D] per rendering, with the renderings' rotations
-                F_q = torch.nn.functional.normalize(r_views[b][0].to(q_feats.device).float()[..., sl], dim=-1)
-                view_R = r_views[b][1].to(q_feats.device).float()
-            else:
-                F_q = torch.nn.functional.normalize(batch["r_feats"][b].float()[:, sl], dim=-1)
+            F_q = torch.nn.functional.normalize(batch["r_feats"][b].float()[:, sl], dim=-1)
         if views is not None:
             qv, rv = views[b]
             win, dev = self.config.visibility_window, self.device
@@ -490,7 +478,7 @@ class PostProcessor:
                 "margin": torch.clamp(0.05 * size, min=8.0),
                 "power": self.config.visibility_power,
             }
-        return F_p, F_q, vis, view_R
+        return F_p, F_q, vis
 
     def verify(self, R: torch.Tensor, t: torch.Tensor, pts: _Points, tau: torch.Tensor, vis: dict | None,
                first: _Points | None = None, memo: _Scored | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -505,7 +493,7 @@ class PostProcessor:
             n0 = 0 if memo is None or memo.first is None else len(memo.first)
             if n0 < len(R):
                 s1 = score_hypotheses(R[n0:], t[n0:], first.p, first.q, first.c_p, first.c_q, first.F_p, first.F_q,
-                                      tau, vis, view_R=first.view_R)  # fmt: skip
+                                      tau, vis)  # fmt: skip
                 s1 = torch.cat([memo.first, s1]) if n0 else s1
             else:  # no new candidates (no FPFH hypothesis could be drawn)
                 s1 = memo.first
@@ -515,15 +503,13 @@ class PostProcessor:
         else:
             top = torch.arange(len(R), device=R.device)
         if memo is None:
-            s2 = score_hypotheses(R[top], t[top], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis,
-                                 view_R=pts.view_R)
+            s2 = score_hypotheses(R[top], t[top], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
         else:
             ids = [int(i) for i in top]
             new = [k for k, i in enumerate(ids) if i not in memo.fine]
             if new:
                 sel = top[new]
-                got = score_hypotheses(R[sel], t[sel], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis,
-                                 view_R=pts.view_R)
+                got = score_hypotheses(R[sel], t[sel], pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
                 memo.fine.update({ids[k]: v for k, v in zip(new, got)})
             s2 = torch.stack([memo.fine[i] for i in ids])
         return top[s2.argsort(descending=True)], s2
@@ -578,7 +564,7 @@ class PostProcessor:
             src_valid=dpv.expand(3, -1), dst_valid=dqv.expand(3, -1),
         )  # fmt: skip
         sc = score_hypotheses(res.R.to(R.dtype), res.t.to(R.dtype), pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q,
-                              tau, vis, view_R=pts.view_R)  # fmt: skip
+                              tau, vis)  # fmt: skip
         return res.R.to(R.dtype), res.t.to(R.dtype), sc, ["turned"] * 3
 
     def polish(self, R: torch.Tensor, t: torch.Tensor, order: torch.Tensor, best: tuple, pts: _Points,
@@ -607,8 +593,7 @@ class PostProcessor:
                 src_valid=dpv.expand(k, -1), dst_valid=dqv.expand(k, -1),
             )  # fmt: skip
             res_R, res_t = res.R, res.t
-            s3 = score_hypotheses(res_R, res_t, pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis,
-                                 view_R=pts.view_R)
+            s3 = score_hypotheses(res_R, res_t, pts.p, pts.q, pts.c_p, pts.c_q, pts.F_p, pts.F_q, tau, vis)
             if memo is not None:
                 memo.polish[key] = (res_R, res_t, s3)
         j = int(s3.argmax())

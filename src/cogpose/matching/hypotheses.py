@@ -28,7 +28,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from cogpose.errors import InputError
 from cogpose.geometry.alignment import weighted_umeyama
 from cogpose.geometry.transforms import camera_roll
 
@@ -42,7 +41,6 @@ __all__ = [
     "refine_hypotheses",
     "roll_index",
     "score_hypotheses",
-    "view_index",
     "free_space_violation",
     "nearest_surface",
 ]
@@ -322,15 +320,6 @@ def roll_index(R: torch.Tensor, K: int) -> torch.Tensor:
     return torch.round(camera_roll(R.float()) / step).long().remainder(K)
 
 
-def view_index(R: torch.Tensor, view_R: torch.Tensor) -> torch.Tensor:
-    """``[H]`` index of the rendering of the reference (rotations ``view_R [C, 3, 3]``, reference camera -> the
-    rendering's camera, :class:`cogpose.features.novel_view.NovelViews`) whose camera is turned least from the query's
-    under hypotheses ``R [H, 3, 3]`` (query -> reference: the reference camera -> the query camera is ``R^T``): the
-    largest ``trace(view_R[c] R)``, the smallest geodesic angle. The renderings turn about the object's centroid,
-    the query's camera about its own centre; the translation is left out (the crops are centred on the object)."""
-    return torch.einsum("cij,hji->hc", view_R.to(R.dtype), R).argmax(-1)
-
-
 def score_hypotheses(
     R: torch.Tensor,
     t: torch.Tensor,
@@ -342,7 +331,6 @@ def score_hypotheses(
     F_q: torch.Tensor | None,
     tau: torch.Tensor,
     vis: dict | None = None,
-    view_R: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Verification score in [0, 1] of hypotheses ``R [H, 3, 3], t [H, 3]`` for ONE pair (module docstring).
 
@@ -353,10 +341,6 @@ def score_hypotheses(
             (:mod:`cogpose.features.inplane`); each hypothesis then compares the roll nearest its own in-plane
             rotation (:func:`roll_index`), so that a right pose far from the reference's viewpoint is not judged on
             features the image rotation alone made differ.
-            ``F_q`` may also be ``[C, M, D]``: the reference described in ``C`` renderings from other viewpoints,
-            their rotations ``view_R [C, 3, 3]`` (reference camera -> rendering;
-            :class:`cogpose.features.novel_view.NovelViews`); each hypothesis then compares the rendering nearest
-            its own viewpoint (:func:`view_index`): render and compare with the reference's own RGB-D.
         tau: inlier distance (mm, scalar tensor).
         vis: optional ``{"q_depth" [Hq, Wq], "q_K" [3, 3], "r_depth", "r_K", "margin", "power"}`` for the
             free-space test: the score is multiplied by the share of non-violating points (of both views) to
@@ -377,15 +361,7 @@ def score_hypotheses(
     d_qp, i = (v.view(H, -1) for v in NearestNeighbours(P[None], None)(Xq.reshape(1, -1, 3), float(tau)))  # [H, M]
     in_p = (d_pq < tau).float()
     in_q = (d_qp < tau).float()
-    if F_p is not None and F_q is not None and F_q.ndim == 3:  # per hypothesis the rendering nearest its viewpoint
-        if F_p.ndim != 2 or view_R is None or view_R.shape != (F_q.shape[0], 3, 3):
-            raise InputError(f"score_hypotheses: F_q [C, M, D] needs F_p [N, D] and view_R [C, 3, 3], got F_p "
-                             f"{tuple(F_p.shape)}, view_R {None if view_R is None else tuple(view_R.shape)}")
-        k = view_index(R, view_R)  # [H]
-        sim_p = (F_q[k[:, None], j] * F_p[None]).sum(-1).clamp(0, 1)  # [H, N]
-        sim_q = (F_p[i] * F_q[k]).sum(-1).clamp(0, 1)  # [H, M]
-        in_p, in_q = in_p * sim_p, in_q * sim_q
-    elif F_p is not None and F_q is not None and F_p.ndim == 3:  # per hypothesis the query's roll nearest its own
+    if F_p is not None and F_q is not None and F_p.ndim == 3:  # per hypothesis the query's roll nearest its own
         S = (F_p @ F_q.T).clamp(0, 1)  # [K, N, M]
         k = roll_index(R, F_p.shape[0])[:, None]  # [H, 1]
         N, M = S.shape[1:]

@@ -206,32 +206,3 @@ def test_normals_from_the_tree_equal_the_brute_force_ones():
     assert torch.allclose(n_tree, n_brute, atol=1e-12)
     few = torch.zeros(2, 600, dtype=torch.bool).index_fill_(1, torch.arange(5), True)
     assert NearestNeighbours(P, few).knn(P, 12) is None
-
-
-def test_points_hidden_by_the_other_views_object_are_not_misses():
-    """The reference sees the object's front and back, the query only the front: under the truth the back is
-    hidden behind the query's surface. Counted as misses they halve the share; with ``q_mask`` / ``r_mask`` in the
-    free-space inputs they are left out, and a pose that hides everything scores no more than its inliers allow."""
-    from cogpose.matching.hypotheses import hidden_points
-
-    K = torch.tensor([[100.0, 0.0, 31.5], [0.0, 100.0, 31.5], [0.0, 0.0, 1.0]])
-    depth = torch.zeros(64, 64)
-    depth[16:48, 16:48] = 500.0
-    mask = depth > 0
-    v, u = torch.meshgrid(torch.arange(16, 48, 2.0), torch.arange(16, 48, 2.0), indexing="ij")
-    front = torch.stack([(u - 31.5) * 5.0, (v - 31.5) * 5.0, torch.full_like(u, 500.0)], -1).reshape(-1, 3)
-    back = front + torch.tensor([0.0, 0.0, 200.0])
-    P, Q = front, torch.cat([front, back])
-    hid = hidden_points(Q[None], depth, K, torch.tensor(8.0), mask)[0]
-    assert hid[len(front):].all() and not hid[: len(front)].any()
-    assert not hidden_points(back[None], depth, K, torch.tensor(8.0), torch.zeros_like(mask))[0].any()
-    R, t = torch.eye(3)[None], torch.zeros(1, 3)
-    c_p, c_q, tau = torch.ones(len(P)), torch.ones(len(Q)), torch.tensor(2.0)
-    vis = {"q_depth": depth, "q_K": K, "r_depth": depth, "r_K": K, "margin": torch.tensor(8.0), "power": 1.0}
-    plain = score_hypotheses(R, t, P, Q, c_p, c_q, None, None, tau, vis)
-    assert float(plain) == pytest.approx(0.75, abs=1e-5)  # half the reference's points have no partner
-    hidden = score_hypotheses(R, t, P, Q, c_p, c_q, None, None, tau, {**vis, "q_mask": mask, "r_mask": mask})
-    assert float(hidden) == pytest.approx(1.0, abs=1e-5)
-    away = torch.tensor([[0.0, 0.0, -300.0]])  # every point pushed behind the other view's surface
-    far = score_hypotheses(R, away, P, Q, c_p, c_q, None, None, tau, {**vis, "q_mask": mask, "r_mask": mask})
-    assert float(far) < 0.05

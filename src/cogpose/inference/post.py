@@ -77,11 +77,6 @@ class PostConfig:
     roll_appearance: bool = True
     visibility_window: int = 5  #: the free-space test uses the nearest surface in this many pixels (1: the pixel)
     visibility_power: float = 3.0  #: the free-space factor (share of non-violating points) enters to this power
-    #: points the other view's object hides under a hypothesis (behind its surface, inside its mask) are not counted
-    #: as misses: two views share only part of their surface, and a pose should not win by laying more of the two
-    #: clouds onto each other than they share (:func:`~cogpose.matching.hypotheses.hidden_points`)
-    hidden: bool = False
-    hidden_floor: float = 0.3  #: ... the counted points' weight is at least this share of all (a pose hiding all)
     n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
     alt_min_deg: float = 30.0  #: a runner-up is reported only this far in rotation from every pose before it
     turned_copies: bool = True  #: add the winner's half turns about the reference's axes to the alternatives
@@ -483,10 +478,6 @@ class PostProcessor:
                 "margin": torch.clamp(0.05 * size, min=8.0),
                 "power": self.config.visibility_power,
             }
-            if self.config.hidden:
-                vis["q_mask"] = torch.as_tensor(np.asarray(qv.mask), dtype=torch.bool, device=dev)
-                vis["r_mask"] = torch.as_tensor(np.asarray(rv.mask), dtype=torch.bool, device=dev)
-                vis["hidden_floor"] = self.config.hidden_floor
         return F_p, F_q, vis
 
     def verify(self, R: torch.Tensor, t: torch.Tensor, pts: _Points, tau: torch.Tensor, vis: dict | None,

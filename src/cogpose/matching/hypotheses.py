@@ -296,21 +296,6 @@ def free_space_violation(
     return viol.sum(-1).float() / known.sum(-1).clamp_min(1).float()
 
 
-def hidden_points(X_cam: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, margin: torch.Tensor,
-                  mask: torch.Tensor) -> torch.Tensor:
-    """``[H, N]`` bool: the points ``X_cam [H, N, 3]`` (one camera's frame, mm) that project into that view's object
-    ``mask [Hi, Wi]`` and lie behind its measured surface ``depth [Hi, Wi]`` (mm, 0 = none) by more than ``margin``:
-    the object's own surface hides them from that camera, so no point of that view can explain them."""
-    z = X_cam[..., 2]
-    u = torch.round(X_cam[..., 0] / z.clamp_min(1e-6) * K[0, 0] + K[0, 2]).long()
-    v = torch.round(X_cam[..., 1] / z.clamp_min(1e-6) * K[1, 1] + K[1, 2]).long()
-    Hi, Wi = depth.shape
-    inside = (u >= 0) & (u < Wi) & (v >= 0) & (v < Hi) & (z > 0)
-    vc, uc = v.clamp(0, Hi - 1), u.clamp(0, Wi - 1)
-    d = depth[vc, uc]
-    return inside & mask[vc, uc] & (d > 0) & (z > d + margin)
-
-
 def nearest_surface(depth: Any, window: int, device: torch.device | str) -> torch.Tensor:
     """``[H, W]`` depth (mm, 0 = none) -> the smallest valid depth in a ``window`` x ``window`` neighbourhood
     (0 where the window holds none): the nearest measured surface around each pixel, for
@@ -388,14 +373,7 @@ def score_hypotheses(
         sim_p = torch.gather(S[None].expand(R.shape[0], -1, -1), 2, j[..., None])[..., 0]
         sim_q = torch.gather(S.T[None].expand(R.shape[0], -1, -1), 2, i[..., None])[..., 0]
         in_p, in_q = in_p * sim_p, in_q * sim_q
-    if vis is not None and vis.get("q_mask") is not None:  # points hidden by the other view's object: no misses
-        m, floor = vis["margin"], float(vis.get("hidden_floor", 0.3))
-        w_p = c_p * ~hidden_points(Xp, vis["r_depth"], vis["r_K"], m, vis["r_mask"])  # [H, N]
-        w_q = c_q * ~hidden_points(Xq, vis["q_depth"], vis["q_K"], m, vis["q_mask"])  # [H, M]
-        s = 0.5 * ((in_p * w_p).sum(-1) / w_p.sum(-1).clamp_min(floor * float(c_p.sum()) + 1e-9)
-                   + (in_q * w_q).sum(-1) / w_q.sum(-1).clamp_min(floor * float(c_q.sum()) + 1e-9))  # fmt: skip
-    else:
-        s = 0.5 * ((in_p * c_p).sum(-1) / c_p.sum().clamp_min(1e-9) + (in_q * c_q).sum(-1) / c_q.sum().clamp_min(1e-9))
+    s = 0.5 * ((in_p * c_p).sum(-1) / c_p.sum().clamp_min(1e-9) + (in_q * c_q).sum(-1) / c_q.sum().clamp_min(1e-9))
     if vis is not None:
         m = vis["margin"]
         v_q = free_space_violation(Xq, vis["q_depth"], vis["q_K"], m)

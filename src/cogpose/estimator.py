@@ -186,7 +186,7 @@ class PoseEstimator:
         """Every pair's query and reference features from the novel views of its reference
         (:meth:`NovelViewSearch.pair_features`, the references' renderings cached): ``[B, N, D]``, ``[B, M, D]`` and
         per pair the choice (``candidate``, ``support``, ``tilt_deg``, ``refined``)."""
-        qf, rf, infos, seen = [], [], [], []
+        qf, rf, infos = [], [], []
         for b, (qv, rv) in enumerate(views):
             key = b"".join(batch[k][b].cpu().numpy().tobytes() for k in ("r_points", "r_valid"))
             # the cache holds the view itself: an ``is`` test, and the view cannot be freed and its id reused
@@ -197,11 +197,9 @@ class PoseEstimator:
             if hit is None:
                 self._novel_cache = [(rv, key, info["views"]), *self._novel_cache][: self.novel_cache_size]
             info.pop("views")
-            seen.append(info.pop("seen"))
             qf.append(fq)
             rf.append(fr)
             infos.append({**info, "cached": hit is not None})
-        batch["r_seen"] = torch.stack(seen).to(batch["r_valid"].device)  # [B, M] seen by the chosen rendering
         return torch.stack(qf), torch.stack(rf), infos
 
     # ------------------------------------------------------------------ inference steps

@@ -436,7 +436,7 @@ class NovelViewSearch:
         Rv = views.rotations[k]
         tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(Rv[2, 2])))))  # the optical axis' turn
         info = {"views": views, "candidate": k, "support": int(support[k]), "rotation": Rv.numpy(), "tilt_deg": tilt,
-                "refined": refined, "seen": views.visible[k]}
+                "refined": refined}
         return fq, fr, info
 
     @staticmethod

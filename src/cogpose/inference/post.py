@@ -77,9 +77,6 @@ class PostConfig:
     roll_appearance: bool = True
     visibility_window: int = 5  #: the free-space test uses the nearest surface in this many pixels (1: the pixel)
     visibility_power: float = 3.0  #: the free-space factor (share of non-violating points) enters to this power
-    #: with the novel views, the reference points the chosen rendering does not see weigh this much in the
-    #: verification (1: as the others): the query, taken near that viewpoint, cannot see them either
-    unseen_weight: float = 1.0
     n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
     alt_min_deg: float = 30.0  #: a runner-up is reported only this far in rotation from every pose before it
     turned_copies: bool = True  #: add the winner's half turns about the reference's axes to the alternatives
@@ -372,11 +369,7 @@ class PostProcessor:
             self.hypotheses(fine, coarse, (P[b], Q[b], Pc[b], Qc[b]), b, size, caches[b], gen,
                             cands_R, cands_t, source, geo=not staged)  # fmt: skip
         F_p, F_q, vis = self._evidence(batch, b, views, caches[b], size)
-        c_q = fine["c_q"][b].float()
-        if o.unseen_weight != 1.0 and batch.get("r_seen") is not None:
-            w_seen = torch.where(batch["r_seen"][b].to(c_q.device), 1.0, o.unseen_weight)
-            c_q = c_q * w_seen
-        pts = _Points(P[b][vp], q, fine["c_p"][b].float()[vp], c_q[vq],
+        pts = _Points(P[b][vp], q, fine["c_p"][b].float()[vp], fine["c_q"][b].float()[vq],
                       None if F_p is None else F_p[..., vp, :], None if F_q is None else F_q[vq])  # fmt: skip
         first = None
         if from_plans:
@@ -384,10 +377,7 @@ class PostProcessor:
             if o.first_points > 0:  # the coarse points are in FPS order: a prefix is spread over the cloud
                 vcp = vcp & (torch.arange(len(vcp), device=vcp.device) < o.first_points)
                 vcq = vcq & (torch.arange(len(vcq), device=vcq.device) < o.first_points)
-            cc_q = coarse["c_q"][b].float()
-            if o.unseen_weight != 1.0 and batch.get("r_seen") is not None:
-                cc_q = cc_q * w_seen[batch["r_coarse_idx"][b]]
-            first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], cc_q[vcq],
+            first = _Points(Pc[b][vcp], Qc[b][vcq], coarse["c_p"][b].float()[vcp], coarse["c_q"][b].float()[vcq],
                             None if F_p is None else F_p[..., batch["q_coarse_idx"][b], :][..., vcp, :],
                             None if F_q is None else F_q[batch["r_coarse_idx"][b]][vcq])  # fmt: skip
         tau = o.tau * size

@@ -624,3 +624,29 @@ def test_first_pass_on_a_prefix_of_the_coarse_points(views):
     assert np.isfinite(part.T).all() and 0.0 <= part.score <= 1.0
     with pytest.raises(InputError, match="post.first_points"):
         PoseEstimator(model, n_fine=256, n_coarse=64, post={"first_points": -1})
+
+
+@pytest.mark.parametrize("compete", [False, True])
+def test_a_turned_copy_that_scores_higher_wins_with_turned_compete(views, monkeypatch, compete):
+    """post.turned_compete: the winner's half turns (PostProcessor.turned_copies, made for the alternatives) replace
+    it when one scores higher; without the option they stay alternatives."""
+    from cogpose.inference.post import PostProcessor
+
+    q, r = views
+    R_gt_rq = torch.as_tensor((q.pose @ np.linalg.inv(r.pose))[:3, :3].T, dtype=torch.float32)
+    T_gt_rq = np.linalg.inv(q.pose @ np.linalg.inv(r.pose))
+    t_gt_rq = torch.as_tensor(T_gt_rq[:3, 3], dtype=torch.float32)
+
+    def copies(self, R, t, *args, **kwargs):  # one "copy": the GT pose, scored above anything else
+        return R_gt_rq[None].to(R), t_gt_rq[None].to(t), torch.tensor([2.0]).to(R), ["turned"]
+
+    monkeypatch.setattr(PostProcessor, "turned_copies", copies)
+    torch.manual_seed(0)
+    post = {"hypotheses": False, "geo_hypotheses": 0, "refine_winner": False, "polish": False,
+            "turned_compete": compete}  # fmt: skip
+    res = PoseEstimator(_OffOracleCOG({**TINY, "feat_dim": 0}), n_fine=256, n_coarse=64, post=post).estimate(q, r)
+    err = float(rotation_error_deg(res.R, (q.pose @ np.linalg.inv(r.pose))[:3, :3]))
+    if compete:
+        assert err < 1e-3 and res.extra["hypothesis"].endswith(">turned"), (err, res.extra)
+    else:
+        assert abs(err - 10.0) < 1.0 and "turned" not in res.extra["hypothesis"]  # (10 deg away: no alternative)

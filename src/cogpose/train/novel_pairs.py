@@ -91,7 +91,7 @@ def draw_pairs(cache: dict, n: int, bin_weights: Sequence[float], seed: int) -> 
     (:func:`cogpose.data.view_cache.load_view_cache`), the bins drawn with ``bin_weights`` (bins without pairs are
     left out), each pair uniformly among the bin's; sorted by reference view (a file's references are rendered
     from few views)."""
-    from cogpose.data.view_cache import ROTATION_BINS, object_views, view_pair_angles
+    from cogpose.data.view_cache import ROTATION_BINS, _by_bin, object_views, view_pair_angles
 
     if len(bin_weights) != len(ROTATION_BINS):
         raise InputError(f"novel pairs: bin_weights needs {len(ROTATION_BINS)} weights, got {len(bin_weights)}")
@@ -99,11 +99,9 @@ def draw_pairs(cache: dict, n: int, bin_weights: Sequence[float], seed: int) -> 
     per_bin: list[list[np.ndarray]] = [[] for _ in ROTATION_BINS]
     for _, idx in object_views(cache["obj_id"].numpy(), (cache["valid"].sum(1) >= 32).numpy()):
         a, b = np.triu_indices(len(idx), 1)
-        ang = view_pair_angles(R[idx])[a, b]
-        for k, (lo, hi) in enumerate(ROTATION_BINS):
-            m = (ang >= lo) & (ang < hi)
-            if m.any():
-                per_bin[k].append(np.stack([idx[a[m]], idx[b[m]]], 1))
+        for k, p in enumerate(_by_bin(np.stack([idx[a], idx[b]], 1), view_pair_angles(R[idx])[a, b])):
+            if len(p):  # the object's pairs in this bin, as the cached sampler bins them
+                per_bin[k].append(p)
     pools = [np.concatenate(p) if p else np.zeros((0, 2), np.int64) for p in per_bin]
     w = np.asarray(bin_weights, dtype=np.float64) * np.array([len(p) > 0 for p in pools])
     if w.sum() <= 0:

@@ -142,7 +142,7 @@ def wide_misses(args: argparse.Namespace) -> None:
     PostProcessor.hypotheses, PostProcessor._rank = with_gt, recording
     views = load_shard_views([args.shards])
     syms, _, degenerate = synth_symmetries([args.shards])
-    rows = []
+    rows, seen = [], set()
     for seed in (int(s) for s in args.seeds.split(",")):
         recs = {r["id"]: r for r in read_records(args.wide_misses.format(seed=seed))}
         for s in select_binned_pairs(views, per_bin=40, seed=seed, exclude_objects=degenerate):
@@ -150,8 +150,9 @@ def wide_misses(args: argparse.Namespace) -> None:
             rec = recs.get(f"{q.name}|{r.name}")
             if rec is None or rec["bin"] not in ("90-120", "120-180") or rec["rot_err_deg"] < 10:
                 continue
-            if any(row["id"] == rec["id"] for row in rows):  # the draws share pairs
+            if rec["id"] in seen:  # the draws share pairs
                 continue
+            seen.add(rec["id"])
             T_rq = np.linalg.inv(q.pose @ np.linalg.inv(r.pose))  # GT query -> reference
             gt["R"], gt["t"] = torch.from_numpy(T_rq[:3, :3].copy()).float(), torch.from_numpy(T_rq[:3, 3].copy()).float()
             last.clear()

@@ -626,10 +626,12 @@ def test_first_pass_on_a_prefix_of_the_coarse_points(views):
         PoseEstimator(model, n_fine=256, n_coarse=64, post={"first_points": -1})
 
 
-@pytest.mark.parametrize("compete", [False, True])
-def test_a_turned_copy_that_scores_higher_wins_with_turned_compete(views, monkeypatch, compete):
+@pytest.mark.parametrize("compete,alternatives", [(False, {}), (True, {}), (True, {"n_alternatives": 1}),
+                                                  (True, {"turned_copies": False})])
+def test_a_turned_copy_that_scores_higher_wins_with_turned_compete(views, monkeypatch, compete, alternatives):
     """post.turned_compete: the winner's half turns (PostProcessor.turned_copies, made for the alternatives) replace
-    it when one scores higher; without the option they stay alternatives."""
+    it when one scores higher, also with the alternatives off (then made for this alone); without the option they
+    stay alternatives."""
     from cogpose.inference.post import PostProcessor
 
     q, r = views
@@ -643,7 +645,7 @@ def test_a_turned_copy_that_scores_higher_wins_with_turned_compete(views, monkey
     monkeypatch.setattr(PostProcessor, "turned_copies", copies)
     torch.manual_seed(0)
     post = {"hypotheses": False, "geo_hypotheses": 0, "refine_winner": False, "polish": False,
-            "turned_compete": compete}  # fmt: skip
+            "turned_compete": compete, **alternatives}  # fmt: skip
     res = PoseEstimator(_OffOracleCOG({**TINY, "feat_dim": 0}), n_fine=256, n_coarse=64, post=post).estimate(q, r)
     err = float(rotation_error_deg(res.R, (q.pose @ np.linalg.inv(r.pose))[:3, :3]))
     if compete:

@@ -80,7 +80,8 @@ class PostConfig:
     n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
     alt_min_deg: float = 30.0  #: a runner-up is reported only this far in rotation from every pose before it
     turned_copies: bool = True  #: add the winner's half turns about the reference's axes to the alternatives
-    #: ... and let the best of them replace the winner when it scores higher. Off: nine yardstick draws 1089 vs 1084
+    #: let the best of them replace the winner when it scores higher (made for this alone when the alternatives are
+    #: off). Off: nine yardstick draws 1089 vs 1084
     #: of 1342 pairs under 10 deg (7 / 2, p 0.18), ycbv_real cross-scene 22 vs 22 of 40 (2026-12-25): a free gain
     #: too small to tell from chance, so the default stays (docs/FEATURES.md)
     turned_compete: bool = False
@@ -402,12 +403,13 @@ class PostProcessor:
                 order, s2, (best_R, best_t, best_s, won) = self._rank(Rc, tc, source, pts, tau, vis, first, caches[b],
                                                                       size, memo)  # fmt: skip
         pool = (Rc[order], tc[order], s2.sort(descending=True).values, [source[int(i)] for i in order])
-        if from_plans and self.config.n_alternatives > 1 and self.config.turned_copies:
+        if from_plans and ((o.n_alternatives > 1 and o.turned_copies) or o.turned_compete):
             turned = self.turned_copies(best_R, best_t, pts, tau, vis, cache=caches[b], size=size)
             j = int(turned[2].argmax())
             if o.turned_compete and float(turned[2][j]) > best_s:  # a half turn of the winner scores higher: it wins
                 best_R, best_t, best_s, won = turned[0][j], turned[1][j], float(turned[2][j]), f"{won}>{turned[3][j]}"
-            pool = _merge(pool, turned)
+            if o.n_alternatives > 1 and o.turned_copies:
+                pool = _merge(pool, turned)
         alts = self.alternatives(*pool, (best_R, best_t, best_s, won))
         info = {"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s, "alternatives": alts}
         if stage:

@@ -110,11 +110,9 @@ def wide_misses(args: argparse.Namespace) -> None:
     from cogpose.inference.post import PostProcessor
     from cogpose.matching.hypotheses import score_hypotheses
 
-    opts = {}
-    for o in args.option:
-        k, _, v = o.partition("=")
-        opts[k] = {"true": True, "false": False}.get(v.lower(), v)
-    est = PoseEstimator.from_pretrained(args.checkpoint, device="cpu", **opts)
+    from cogpose.commands.eval import parse_options
+
+    est = PoseEstimator.from_pretrained(args.checkpoint, device="cpu", **parse_options(args.option))
     gt: dict[str, torch.Tensor] = {}
     last: dict = {}
     hypotheses, rank = PostProcessor.hypotheses, PostProcessor._rank

@@ -86,18 +86,27 @@ class NovelPairConfig:
             raise InputError(f"novel pairs: jitter_deg must be in [0, 180], got {self.jitter_deg}")
 
 
+def _usable_objects(cache: dict, bin_weights: Sequence[float]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The views' rotations ``[V, 3, 3]`` and, per object, its views with at least 32 valid points (the cached
+    sampler's rule); checks ``bin_weights`` has one weight per rotation bin."""
+    from cogpose.data.view_cache import ROTATION_BINS, object_views
+
+    if len(bin_weights) != len(ROTATION_BINS):
+        raise InputError(f"novel pairs: bin_weights needs {len(ROTATION_BINS)} weights, got {len(bin_weights)}")
+    objects = object_views(cache["obj_id"].numpy(), (cache["valid"].sum(1) >= 32).numpy())
+    return cache["pose"][:, :3, :3].double().numpy(), [idx for _, idx in objects]
+
+
 def draw_pairs(cache: dict, n: int, bin_weights: Sequence[float], seed: int) -> np.ndarray:
     """``n`` pairs ``[n, 3]`` (query view, reference view, bin) of views of one object from ``cache``
     (:func:`cogpose.data.view_cache.load_view_cache`), the bins drawn with ``bin_weights`` (bins without pairs are
     left out), each pair uniformly among the bin's; sorted by reference view (a file's references are rendered
     from few views)."""
-    from cogpose.data.view_cache import ROTATION_BINS, _by_bin, object_views, view_pair_angles
+    from cogpose.data.view_cache import ROTATION_BINS, _by_bin, view_pair_angles
 
-    if len(bin_weights) != len(ROTATION_BINS):
-        raise InputError(f"novel pairs: bin_weights needs {len(ROTATION_BINS)} weights, got {len(bin_weights)}")
-    R = cache["pose"][:, :3, :3].double().numpy()
+    R, objects = _usable_objects(cache, bin_weights)
     per_bin: list[list[np.ndarray]] = [[] for _ in ROTATION_BINS]
-    for _, idx in object_views(cache["obj_id"].numpy(), (cache["valid"].sum(1) >= 32).numpy()):
+    for idx in objects:
         a, b = np.triu_indices(len(idx), 1)
         for k, p in enumerate(_by_bin(np.stack([idx[a], idx[b]], 1), view_pair_angles(R[idx])[a, b])):
             if len(p):  # the object's pairs in this bin, as the cached sampler bins them
@@ -119,13 +128,11 @@ def draw_grouped_pairs(cache: dict, n: int, per_reference: int, bin_weights: Seq
     """``n`` pairs ``[n, 3]`` (query view, reference view, bin) in groups of ``per_reference`` that share their
     reference: a reference drawn uniformly among the views with a partner, then each query's bin by
     ``bin_weights`` among the bins where it has partners and the query uniformly in it (repeats allowed)."""
-    from cogpose.data.view_cache import ROTATION_BINS, object_views, view_pair_angles
+    from cogpose.data.view_cache import ROTATION_BINS, view_pair_angles
 
-    if len(bin_weights) != len(ROTATION_BINS):
-        raise InputError(f"novel pairs: bin_weights needs {len(ROTATION_BINS)} weights, got {len(bin_weights)}")
-    R = cache["pose"][:, :3, :3].double().numpy()
+    R, objects = _usable_objects(cache, bin_weights)
     partners: dict[int, list[np.ndarray]] = {}  # view -> per bin, its partner views
-    for _, idx in object_views(cache["obj_id"].numpy(), (cache["valid"].sum(1) >= 32).numpy()):
+    for idx in objects:
         ang = view_pair_angles(R[idx])
         for a, v in enumerate(idx):
             other = np.arange(len(idx)) != a

@@ -28,7 +28,8 @@ Rows:
   that network's plan inlier share given the row's features (each pair as a two-view cache of its own, and the
   frozen features the same way: the row "the network's own input");
 * ``NAME=PATH``: a learned :class:`~cogpose.features.point_descriptor.PointDescriptor` (``--descriptors``); a
-  geometry-only one also as ``NAME + xfeat_mnv2`` (both unit vectors concatenated: the mean of the two cosines).
+  geometry-only one also as ``NAME + xfeat_mnv2`` (both unit vectors concatenated: the mean of the two cosines),
+  and with ``--novel-views`` as ``NAME + novel views ...`` (beside the chosen rendering's features).
 
 Times per view are one thread on this machine's shared CPU, the descriptors' without the backbone pass that their
 input features cost (the ``xfeat_mnv2`` row's time).
@@ -261,13 +262,36 @@ def inplane_row(K: int, cache: dict, pairs, pair_views, shards: str, real, real_
     return {"bins": res, "ms_per_view": K * xfeat_ms + choice_ms, "params": 0}
 
 
+def geometry_descriptions(model: torch.nn.Module, c: dict, views: list[int]) -> dict[int, torch.Tensor]:
+    """``{view: [N, d]}``: a geometry-only descriptor of every stored point of ``c``'s ``views`` (unit vectors)."""
+    out = {}
+    with torch.inference_mode():
+        for s in range(0, len(views), 8):
+            vs = views[s : s + 8]
+            d = model(c["points"][vs].float(), c["valid"][vs], c["feats"][vs].float())
+            out.update({v: torch.nn.functional.normalize(d[i].float(), dim=-1) for i, v in enumerate(vs)})
+    return out
+
+
+def with_geometry(features: dict, geometry: dict[int, torch.Tensor]) -> dict:
+    """Per-pair features ``{(q, r): (query [N, D], reference [N, D])}`` with each view's geometry descriptor
+    beside them, both unit vectors (the cosine becomes the mean of the two, as the ``X + xfeat_mnv2`` rows)."""
+    unit = torch.nn.functional.normalize
+    return {(q, r): (torch.cat([unit(fq.float(), dim=-1), geometry[q]], -1),
+                     torch.cat([unit(fr.float(), dim=-1), geometry[r]], -1))
+            for (q, r), (fq, fr) in features.items()}  # fmt: skip
+
+
 def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pairs, gt: bool,
-                    network: str = "") -> dict:
+                    network: str = "", geometry: dict | None = None) -> dict:
     """The rows of the reference's novel views (candidate f): the search, and with ``gt`` the reference rendered
     under the GT pose and the masked frozen features (the search's first candidate alone: its control); with
-    ``network`` each row's ``network_plan``: that network's plan inlier share given the row's features."""
+    ``network`` each row's ``network_plan``: that network's plan inlier share given the row's features.
+    ``geometry`` ``{name: geometry-only PointDescriptor}``: each search row also with that descriptor beside the
+    chosen rendering's features (``NAME + novel views...``; the descriptor is invariant to the motion, so each view's
+    own points are described, once; its time per view is added)."""
     from cogpose.data.view_cache import ROTATION_BINS, cache_shard_views
-    from cogpose.eval.feature_match import bin_label, novel_view_inlier_shares
+    from cogpose.eval.feature_match import bin_label, novel_view_inlier_shares, pair_feature_shares
     from cogpose.features import build_backbone
     from cogpose.features.novel_view import NovelViewSearch
 
@@ -280,15 +304,31 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
     if gt:
         variants += [("xfeat_mnv2 masked (the control)", NovelViewSearch(tilts=(), rolls=1), False),
                      ("xfeat_mnv2 + reference rendered under the GT pose", NovelViewSearch(), True)]
+    geo, geo_real, geo_ms = {}, {}, {}
+    for name, m in (geometry or {}).items():
+        geo[name] = geometry_descriptions(m, cache, pair_views)
+        geo_ms[name] = _timed(m, cache, pair_views[:32])
+        if real is not None:
+            geo_real[name] = geometry_descriptions(m, real[0], list(range(len(real[0]["points"]))))
     rows = {}
     for label, search, gt_render in variants:
         res = novel_view_inlier_shares(cache, pairs, found, search, bb, gt_render=gt_render)
         bins = {bin_label(k): res[bin_label(k)] for k in range(len(ROTATION_BINS))}
+        res_real = None
         if real is not None:
-            bins["ycbv"] = novel_view_inlier_shares(real[0], real[1], real_views, search, bb, gt_render=gt_render)["all"]
+            res_real = novel_view_inlier_shares(real[0], real[1], real_views, search, bb, gt_render=gt_render)
+            bins["ycbv"] = res_real["all"]
         rows[label] = {"bins": bins, "ms_per_view": res["ms_query"], "ms_reference": res["ms_reference"], "params": 0}
         if network:
             rows[label]["network_plan"] = network_plan_inliers(network, cache, pairs, per_pair=res["features"])
+        for name in geo if not gt_render else ():
+            shares = pair_feature_shares(cache, pairs, with_geometry(res["features"], geo[name]))
+            gbins = {bin_label(k): shares[bin_label(k)] for k in range(len(ROTATION_BINS))}
+            if res_real is not None:
+                gbins["ycbv"] = pair_feature_shares(real[0], real[1], with_geometry(res_real["features"], geo_real[name]))["all"]
+            rows[f"{name} + {label.removeprefix('xfeat_mnv2 + ')}"] = {
+                "bins": gbins, "ms_per_view": res["ms_query"] + geo_ms[name], "ms_reference": res["ms_reference"],
+                "params": sum(x.numel() for x in geometry[name].parameters())}  # fmt: skip
     if network:  # the frozen features the same way (each pair its own two-view cache: the same point sampling)
         own = {(q, r): (cache["feats"][q], cache["feats"][r]) for q, r, _ in pairs}
         rows["xfeat_mnv2 (frozen), the network's own input"] = {
@@ -427,8 +467,14 @@ def main() -> None:
                                                                   real_pairs, xfeat_ms)  # fmt: skip
         print(f"in-plane search ({K}) " + " ".join(f"{b} {v:.2f}" for b, v in rows[f"xfeat_mnv2 + in-plane search ({K})"]["bins"].items()))
     if args.novel_views:
+        geometry = {}
+        for item in args.descriptors:  # the geometry-only descriptors also beside the novel views
+            name, path = item.split("=", 1)
+            m = load_descriptor(path)
+            if m.conf["d_in"] == 0:
+                geometry[name] = m
         for label, row in novel_view_rows(cache, pairs, pair_views, args.shards, real, real_pairs, args.novel_gt,
-                                          args.network).items():  # fmt: skip
+                                          args.network, geometry).items():  # fmt: skip
             rows[label] = row
             print(f"{label} " + " ".join(f"{b} {v:.2f}" for b, v in row["bins"].items())
                   + f"  {row['ms_per_view']:.0f} ms/query view, {row.get('ms_reference', float('nan')):.0f} ms/reference"

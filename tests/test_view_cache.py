@@ -254,6 +254,50 @@ def test_feature_yardstick_script_runs_with_other_rows(shards, cache, tmp_path):
     assert out.is_file() and out.with_suffix(".md").read_text().startswith("| feature |")
 
 
+def test_pair_feature_shares_are_the_extractor_shares(cache):
+    """cogpose.eval.feature_match.pair_feature_shares with each pair given the cache's own features scores exactly
+    what feature_inlier_shares does with the identity extractor; random features score below them."""
+    from cogpose.data.view_cache import load_view_cache
+    from cogpose.eval.feature_match import feature_inlier_shares, pair_feature_shares, select_cache_pairs
+
+    c = load_view_cache(cache)
+    pairs = select_cache_pairs(c, 3, seed=0)
+    assert pairs
+    own = {(q, r): (c["feats"][q], c["feats"][r]) for q, r, _ in pairs}
+    assert pair_feature_shares(c, pairs, own) == pytest.approx(feature_inlier_shares(lambda p, v, f: f, c, pairs),
+                                                               abs=0.0, nan_ok=True)
+    g = torch.Generator().manual_seed(0)
+    noise = {k: (torch.randn(v[0].shape, generator=g), torch.randn(v[1].shape, generator=g)) for k, v in own.items()}
+    assert pair_feature_shares(c, pairs, noise)["all"] < pair_feature_shares(c, pairs, own)["all"]
+
+
+def test_feature_yardstick_novel_view_rows_with_a_geometry_descriptor(shards, cache, tmp_path):
+    """bench_feature_match.py --novel-views with a geometry-only descriptor: the search's rows and the same rows
+    with the descriptor beside the chosen rendering's features, each scored, the descriptor's time added."""
+    import json
+    import subprocess
+    import sys
+
+    from cogpose.features.point_descriptor import PointDescriptor, save_descriptor
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_feature_match.py"
+    if not script.is_file():
+        pytest.skip("benchmarks/ is not part of an installed package")
+    torch.manual_seed(0)
+    geo = save_descriptor(PointDescriptor({"d_in": 0, "width": 8, "d_out": 8}).eval(), tmp_path / "g.pt", meta={})
+    out = tmp_path / "nv.png"
+    res = subprocess.run([sys.executable, str(script), "--cache", str(cache), "--shards", str(shards), "--per-bin", "1",
+                          "--ycbv", "", "--no-baselines", "--novel-views", "--descriptors", f"g={geo}",
+                          "--out", str(out)], capture_output=True, text=True, timeout=900, cwd=script.parent)  # fmt: skip
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    for label in ("novel views of the reference", "novel views, refined by the query's camera"):
+        alone, beside = rows[f"xfeat_mnv2 + {label}"], rows[f"g + {label}"]
+        scored = [v for v in beside["bins"].values() if v == v]
+        assert scored and all(0.0 <= v <= 1.0 for v in scored)
+        assert beside["ms_per_view"] > alone["ms_per_view"] and beside["params"] > 0
+
+
 def test_widest_gt_bin_is_drawn_at_180_deg():
     """max_rotation_deg 180 (the curricula's end) draws the 120-180 deg bin too (its upper edge is 180.01)."""
     from cogpose.data.view_cache import CachedPairDataset

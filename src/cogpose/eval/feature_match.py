@@ -172,6 +172,16 @@ def _bin_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], describe: Ca
     return res
 
 
+def pair_feature_shares(cache: dict, pairs: Sequence[tuple[int, int, int]],
+                        features: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]],
+                        threshold: float = 0.1) -> dict[str, float | int]:
+    """:func:`feature_inlier_shares` of features given per pair: ``features[(q, r)] = (query [N, D], reference
+    [N, D])`` over all the cache's stored points of the two views (as its ``feats``; the valid ones are matched),
+    e.g. the reference described at a rendering chosen for that query."""
+    return _bin_shares(cache, pairs, lambda q, r: (features[(q, r)][0][cache["valid"][q]],
+                                                   features[(q, r)][1][cache["valid"][r]]), threshold)
+
+
 def search_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], rotated: Sequence[dict[int, torch.Tensor]],
                          search, threshold: float = 0.1) -> dict[str, float | int]:
     """:func:`feature_inlier_shares` of the frozen features with the in-plane rotation search
@@ -253,8 +263,7 @@ def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]],
                     chosen[(q, r)] = (k, refined)
                 t_c.append(time.perf_counter() - t0)
             desc[(q, r)] = (q_feats[q], fr)
-    res: dict[str, Any] = dict(_bin_shares(cache, pairs, lambda q, r: (desc[(q, r)][0][cache["valid"][q]],
-                                                                       desc[(q, r)][1][cache["valid"][r]]), threshold))
+    res: dict[str, Any] = dict(pair_feature_shares(cache, pairs, desc, threshold))
     res["ms_reference"] = 1000 * float(np.mean(t_r)) if t_r else float("nan")
     res["ms_query"] = 1000 * (float(np.mean(t_q)) + (float(np.mean(t_c)) if t_c else 0.0))
     res["chosen"], res["features"] = chosen, desc

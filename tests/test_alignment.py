@@ -106,3 +106,54 @@ def test_input_validation():
         weighted_umeyama(torch.zeros(1, 4, 3), torch.zeros(1, 4, 3), torch.zeros(1, 5))
     with pytest.raises(ValueError, match=r"\[B, N, 3\]"):
         weighted_umeyama(torch.zeros(1, 4, 3), torch.zeros(1, 5, 3))
+
+
+def _diffuse_plans(P, Q, wrong: float, seed: int):
+    """Plans ``M_pq``, ``M_qp`` ``[B, N, N]`` between ``P`` and ``Q = R P + t`` (same order): each row has its
+    mass on the right partner, except a share ``wrong`` of the rows, whose largest entry is a random wrong point;
+    every row also spreads 30 % of its mass over the whole cloud (a diffuse plan)."""
+    g = torch.Generator().manual_seed(seed)
+    B, N, _ = P.shape
+    M = torch.full((B, N, N), 0.3 / N, dtype=P.dtype)
+    j = torch.arange(N).repeat(B, 1)
+    bad = torch.rand(B, N, generator=g) < wrong
+    j = torch.where(bad, torch.randint(0, N, (B, N), generator=g), j)
+    M.scatter_add_(2, j[..., None], torch.full((B, N, 1), 0.7, dtype=P.dtype))
+    return M, M.transpose(1, 2).contiguous() / M.transpose(1, 2).sum(-1, keepdim=True)
+
+
+def test_robust_plan_umeyama_exact_with_right_matches_and_robust_to_wrong_ones():
+    """Hard matches of plans with the right partners on top recover the pose exactly, diffuse as the plans are
+    (the soft mean of a diffuse row is pulled to the centroid); with 40 % of the rows' tops wrong the
+    reweighted solve stays within a degree, where the paper's soft solve and the unweighted hard one do not."""
+    from cogpose.geometry.alignment import robust_plan_umeyama
+
+    R, t, P, Q = _problem(B=3, N=200, seed=2)
+    w = torch.full((3, 200), 1.0 / 200, dtype=torch.float64)
+    M_pq, M_qp = _diffuse_plans(P, Q, 0.0, 0)
+    a = robust_plan_umeyama(P, Q, M_pq, M_qp, w, w, sigma=0.1, iters=0)
+    assert (a.R - R).abs().max() < 1e-8 and (a.t - t).abs().max() < 1e-7
+    M_pq, M_qp = _diffuse_plans(P, Q, 0.4, 1)
+    robust = robust_plan_umeyama(P, Q, M_pq, M_qp, w, w, sigma=0.1, iters=10)
+    hard = robust_plan_umeyama(P, Q, M_pq, M_qp, w, w, sigma=0.1, iters=0)
+    soft = joint_umeyama(P, Q, M_pq, M_qp, w, w)
+    err = lambda a: rotation_error_deg(a.R, R)  # noqa: E731
+    assert err(robust).max() < 1.0, err(robust)
+    assert (err(hard) > 3 * err(robust)).all() and (err(soft) > 3 * err(robust)).all(), (err(hard), err(soft))
+
+
+def test_robust_plan_umeyama_validates_and_keeps_a_pose_when_every_weight_vanishes():
+    from cogpose.geometry.alignment import robust_plan_umeyama
+
+    R, t, P, Q = _problem(B=2, N=20, seed=3)
+    M = torch.eye(20, dtype=torch.float64).repeat(2, 1, 1)
+    w = torch.ones(2, 20, dtype=torch.float64)
+    with pytest.raises(ValueError, match="do not agree"):
+        robust_plan_umeyama(P, Q[:, :10], M, M, w, w, sigma=0.1)
+    with pytest.raises(ValueError, match="w_p"):
+        robust_plan_umeyama(P, Q, M, M, w[:, :5], w, sigma=0.1)
+    with pytest.raises(ValueError, match="sigma"):
+        robust_plan_umeyama(P, Q, M, M, w, w, sigma=0.0)
+    far = robust_plan_umeyama(P, Q + 1e6 * (torch.arange(20.0, dtype=torch.float64)[:, None] % 2), M, M, w, w,
+                              sigma=1e-9, iters=3)  # every residual huge: the first solve is kept
+    assert torch.isfinite(far.R).all() and torch.allclose(torch.det(far.R), torch.ones(2, dtype=torch.float64))

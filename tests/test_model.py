@@ -274,3 +274,34 @@ def test_overfit_one_pair_below_5_degrees():
     # after a change that only reordered a log-softmax reduction): the best of two seeds must get there
     errs = [_overfit(300, seed=s)[1] for s in (0, 1)]
     assert min(errs) < 5.0, errs
+
+
+def test_robust_fine_solve_is_an_inference_option():
+    """matching.robust_iters > 0: the fine pose at inference comes from the plan's hard matches, reweighted
+    (robust_plan_umeyama); the coarse pose, the plans and training are the paper's; a bad value is refused."""
+    from cogpose.geometry.alignment import robust_plan_umeyama
+
+    torch.manual_seed(0)
+    paper = COG({**TINY, "feat_dim": 6}).eval()
+    robust = COG({**TINY, "feat_dim": 6, "matching": {"robust_iters": 4, "robust_sigma": 0.3}})
+    robust.load_state_dict(paper.state_dict())
+    robust.eval()
+    b = make_batch(B=2, N=96, n=24, d_f=6, seed=4)
+    with torch.no_grad():
+        a, r = paper(b), robust(b)
+    assert torch.equal(a["coarse"]["R"], r["coarse"]["R"]) and torch.equal(a["fine"][0]["M_pq"], r["fine"][0]["M_pq"])
+    f = r["fine"][0]
+    P_moved = f["P"] @ a["coarse"]["R"].transpose(-1, -2) + a["coarse"]["t"].unsqueeze(1)
+    want = robust_plan_umeyama(P_moved, f["Q"], f["M_pq"], f["M_qp"], f["w_p"], f["w_q"], 0.3 * 0.1, 4)
+    assert torch.allclose(f["R"], want.R @ a["coarse"]["R"], atol=1e-5)
+    assert not torch.allclose(a["R"], r["R"], atol=1e-4)
+    paper.train(), robust.train()
+    torch.manual_seed(1)
+    ta = paper(b)
+    torch.manual_seed(1)
+    tr = robust(b)
+    assert torch.equal(ta["R"], tr["R"])  # training solves as the paper does
+    with pytest.raises(ValueError, match="robust_iters"):
+        COG({**TINY, "matching": {"robust_iters": -1}})
+    with pytest.raises(ValueError, match="robust_sigma"):
+        COG({**TINY, "matching": {"robust_sigma": 0.0}})

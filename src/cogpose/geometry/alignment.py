@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import torch
 
-__all__ = ["Alignment", "weighted_umeyama", "joint_umeyama", "rotation_from_covariance"]
+__all__ = ["Alignment", "weighted_umeyama", "joint_umeyama", "robust_plan_umeyama", "rotation_from_covariance"]
 
 
 class Alignment(NamedTuple):
@@ -148,3 +148,53 @@ def joint_umeyama(
     Y = torch.cat([M_pq @ Q, Q], dim=1)
     w = torch.cat([w_p, w_q], dim=1)
     return weighted_umeyama(X, Y, w)
+
+
+def robust_plan_umeyama(P: torch.Tensor, Q: torch.Tensor, M_pq: torch.Tensor, M_qp: torch.Tensor, w_p: torch.Tensor,
+                        w_q: torch.Tensor, sigma: float, iters: int = 5) -> Alignment:
+    r"""A robust form of :func:`joint_umeyama`: each point's most likely partner in the plan instead of the soft
+    mean, and iteratively reweighted least squares on the residuals.
+
+    The two directions' hard matches (``argmax`` of each row of ``M_pq`` and ``M_qp``) are weighted by the
+    confidences times the row's largest entry, solved once, then ``iters`` times re-solved with each weight
+    multiplied by the Geman-McClure factor :math:`(\sigma^2 / (\sigma^2 + r^2))^2` of its residual ``r`` under
+    the current pose. The soft mean of a diffuse row lies inside the other cloud, not on its surface, so its
+    residual says little about the match; a hard match is right or wrong, and the reweighting lets the wrong
+    ones go. (GeoTransformer's local-to-global registration refines its pose the same way, by repeated weighted
+    solves over the matches the current pose keeps; the paper is silent on robust solving.) A batch row whose
+    weights all vanish keeps its previous pose. Not differentiable through the matches (``argmax``): for
+    inference.
+
+    Args:
+        P: query points ``[B, N, 3]``; Q: reference points ``[B, M, 3]``.
+        M_pq: row-stochastic ``[B, N, M]``; M_qp: row-stochastic ``[B, M, N]`` (as :func:`joint_umeyama`).
+        w_p, w_q: non-negative weights ``[B, N]``, ``[B, M]`` (the normalised confidences; 0 on padding).
+        sigma: the residual scale, in the points' units.
+        iters: reweighting rounds (0: the hard matches' weighted solve alone).
+
+    Returns:
+        :class:`Alignment` ``q ~= R p + t`` (query onto reference), as :func:`joint_umeyama`.
+    """
+    B, N, M = M_pq.shape
+    if P.shape != (B, N, 3) or Q.shape != (B, M, 3) or M_qp.shape != (B, M, N):
+        raise ValueError(f"robust_plan_umeyama: P {tuple(P.shape)}, Q {tuple(Q.shape)}, M_pq {tuple(M_pq.shape)}, "
+                         f"M_qp {tuple(M_qp.shape)} do not agree")  # fmt: skip
+    if w_p.shape != (B, N) or w_q.shape != (B, M):
+        raise ValueError(f"robust_plan_umeyama: w_p {tuple(w_p.shape)}, w_q {tuple(w_q.shape)}; expected {(B, N)}, {(B, M)}")
+    if not sigma > 0 or iters < 0:
+        raise ValueError(f"robust_plan_umeyama: sigma must be > 0 and iters >= 0, got {sigma}, {iters}")
+    top_pq, j_pq = M_pq.max(-1)
+    top_qp, j_qp = M_qp.max(-1)
+    X = torch.cat([P, torch.gather(P, 1, j_qp.unsqueeze(-1).expand(-1, -1, 3))], 1)
+    Y = torch.cat([torch.gather(Q, 1, j_pq.unsqueeze(-1).expand(-1, -1, 3)), Q], 1)
+    w = torch.cat([w_p * top_pq, w_q * top_qp], 1).clamp_min(0)
+    ali = weighted_umeyama(X, Y, w)
+    R, t = ali.R, ali.t
+    for _ in range(int(iters)):
+        r2 = (X @ R.transpose(-1, -2) + t.unsqueeze(1) - Y).pow(2).sum(-1)
+        wk = w * (sigma**2 / (sigma**2 + r2)) ** 2
+        ok = wk.sum(-1) > 1e-6 * w.sum(-1).clamp_min(1e-30)
+        step = weighted_umeyama(X, Y, wk)
+        R = torch.where(ok[:, None, None], step.R, R)
+        t = torch.where(ok[:, None], step.t, t)
+    return Alignment(R, t)

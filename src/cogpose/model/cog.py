@@ -58,7 +58,7 @@ import torch
 from torch import nn
 
 from cogpose.config import deep_merge, to_namespace
-from cogpose.geometry.alignment import joint_umeyama
+from cogpose.geometry.alignment import joint_umeyama, robust_plan_umeyama
 from cogpose.geometry.pointcloud import pairwise_sq_dist
 from cogpose.matching.correspondence import MODES, ent, soft_correspondence
 from cogpose.matching.sinkhorn import affinity_log_kernel, normalized_marginals
@@ -99,6 +99,11 @@ default_conf: dict[str, Any] = {
         "semantic_prior": True,
         "eps": 1e-6,
         "dustbin_init": 1.0,
+        # the fine pose at inference from the plan's hard matches, reweighted robustly this many times
+        # (cogpose.geometry.alignment.robust_plan_umeyama; 0: the paper's soft joint Umeyama, Eq. 5), with the
+        # residual scale robust_sigma x norm_radius. Off by default: the paper's inference is Eq. 5
+        "robust_iters": 0,
+        "robust_sigma": 0.3,
     },
     "refine_iters": 1,  # fine passes at inference (paper default t = 1)
     "train_refine_iters": 1,
@@ -126,6 +131,9 @@ def make_conf(conf: Mapping[str, Any] | None = None, base: Mapping[str, Any] | N
     out = deep_merge(base if base is not None else default_conf, conf or {})
     if out["matching"]["mode"] not in MODES:
         raise ValueError(f"matching.mode must be one of {MODES}, got {out['matching']['mode']!r}")
+    if int(out["matching"]["robust_iters"]) < 0 or not float(out["matching"]["robust_sigma"]) > 0:
+        raise ValueError("matching.robust_iters must be >= 0 and matching.robust_sigma > 0, got "
+                         f"{out['matching']['robust_iters']!r}, {out['matching']['robust_sigma']!r}")
     if out["hidden_dim"] % out["num_heads"]:
         raise ValueError("hidden_dim must be divisible by num_heads")
     if out["embedding"]["dim"] % 2:
@@ -265,7 +273,11 @@ class COG(nn.Module):
             corr = soft_correspondence(log_K, f32(c_p), f32(c_q), m.mode, m.sinkhorn_iters, phase.dustbin, vp, vq)
             # pose and loss weights: normalised confidences in every mode (the confidence branch is always trained)
             w_p, w_q = normalized_marginals(f32(c_p), vp), normalized_marginals(f32(c_q), vq)
-            ali = joint_umeyama(P.float(), Q.float(), corr.M_pq, corr.M_qp, w_p, w_q)
+            if m.robust_iters > 0 and phase is self.fine and not self.training:
+                ali = robust_plan_umeyama(P.float(), Q.float(), corr.M_pq, corr.M_qp, w_p, w_q,
+                                          m.robust_sigma * self.conf.norm_radius, m.robust_iters)  # fmt: skip
+            else:
+                ali = joint_umeyama(P.float(), Q.float(), corr.M_pq, corr.M_qp, w_p, w_q)
         return {
             "R": ali.R, "t": ali.t, "M_pq": corr.M_pq, "M_qp": corr.M_qp, "log_plan": corr.log_plan,
             "ot_w_p": corr.w_p, "ot_w_q": corr.w_q, "w_p": w_p, "w_q": w_q,

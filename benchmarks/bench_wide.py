@@ -23,7 +23,8 @@ Writes ``OUT/wide.md`` (the tables), ``OUT/wide.json``, ``OUT/error_vs_rotation.
 ``OUT/records/<method>.jsonl``, appended pair by pair: a rerun skips the pairs already recorded (``--fresh``
 starts over). A method spec may carry estimator options: ``cog:pipeline=paper``,
 ``cog:post.polish=false+post.verify=false`` (options joined by ``+``; :class:`cogpose.inference.post.PostConfig`),
-``cog:novel.refine=true`` (the novel views with options of :class:`cogpose.features.novel_view.NovelViewSearch`)
+``cog:novel.refine=true`` (the novel views with options of :class:`cogpose.features.novel_view.NovelViewSearch`),
+``cog:matching.robust_iters=5`` (the model's ``matching`` conf)
 or ``cog@runs/x.pt`` (checkpoint path).
 """
 
@@ -78,6 +79,8 @@ def build(spec: str):
             kwargs.setdefault("post", {})[k[5:]] = _value(v)
         elif k.startswith("novel."):  # novel-view options (NovelViewSearch), e.g. novel.rerender=1
             kwargs["novel_views"] = {**(kwargs.get("novel_views") or {}), k[6:]: _value(v)}
+        elif k.startswith("matching."):  # the model's matching conf, e.g. matching.robust_iters=5
+            kwargs.setdefault("matching", {})[k[9:]] = _value(v)
         else:
             kwargs[k] = _value(v)
     if ckpt:

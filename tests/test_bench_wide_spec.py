@@ -1,5 +1,5 @@
-"""benchmarks/bench_wide.py's method specs: ``name[@checkpoint][:key=value+...]`` with ``post.`` and ``novel.``
-options reach the estimator."""
+"""benchmarks/bench_wide.py's method specs: ``name[@checkpoint][:key=value+...]`` with ``post.``, ``novel.`` and
+``matching.`` options reach the estimator (``matching.``: the model's conf)."""
 
 from __future__ import annotations
 
@@ -19,4 +19,6 @@ def test_a_spec_sets_post_and_novel_view_options():
     assert est.pipeline == "paper" and est.post.tau == pytest.approx(0.05)
     assert est.novel is not None and est.novel.refine and est.novel.prefilter == 8
     _, plain = build("cog_untrained")
-    assert plain.novel is None
+    assert plain.novel is None and plain.model.conf.matching.robust_iters == 0
+    _, robust = build("cog_untrained:matching.robust_iters=5+matching.robust_sigma=0.2")
+    assert robust.model.conf.matching.robust_iters == 5 and robust.model.conf.matching.robust_sigma == pytest.approx(0.2)

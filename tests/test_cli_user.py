@@ -644,3 +644,15 @@ def test_estimate_novel_views_option_reports_the_rendering(capsys, pair, tiny_ch
     assert set(nv) >= {"candidate", "support", "tilt_deg", "rotation", "refined", "cached"}
     assert nv["refined"] is False and np.asarray(nv["rotation"]).shape == (3, 3)
     _err(capsys, _est(q, r, "--checkpoint", str(tiny_checkpoint), "--novel-views", "on"), "--novel-views", "feat_dim")
+
+
+def test_estimate_robust_solve_option(capsys, pair):
+    """``--robust-solve 3``: the network's fine pose from its plan's hard matches, reweighted; the JSON says so; a
+    negative count is refused in one line naming the option."""
+    q, r = pair
+    assert main(_est(q, r, "--pipeline", "paper", "--robust-solve", "3", "--points", "256,64")) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["robust_solve"] == 3 and np.isfinite(np.asarray(doc["T_query_reference"])).all()
+    assert main(_est(q, r, "--pipeline", "paper", "--points", "256,64")) == 0
+    assert json.loads(capsys.readouterr().out)["robust_solve"] == 0
+    _err(capsys, _est(q, r, "--robust-solve", "-1"), "--robust-solve")

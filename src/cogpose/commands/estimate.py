@@ -56,6 +56,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="describe the reference from re-rendered viewpoints and match the query to the one that "
                              "agrees (cogpose.features.novel_view; ~3 s more per reference on a CPU): for views far "
                              "apart; refine: also render it by the query's camera (default: off)")
+    parser.add_argument("--robust-solve", type=int, default=0, metavar="ITERS",
+                        help="the network's fine pose from its plan's hard matches, reweighted ITERS times "
+                             "(model conf matching.robust_iters; 0, the default: the paper's soft solve); "
+                             "with --pipeline paper it solves more pairs far apart (docs/FEATURES.md)")
     parser.add_argument("--checkpoint", metavar="PATH", default=None,
                         help="model checkpoint (default: the shipped cogpose/assets/cog_default.pt)")
     parser.add_argument("--reference-pose", metavar="JSON", default=None,
@@ -98,6 +102,14 @@ def parse_points(text: str | None) -> dict[str, int]:
     return {"n_fine": n_fine, "n_coarse": n_coarse}
 
 
+def robust_solve(iters: int) -> dict:
+    """``--robust-solve ITERS`` -> the model conf override ``{"matching": {"robust_iters": ITERS}}`` (``{}`` for
+    0: the checkpoint's own); InputError naming the option for a negative count."""
+    if iters < 0:
+        raise InputError(f"--robust-solve: expected a number of reweighting rounds >= 0, got {iters}")
+    return {"matching": {"robust_iters": int(iters)}} if iters else {}
+
+
 def run(args: argparse.Namespace) -> int:
     from cogpose.checks import check_pair, load_pose_file
     from cogpose.device import resolve_device
@@ -136,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     estimator = PoseEstimator.from_pretrained(args.checkpoint, device=device, seed=args.seed, pipeline=args.pipeline,
                                               novel_views={"off": False, "on": True}.get(args.novel_views, "refine"),
-                                              **parse_points(args.points))  # fmt: skip
+                                              **robust_solve(args.robust_solve), **parse_points(args.points))  # fmt: skip
     t_load = time.perf_counter() - t0
     result = estimator.estimate(query, reference)
     sources = {"query": str(args.query), "reference": str(args.reference),

@@ -175,6 +175,12 @@ def alternatives_json(result: Any) -> list[dict[str, Any]]:
     return out
 
 
+def _robust_iters(estimator: Any) -> int:
+    """The network's ``matching.robust_iters`` (0: the paper's soft solve; also for models without that conf)."""
+    matching = getattr(getattr(getattr(estimator, "model", None), "conf", None), "matching", None)
+    return int(getattr(matching, "robust_iters", 0) or 0)
+
+
 def build_result_json(query: Any, reference: Any, result: Any, estimator: Any, device: Any, report: Any,
                       T_r_model: np.ndarray | None, sources: dict[str, Any]) -> dict[str, Any]:
     """The JSON document written by ``--out`` (see docs/USAGE.md for the fields)."""
@@ -196,6 +202,7 @@ def build_result_json(query: Any, reference: Any, result: Any, estimator: Any, d
         "overlap": overlap_fraction(result.conf_query),
         "num_points": {"query": int(len(result.points_query)), "reference": int(len(result.points_reference))},
         "sampling": {"n_fine": getattr(estimator, "n_fine", None), "n_coarse": getattr(estimator, "n_coarse", None)},
+        "robust_solve": _robust_iters(estimator),
         "timings": {str(k): float(v) for k, v in (getattr(result, "timings", None) or {}).items()},
         "backbone": backbone,
         "checkpoint": checkpoint,

@@ -295,12 +295,6 @@ def test_robust_fine_solve_is_an_inference_option():
     want = robust_plan_umeyama(P_moved, f["Q"], f["M_pq"], f["M_qp"], f["w_p"], f["w_q"], 0.3 * 0.1, 4)
     assert torch.allclose(f["R"], want.R @ a["coarse"]["R"], atol=1e-5)
     assert not torch.allclose(a["R"], r["R"], atol=1e-4)
-    both = COG({**TINY, "feat_dim": 6, "matching": {"robust_iters": 4, "robust_coarse": True}})
-    both.load_state_dict(paper.state_dict())
-    with torch.no_grad():
-        c = both.eval()(b)["coarse"]
-    want = robust_plan_umeyama(c["P"], c["Q"], c["M_pq"], c["M_qp"], c["w_p"], c["w_q"], 0.3 * 0.1, 4)
-    assert torch.allclose(c["R"], want.R, atol=1e-5) and not torch.allclose(c["R"], a["coarse"]["R"], atol=1e-4)
     paper.train(), robust.train()
     torch.manual_seed(1)
     ta = paper(b)

@@ -104,7 +104,6 @@ default_conf: dict[str, Any] = {
         # residual scale robust_sigma x norm_radius. Off by default: the paper's inference is Eq. 5
         "robust_iters": 0,
         "robust_sigma": 0.3,
-        "robust_coarse": False,  # the same for the coarse phase's pose (with robust_iters > 0)
     },
     "refine_iters": 1,  # fine passes at inference (paper default t = 1)
     "train_refine_iters": 1,
@@ -274,7 +273,7 @@ class COG(nn.Module):
             corr = soft_correspondence(log_K, f32(c_p), f32(c_q), m.mode, m.sinkhorn_iters, phase.dustbin, vp, vq)
             # pose and loss weights: normalised confidences in every mode (the confidence branch is always trained)
             w_p, w_q = normalized_marginals(f32(c_p), vp), normalized_marginals(f32(c_q), vq)
-            if m.robust_iters > 0 and (phase is self.fine or m.robust_coarse) and not self.training:
+            if m.robust_iters > 0 and phase is self.fine and not self.training:
                 ali = robust_plan_umeyama(P.float(), Q.float(), corr.M_pq, corr.M_qp, w_p, w_q,
                                           m.robust_sigma * self.conf.norm_radius, m.robust_iters)  # fmt: skip
             else:

@@ -262,17 +262,6 @@ def inplane_row(K: int, cache: dict, pairs, pair_views, shards: str, real, real_
     return {"bins": res, "ms_per_view": K * xfeat_ms + choice_ms, "params": 0}
 
 
-def geometry_descriptions(model: torch.nn.Module, c: dict, views: list[int]) -> dict[int, torch.Tensor]:
-    """``{view: [N, d]}``: a geometry-only descriptor of every stored point of ``c``'s ``views`` (unit vectors)."""
-    out = {}
-    with torch.inference_mode():
-        for s in range(0, len(views), 8):
-            vs = views[s : s + 8]
-            d = model(c["points"][vs].float(), c["valid"][vs], c["feats"][vs].float())
-            out.update({v: torch.nn.functional.normalize(d[i].float(), dim=-1) for i, v in enumerate(vs)})
-    return out
-
-
 def with_geometry(features: dict, geometry: dict[int, torch.Tensor]) -> dict:
     """Per-pair features ``{(q, r): (query [N, D], reference [N, D])}`` with each view's geometry descriptor
     beside them, both unit vectors (the cosine becomes the mean of the two, as the ``X + xfeat_mnv2`` rows)."""
@@ -291,7 +280,7 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
     chosen rendering's features (``NAME + novel views...``; the descriptor is invariant to the motion, so each view's
     own points are described, once; its time per view is added)."""
     from cogpose.data.view_cache import ROTATION_BINS, cache_shard_views
-    from cogpose.eval.feature_match import bin_label, novel_view_inlier_shares, pair_feature_shares
+    from cogpose.eval.feature_match import bin_label, describe_views, novel_view_inlier_shares, pair_feature_shares
     from cogpose.features import build_backbone
     from cogpose.features.novel_view import NovelViewSearch
 
@@ -304,12 +293,15 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
     if gt:
         variants += [("xfeat_mnv2 masked (the control)", NovelViewSearch(tilts=(), rolls=1), False),
                      ("xfeat_mnv2 + reference rendered under the GT pose", NovelViewSearch(), True)]
+    def unit_descriptions(m: torch.nn.Module, c: dict, views) -> dict[int, torch.Tensor]:
+        return {v: torch.nn.functional.normalize(d.float(), dim=-1) for v, d in describe_views(m, c, views, 8).items()}
+
     geo, geo_real, geo_ms = {}, {}, {}
     for name, m in (geometry or {}).items():
-        geo[name] = geometry_descriptions(m, cache, pair_views)
+        geo[name] = unit_descriptions(m, cache, pair_views)
         geo_ms[name] = _timed(m, cache, pair_views[:32])
         if real is not None:
-            geo_real[name] = geometry_descriptions(m, real[0], list(range(len(real[0]["points"]))))
+            geo_real[name] = unit_descriptions(m, real[0], range(len(real[0]["points"])))
     rows = {}
     for label, search, gt_render in variants:
         res = novel_view_inlier_shares(cache, pairs, found, search, bb, gt_render=gt_render)
@@ -377,11 +369,13 @@ def main() -> None:
     if not args.no_baselines:
         extractors["xfeat_mnv2 (frozen)"] = (lambda p, v, f: f, 0, xfeat_ms)
         extractors["fpfh"] = (fpfh_extractor, 0, None)
+    geometry = {}  # the geometry-only descriptors (also beside the novel views)
     for item in args.descriptors:
         name, path = item.split("=", 1)
         m = load_descriptor(path)
         extractors[name] = (lambda p, v, f, m=m: m(p, v, f), sum(x.numel() for x in m.parameters()), None)
         if m.conf["d_in"] == 0:  # a geometry-only descriptor: also beside the frozen features, equal cosine weight
+            geometry[name] = m
             extractors[f"{name} + xfeat_mnv2"] = (
                 lambda p, v, f, m=m: torch.cat([m(p, v, f), torch.nn.functional.normalize(f, dim=-1)], -1),
                 sum(x.numel() for x in m.parameters()), None)  # fmt: skip
@@ -467,12 +461,6 @@ def main() -> None:
                                                                   real_pairs, xfeat_ms)  # fmt: skip
         print(f"in-plane search ({K}) " + " ".join(f"{b} {v:.2f}" for b, v in rows[f"xfeat_mnv2 + in-plane search ({K})"]["bins"].items()))
     if args.novel_views:
-        geometry = {}
-        for item in args.descriptors:  # the geometry-only descriptors also beside the novel views
-            name, path = item.split("=", 1)
-            m = load_descriptor(path)
-            if m.conf["d_in"] == 0:
-                geometry[name] = m
         for label, row in novel_view_rows(cache, pairs, pair_views, args.shards, real, real_pairs, args.novel_gt,
                                           args.network, geometry).items():  # fmt: skip
             rows[label] = row

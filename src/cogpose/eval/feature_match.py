@@ -126,6 +126,19 @@ def nn_matches(desc_q: torch.Tensor, desc_r: torch.Tensor) -> np.ndarray:
     return np.stack([np.arange(len(nn)), nn], 1)
 
 
+def describe_views(extractor: Extractor, cache: dict, views: Sequence[int], batch_views: int = 32) -> dict[int, torch.Tensor]:
+    """``{view: [N, d]}``: ``extractor``'s description of every stored point of ``cache``'s ``views`` (padded ones
+    included, marked invalid to it), in batches of ``batch_views`` views."""
+    desc: dict[int, torch.Tensor] = {}
+    views = list(views)
+    with torch.inference_mode():
+        for s in range(0, len(views), batch_views):
+            vs = views[s : s + batch_views]
+            out = extractor(cache["points"][vs].float(), cache["valid"][vs], cache["feats"][vs].float())
+            desc.update({v: out[i].cpu() for i, v in enumerate(vs)})
+    return desc
+
+
 def feature_inlier_shares(
     extractor: Extractor,
     cache: dict,
@@ -135,17 +148,9 @@ def feature_inlier_shares(
 ) -> dict[str, float | int]:
     """Mean nearest-neighbour inlier share per bin of ``extractor`` on ``pairs`` (:func:`select_cache_pairs`) of
     ``cache``; returns ``{bin label: share, bin label + "/pairs": n}`` and the same over all pairs as ``"all"``. The extractor sees each view once, in
-    batches of ``batch_views`` views (all stored points, padded ones marked invalid)."""
-    views = sorted({v for q, r, _ in pairs for v in (q, r)})
-    desc: dict[int, torch.Tensor] = {}
-    with torch.inference_mode():
-        for s in range(0, len(views), batch_views):
-            vs = views[s : s + batch_views]
-            pts, val = cache["points"][vs].float(), cache["valid"][vs]
-            out = extractor(pts, val, cache["feats"][vs].float())
-            for i, v in enumerate(vs):
-                desc[v] = out[i][val[i]].cpu()
-    return _bin_shares(cache, pairs, lambda q, r: (desc[q], desc[r]), threshold)
+    batches of ``batch_views`` views (:func:`describe_views`)."""
+    desc = describe_views(extractor, cache, sorted({v for q, r, _ in pairs for v in (q, r)}), batch_views)
+    return pair_feature_shares(cache, pairs, {(q, r): (desc[q], desc[r]) for q, r, _ in pairs}, threshold)
 
 
 def _bin_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], describe: Callable, threshold: float) -> dict:

@@ -403,12 +403,13 @@ class PostProcessor:
                 order, s2, (best_R, best_t, best_s, won) = self._rank(Rc, tc, source, pts, tau, vis, first, caches[b],
                                                                       size, memo)  # fmt: skip
         pool = (Rc[order], tc[order], s2.sort(descending=True).values, [source[int(i)] for i in order])
-        if from_plans and ((o.n_alternatives > 1 and o.turned_copies) or o.turned_compete):
+        turned_alternatives = o.n_alternatives > 1 and o.turned_copies
+        if from_plans and (turned_alternatives or o.turned_compete):
             turned = self.turned_copies(best_R, best_t, pts, tau, vis, cache=caches[b], size=size)
             j = int(turned[2].argmax())
             if o.turned_compete and float(turned[2][j]) > best_s:  # a half turn of the winner scores higher: it wins
                 best_R, best_t, best_s, won = turned[0][j], turned[1][j], float(turned[2][j]), f"{won}>{turned[3][j]}"
-            if o.n_alternatives > 1 and o.turned_copies:
+            if turned_alternatives:
                 pool = _merge(pool, turned)
         alts = self.alternatives(*pool, (best_R, best_t, best_s, won))
         info = {"hypothesis": won, "n_hypotheses": int(len(Rc)), "verify_score": best_s, "alternatives": alts}

@@ -272,27 +272,30 @@ def with_geometry(features: dict, geometry: dict[int, torch.Tensor]) -> dict:
 
 
 def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pairs, gt: bool,
-                    network: str = "", geometry: dict | None = None) -> dict:
+                    network: str = "", geometry: dict | None = None, backbone: str = "xfeat_mnv2") -> dict:
     """The rows of the reference's novel views (candidate f): the search, and with ``gt`` the reference rendered
     under the GT pose and the masked frozen features (the search's first candidate alone: its control); with
     ``network`` each row's ``network_plan``: that network's plan inlier share given the row's features.
     ``geometry`` ``{name: geometry-only PointDescriptor}``: each search row also with that descriptor beside the
     chosen rendering's features (``NAME + novel views...``; the descriptor is invariant to the motion, so each view's
-    own points are described, once; its time per view is added)."""
+    own points are described, once; its time per view is added). ``backbone`` ``[LABEL=]NAME[:KEY=VALUE,...]``: the
+    image backbone that describes both views (the frozen ``xfeat_mnv2`` by default; e.g. the fine-tuned one), its
+    label in place of ``xfeat_mnv2`` in the rows' names."""
     from cogpose.data.view_cache import ROTATION_BINS, cache_shard_views
     from cogpose.eval.feature_match import bin_label, describe_views, novel_view_inlier_shares, pair_feature_shares
     from cogpose.features import build_backbone
     from cogpose.features.novel_view import NovelViewSearch
 
-    bb, found = build_backbone("xfeat_mnv2"), cache_shard_views(cache, pair_views, shards)
+    label, name, opts = parse_backbone_spec(backbone)
+    bb, found = build_backbone(name, **opts), cache_shard_views(cache, pair_views, shards)
     real_views = None
     if real is not None:
         real_views = {2 * i + j: p[role] for i, p in enumerate(real_pairs) for j, role in enumerate(("query", "reference"))}
-    variants = [("xfeat_mnv2 + novel views of the reference", NovelViewSearch(), False),
-                ("xfeat_mnv2 + novel views, refined by the query's camera", NovelViewSearch(refine=True), False)]
+    variants = [(f"{label} + novel views of the reference", NovelViewSearch(), False),
+                (f"{label} + novel views, refined by the query's camera", NovelViewSearch(refine=True), False)]
     if gt:
-        variants += [("xfeat_mnv2 masked (the control)", NovelViewSearch(tilts=(), rolls=1), False),
-                     ("xfeat_mnv2 + reference rendered under the GT pose", NovelViewSearch(), True)]
+        variants += [(f"{label} masked (the control)", NovelViewSearch(tilts=(), rolls=1), False),
+                     (f"{label} + reference rendered under the GT pose", NovelViewSearch(), True)]
     def unit_descriptions(m: torch.nn.Module, c: dict, views) -> dict[int, torch.Tensor]:
         return {v: torch.nn.functional.normalize(d.float(), dim=-1) for v, d in describe_views(m, c, views, 8).items()}
 
@@ -303,22 +306,22 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
         if real is not None:
             geo_real[name] = unit_descriptions(m, real[0], range(len(real[0]["points"])))
     rows = {}
-    for label, search, gt_render in variants:
+    for row_label, search, gt_render in variants:
         res = novel_view_inlier_shares(cache, pairs, found, search, bb, gt_render=gt_render)
         bins = {bin_label(k): res[bin_label(k)] for k in range(len(ROTATION_BINS))}
         res_real = None
         if real is not None:
             res_real = novel_view_inlier_shares(real[0], real[1], real_views, search, bb, gt_render=gt_render)
             bins["ycbv"] = res_real["all"]
-        rows[label] = {"bins": bins, "ms_per_view": res["ms_query"], "ms_reference": res["ms_reference"], "params": 0}
+        rows[row_label] = {"bins": bins, "ms_per_view": res["ms_query"], "ms_reference": res["ms_reference"], "params": 0}
         if network:
-            rows[label]["network_plan"] = network_plan_inliers(network, cache, pairs, per_pair=res["features"])
+            rows[row_label]["network_plan"] = network_plan_inliers(network, cache, pairs, per_pair=res["features"])
         for name in geo if not gt_render else ():
             shares = pair_feature_shares(cache, pairs, with_geometry(res["features"], geo[name]))
             gbins = {bin_label(k): shares[bin_label(k)] for k in range(len(ROTATION_BINS))}
             if res_real is not None:
                 gbins["ycbv"] = pair_feature_shares(real[0], real[1], with_geometry(res_real["features"], geo_real[name]))["all"]
-            rows[f"{name} + {label.removeprefix('xfeat_mnv2 + ')}"] = {
+            rows[f"{name} + {row_label.removeprefix(label + ' + ')}"] = {
                 "bins": gbins, "ms_per_view": res["ms_query"] + geo_ms[name], "ms_reference": res["ms_reference"],
                 "params": sum(x.numel() for x in geometry[name].parameters())}  # fmt: skip
     if network:  # the frozen features the same way (each pair its own two-view cache: the same point sampling)
@@ -342,6 +345,9 @@ def main() -> None:
                     help="rows of the frozen features with the in-plane rotation search over K rotations")
     ap.add_argument("--novel-views", action="store_true", help="the row of the reference's novel views (candidate f)")
     ap.add_argument("--novel-gt", action="store_true", help="with --novel-views: its GT-pose ceiling and masked control")
+    ap.add_argument("--novel-backbone", default="xfeat_mnv2", metavar="[LABEL=]NAME[:KEY=VALUE,...]",
+                    help="with --novel-views: the backbone that describes both views (e.g. "
+                         "tuned=xfeat_mnv2:finetuned=state/backbone_tune/backbone.pt)")  # fmt: skip
     ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
                     help="BOP folder whose cross-scene pairs are scored too, as column 'ycbv' ('' = skip)")
@@ -462,7 +468,7 @@ def main() -> None:
         print(f"in-plane search ({K}) " + " ".join(f"{b} {v:.2f}" for b, v in rows[f"xfeat_mnv2 + in-plane search ({K})"]["bins"].items()))
     if args.novel_views:
         for label, row in novel_view_rows(cache, pairs, pair_views, args.shards, real, real_pairs, args.novel_gt,
-                                          args.network, geometry).items():  # fmt: skip
+                                          args.network, geometry, args.novel_backbone).items():  # fmt: skip
             rows[label] = row
             print(f"{label} " + " ".join(f"{b} {v:.2f}" for b, v in row["bins"].items())
                   + f"  {row['ms_per_view']:.0f} ms/query view, {row.get('ms_reference', float('nan')):.0f} ms/reference"

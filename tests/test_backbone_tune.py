@@ -134,3 +134,63 @@ def test_tuning_trains_only_the_late_layers_checkpoints_and_resumes(shards, tmp_
     changed = {k for k in fs if not torch.equal(fs[k], ts[k])}
     assert changed and changed <= late | {k for k in fs if "running" in k or "num_batches" in k}
     assert not any("running" in k for k in changed)  # eval mode: BatchNorm statistics frozen
+
+
+def test_novel_acts_are_the_novel_views_crops_resume_and_train_only_late_layers(shards, tmp_path):
+    """``cogpose.train.novel_tune``: the recorded crops give the features the novel views' search computes (the
+    query masked, the reference rendered or its own masked crop); files resume; the run resumes bit for bit."""
+    import json
+
+    import numpy as np
+
+    from cogpose.data.view_cache import cache_shard_views, load_view_cache, view_sample
+    from cogpose.features import build_backbone
+    from cogpose.features.novel_view import masked_crop_features
+    from cogpose.train.novel_tune import NovelTuneConfig, _late, build_novel_acts, load_novel_acts, train_novel_backbone
+    from cogpose.train.novel_pairs import draw_pairs
+
+    bb = build_backbone("xfeat_mnv2")
+    vc_dir = shards / "cache_xfeat_mnv2"
+    vc = load_view_cache(vc_dir)
+    pairs = draw_pairs(vc, 5, (1, 1, 1, 1, 1), seed=1)
+    own = build_novel_acts(vc_dir, shards, tmp_path / "own", pairs, own_share=1.0, per_file=2, backbone=bb, progress=False)
+    acts = load_novel_acts(own)
+    assert acts["xfeat"].shape == (5, 2, 64, 12, 12) and acts["uv"].shape == (5, 2, 128, 2)
+    assert not acts["rendered"].any() and torch.equal(acts["seen"], vc["valid"][acts["r"]].bool())
+    q, r = int(acts["q"][0]), int(acts["r"][0])
+    views = cache_shard_views(vc, [q, r], shards)
+    with torch.inference_mode():
+        for role, v in ((0, q), (1, r)):  # the masked crop's features, to float16 precision
+            want = masked_crop_features(bb, views[v].rgb, views[v].mask, view_sample(views[v], vc["name"][v], 128, 0)[1], 96)[0]
+            torch.testing.assert_close(_late(bb, acts, [0], role, acts["uv"][[0], role])[0], want, atol=2e-2, rtol=0)
+    out = build_novel_acts(vc_dir, shards, tmp_path / "rend", pairs, own_share=0.0, jitter_deg=5.0, per_file=2,
+                           backbone=bb, progress=False)  # fmt: skip
+    rend = load_novel_acts(out)
+    assert rend["rendered"].any() and torch.equal(rend["xfeat"][:, 0], acts["xfeat"][:, 0])  # the same query crops
+    k = int(torch.nonzero(rend["rendered"])[0])
+    assert not torch.equal(rend["xfeat"][k, 1], acts["xfeat"][k, 1])  # the reference rendered anew
+    assert (rend["seen"] <= vc["valid"][rend["r"]].bool()).all()
+    first = torch.load(out / "shard-000001.pt", weights_only=False)
+    (out / "shard-000001.pt").unlink()
+    build_novel_acts(vc_dir, shards, out, pairs, own_share=0.0, jitter_deg=5.0, per_file=2, backbone=bb, progress=False)
+    assert torch.equal(torch.load(out / "shard-000001.pt", weights_only=False)["xfeat"], first["xfeat"])
+    with pytest.raises(InputError, match="other parameters"):
+        build_novel_acts(vc_dir, shards, out, pairs, own_share=0.5, per_file=2, backbone=bb, progress=False)
+    with pytest.raises(InputError, match="no shard"):
+        load_novel_acts(tmp_path / "empty")
+    kw = dict(train_shards=[str(shards)], val_shards=str(shards), pairs=6, per_file=3, pairs_dir=str(tmp_path / "tr"),
+              val_dir=str(tmp_path / "va"), batch_pairs=2, n_points=64, ckpt_every=2, val_every=2, log_every=1,
+              val_per_bin=1, lr=1e-3, warmup=1)  # fmt: skip
+    whole = train_novel_backbone(NovelTuneConfig(out=str(tmp_path / "a"), steps=4, **kw), progress=False)
+    part = train_novel_backbone(NovelTuneConfig(out=str(tmp_path / "b"), steps=2, **kw), progress=False)
+    train_novel_backbone(NovelTuneConfig(out=str(part), steps=4, **kw), progress=False)  # resumes at step 2
+    sa, sb = (torch.load(p / "state.pt", weights_only=False) for p in (whole, part))
+    assert sa["step"] == sb["step"] == 4
+    for name in sa["late"]:
+        torch.testing.assert_close(sa["late"][name], sb["late"][name])
+    tuned = build_backbone("xfeat_mnv2", finetuned=whole / "backbone.pt")
+    fs, ts = bb.state_dict(), tuned.state_dict()
+    late = {n for n, p in tuned.named_parameters() if any(p is x for m in tuned.late_modules() for x in m.parameters())}
+    changed = {k for k in fs if not torch.equal(fs[k], ts[k])}
+    assert changed and changed <= late
+    assert np.isfinite(json.loads((whole / "metrics.jsonl").read_text().splitlines()[0])["wide"])

@@ -189,6 +189,21 @@ def save_backbone_weights(backbone, path: Path, meta: dict) -> None:
     save_state(obj, path)
 
 
+def late_layers_run(backbone, cfg: Any, out: Path) -> tuple:
+    """The trainable late layers of ``backbone`` (``cfg.parts``), their AdamW and the run's state resumed from
+    ``out/state.pt``: ``(late ModuleList, params, opt, state_path, step, best)``."""
+    from cogpose.train.descriptor import resume_state
+
+    late = torch.nn.ModuleList(backbone.late_modules(list(cfg.parts)))
+    params = list(late.parameters())
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    state_path = out / "state.pt"
+    step, best = resume_state(state_path, late, opt, key="late")
+    return late, params, opt, state_path, step, best
+
+
 def train_backbone(cfg: BackboneTuneConfig, progress: bool = True) -> Path:
     """Run (or resume) the recipe ``cfg`` (activation caches built first when missing); returns the folder."""
     from tqdm import tqdm
@@ -197,21 +212,14 @@ def train_backbone(cfg: BackboneTuneConfig, progress: bool = True) -> Path:
     from cogpose.eval.feature_match import select_cache_pairs
     from cogpose.eval.wide import synth_symmetries
     from cogpose.features import build_backbone
-    from cogpose.train.descriptor import (RunLog, infonce_loss, open_run, optimizer_step, resume_state, save_state,
-                                         warmup_cosine)
+    from cogpose.train.descriptor import RunLog, contrastive_step, infonce_loss, open_run, save_state, warmup_cosine
 
     out = open_run(cfg)
     backbone = build_backbone("xfeat_mnv2")  # eval mode throughout (module docstring)
     for shards in [*cfg.train_shards, cfg.val_shards]:
         vc, ac = _shards_caches(shards)
         build_activation_cache(shards, vc, backbone, ac, progress=progress)
-    late = torch.nn.ModuleList(backbone.late_modules(list(cfg.parts)))
-    params = list(late.parameters())
-    for p in params:
-        p.requires_grad_(True)
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    state_path = out / "state.pt"
-    step, best = resume_state(state_path, late, opt, key="late")
+    late, params, opt, state_path, step, best = late_layers_run(backbone, cfg, out)
     train = load_view_cache([_shards_caches(s)[0] for s in cfg.train_shards])
     acts = load_activation_cache([_shards_caches(s)[1] for s in cfg.train_shards], train["name"])
     val = load_view_cache(_shards_caches(cfg.val_shards)[0])
@@ -257,19 +265,20 @@ def train_backbone(cfg: BackboneTuneConfig, progress: bool = True) -> Path:
                 g["lr"] = lr_at(step)
             f = _late_feats(backbone, acts, views, idx_t)
             loss, info = infonce_loss(f[0::2], f[1::2], pts[0::2], pts[1::2], vm[0::2], vm[1::2], T, cfg.pos_radius, cfg.tau)
-            optimizer_step(opt, loss, params)
-            step += 1
-            bar.update(1)
-            row = runlog.train(step, lr_at(step), loss=float(loss.detach()), nn_inlier=info["nn_inlier"])
-            if row is not None:
-                bar.set_postfix(loss=f"{row['loss']:.3f}", inl=f"{row['nn_inlier']:.2f}")
-            if step % cfg.val_every == 0 or step == cfg.steps:
-                row = validate_backbone(backbone, val, val_acts, val_pairs, step)
-                best = runlog.validation(row, best, bar, lambda: save_backbone_weights(
-                    backbone, out / "backbone.pt", {"step": step, "val": row, "config": dataclasses.asdict(cfg)}))
+            step, best = contrastive_step(
+                loss, info, opt, params, step, cfg, lr_at, bar, runlog, best,
+                lambda s: validate_backbone(backbone, val, val_acts, val_pairs, s),
+                lambda s, row: save_backbone_weights(backbone, out / "backbone.pt",
+                                                     {"step": s, "val": row, "config": dataclasses.asdict(cfg)}))
             if step >= cfg.steps:
                 break
         save_state({"late": late.state_dict(), "opt": opt.state_dict(), "step": step, "best": best}, state_path)
+    return finish_backbone_run(backbone, out, step, cfg, bar, runlog)
+
+
+def finish_backbone_run(backbone, out: Path, step: int, cfg: Any, bar: Any, runlog: Any) -> Path:
+    """The end of a backbone run (this module's, :mod:`cogpose.train.novel_tune`'s): the bar and log closed, the
+    weights file written when no validation wrote one; returns ``out``."""
     bar.close()
     runlog.close()
     if not (out / "backbone.pt").is_file():

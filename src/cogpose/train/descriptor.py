@@ -176,6 +176,24 @@ def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params, clip:
     opt.step()
 
 
+def contrastive_step(loss: torch.Tensor, info: dict, opt: torch.optim.Optimizer, params, step: int, cfg: Any,
+                     lr_at: Callable[[int], float], bar: Any, runlog: "RunLog", best: float,
+                     validate: Callable[[int], dict], save_best: Callable[[int, dict], None]) -> tuple[int, float]:
+    """What every contrastive recipe does after its loss (this module's, :mod:`cogpose.train.backbone_tune`'s,
+    :mod:`cogpose.train.novel_tune`'s): the optimiser step, the train log, and every ``cfg.val_every`` steps (and
+    the last) ``validate(step)`` with ``save_best(step, row)`` on a new best. Returns ``(step, best)``."""
+    optimizer_step(opt, loss, params)
+    step += 1
+    bar.update(1)
+    row = runlog.train(step, lr_at(step), loss=float(loss.detach()), nn_inlier=info["nn_inlier"])
+    if row is not None:
+        bar.set_postfix(loss=f"{row['loss']:.3f}", inl=f"{row['nn_inlier']:.2f}")
+    if step % cfg.val_every == 0 or step == cfg.steps:
+        row = validate(step)
+        best = runlog.validation(row, best, bar, lambda: save_best(step, row))
+    return step, best
+
+
 def resume_state(path: Path, module: torch.nn.Module, opt: torch.optim.Optimizer, key: str = "model") -> tuple[int, float]:
     """Load a :func:`save_state` file (``{key: weights, "opt", "step", "best"}``) into ``module`` and ``opt`` when it
     exists; returns ``(step, best)`` (``(0, -1.0)`` for a new run)."""
@@ -259,16 +277,11 @@ def train_descriptor(cfg: DescriptorTrainConfig, progress: bool = True) -> Path:
             dr = model(b["r_points"], b["r_valid"], b["r_feats"])
             loss, info = infonce_loss(dq, dr, b["q_points"], b["r_points"], b["q_valid"], b["r_valid"], b["T_q_r"],
                                       cfg.pos_radius, cfg.tau)  # fmt: skip
-            optimizer_step(opt, loss, model.parameters())
-            step += 1
-            bar.update(1)
-            row = runlog.train(step, lr_at(step), loss=float(loss.detach()), nn_inlier=info["nn_inlier"])
-            if row is not None:
-                bar.set_postfix(loss=f"{row['loss']:.3f}", inl=f"{row['nn_inlier']:.2f}")
-            if step % cfg.val_every == 0 or step == cfg.steps:
-                row = _validate(model, val, val_pairs, step)
-                best = runlog.validation(row, best, bar, lambda: save_descriptor(
-                    model, out / "descriptor.pt", meta={"step": step, "val": row, "config": dataclasses.asdict(cfg)}))
+            step, best = contrastive_step(
+                loss, info, opt, list(model.parameters()), step, cfg, lr_at, bar, runlog, best,
+                lambda s: _validate(model, val, val_pairs, s),
+                lambda s, row: save_descriptor(model, out / "descriptor.pt",
+                                               meta={"step": s, "val": row, "config": dataclasses.asdict(cfg)}))
             if step >= cfg.steps:
                 break
         save_state({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "best": best}, state_path)

@@ -206,6 +206,20 @@ def _pair_views(backbone: torch.nn.Module, cache: dict, views: dict[int, Any], q
     return own[q], torch.where(seen[:, None], f[0], own[r]), True
 
 
+def files_to_write(out: Path, n_items: int, per_file: int, desc: str, progress: bool) -> tuple[int, list[int], Any]:
+    """The files ``out/shard-XXXXXX.pt`` of ``n_items`` pairs, ``per_file`` each, that are not written yet:
+    ``(n_files, their indices, a tqdm bar of the pairs started at the written ones, or None)``."""
+    n_files = math.ceil(n_items / per_file)
+    todo = [k for k in range(n_files) if not (out / f"shard-{k:06d}.pt").is_file()]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        done = sum(min(per_file, n_items - k * per_file) for k in range(n_files) if k not in todo)
+        bar = tqdm(total=n_items, initial=done, desc=desc, unit="pair")
+    return n_files, todo, bar
+
+
 def build_novel_pair_cache(cache_dir: str | Path, shards: str | Path, out: str | Path, backbone: torch.nn.Module,
                            backbone_name: str = "xfeat_mnv2", config: NovelPairConfig | None = None,
                            progress: bool = True) -> Path:
@@ -233,14 +247,7 @@ def build_novel_pair_cache(cache_dir: str | Path, shards: str | Path, out: str |
         per_file = math.ceil(per_file / config.per_reference) * config.per_reference  # whole groups per file
     else:
         pairs = draw_pairs(cache, config.pairs, config.bin_weights, config.seed)
-    n_files = math.ceil(len(pairs) / per_file)
-    todo = [k for k in range(n_files) if not (out / f"shard-{k:06d}.pt").is_file()]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        done = sum(len(pairs[k * per_file : (k + 1) * per_file]) for k in range(n_files) if k not in todo)
-        bar = tqdm(total=len(pairs), initial=done, desc="novel pairs", unit="pair")
+    n_files, todo, bar = files_to_write(out, len(pairs), per_file, "novel pairs", progress)
     n_store, image_size, seed = int(meta["n_store"]), int(meta["image_size"]), int(meta["seed"])
     rendered = 0
     search = NovelViewSearch(image_size=image_size)

@@ -24,8 +24,8 @@ Writes ``OUT/wide.md`` (the tables), ``OUT/wide.json``, ``OUT/error_vs_rotation.
 starts over). A method spec may carry estimator options: ``cog:pipeline=paper``,
 ``cog:post.polish=false+post.verify=false`` (options joined by ``+``; :class:`cogpose.inference.post.PostConfig`),
 ``cog:novel.refine=true`` (the novel views with options of :class:`cogpose.features.novel_view.NovelViewSearch`),
-``cog:matching.robust_iters=5`` (the model's ``matching`` conf)
-or ``cog@runs/x.pt`` (checkpoint path).
+``cog:matching.robust_iters=5`` (the model's ``matching`` conf), ``cog:backbone.finetuned=PATH`` (the backbone's
+options, :func:`cogpose.features.build_backbone`) or ``cog@runs/x.pt`` (checkpoint path).
 """
 
 from __future__ import annotations
@@ -69,20 +69,24 @@ def _value(text: str) -> Any:
     return {"true": True, "false": False}.get(text.lower(), text)
 
 
+# spec key prefixes -> the method's nested option they set: the estimator's post-processing switches
+# (post.polish=false), the NovelViewSearch options (novel.refine=true), the model's matching conf
+# (matching.robust_iters=5), the backbone's options (backbone.finetuned=PATH)
+_NESTED = {"post.": "post", "novel.": "novel_views", "matching.": "matching", "backbone.": "backbone_opts"}
+
+
 def build(spec: str):
     """``name[@checkpoint][:key=value+key=value...]`` -> (label, method)."""
     head, _, opts = spec.partition(":")
     name, _, ckpt = head.partition("@")
     kwargs: dict[str, Any] = {}
     for k, _, v in (o.partition("=") for o in opts.split("+") if o):
-        if k.startswith("post."):  # estimator post-processing switches, e.g. post.polish=false
-            kwargs.setdefault("post", {})[k[5:]] = _value(v)
-        elif k.startswith("novel."):  # novel-view options (NovelViewSearch), e.g. novel.rerender=1
-            kwargs["novel_views"] = {**(kwargs.get("novel_views") or {}), k[6:]: _value(v)}
-        elif k.startswith("matching."):  # the model's matching conf, e.g. matching.robust_iters=5
-            kwargs.setdefault("matching", {})[k[9:]] = _value(v)
-        else:
+        prefix = next((p for p in _NESTED if k.startswith(p)), None)
+        if prefix is None:
             kwargs[k] = _value(v)
+            continue
+        base = kwargs.get(_NESTED[prefix])  # novel_views=true then novel.x=...: the options turn them on too
+        kwargs[_NESTED[prefix]] = {**(base if isinstance(base, dict) else {}), k[len(prefix) :]: _value(v)}
     if ckpt:
         kwargs["path"] = ckpt
     method = get_method(name, **kwargs)

@@ -1,5 +1,5 @@
-"""benchmarks/bench_wide.py's method specs: ``name[@checkpoint][:key=value+...]`` with ``post.``, ``novel.`` and
-``matching.`` options reach the estimator (``matching.``: the model's conf)."""
+"""benchmarks/bench_wide.py's method specs: ``name[@checkpoint][:key=value+...]`` with ``post.``, ``novel.``,
+``matching.`` and ``backbone.`` options reach the estimator (``matching.``: the model's conf)."""
 
 from __future__ import annotations
 
@@ -22,3 +22,22 @@ def test_a_spec_sets_post_and_novel_view_options():
     assert plain.novel is None and plain.model.conf.matching.robust_iters == 0
     _, robust = build("cog_untrained:matching.robust_iters=5+matching.robust_sigma=0.2")
     assert robust.model.conf.matching.robust_iters == 5 and robust.model.conf.matching.robust_sigma == pytest.approx(0.2)
+
+
+@pytest.mark.skipif(not SCRIPT.is_file(), reason="benchmarks/ is not part of an installed package")
+def test_a_spec_sets_backbone_options_and_novel_options_after_novel_views(tmp_path):
+    import torch
+
+    from cogpose.features.xfeat_mnv2 import XFeatMNv2Backbone
+    from cogpose.train.backbone_tune import save_backbone_weights
+
+    build = runpy.run_path(str(SCRIPT), run_name="bench_wide")["build"]
+    bb = XFeatMNv2Backbone(pretrained=False)
+    with torch.no_grad():
+        for m in bb.late_modules():
+            for p in m.parameters():
+                p.mul_(0.5)
+    save_backbone_weights(bb, tmp_path / "bb.pt", {"step": 1})
+    _, est = build(f"cog_untrained:backbone.finetuned={tmp_path / 'bb.pt'}+novel_views=true+novel.prefilter=2")
+    assert est.backbone.weight_files["finetuned"] == str(tmp_path / "bb.pt")
+    assert est.novel is not None and est.novel.prefilter == 2

@@ -131,6 +131,10 @@ def run_method(method: Any, pairs: list[dict], rec_path: Path, desc: str) -> lis
                 rec["plan_stage"] = {"score": float(stage["score"]), "exit": bool(stage["exit"]),
                                      "rot_err_deg": symmetric_rotation_error((np.asarray(stage["T"]) @ r.pose)[:3, :3],
                                                                              q.pose[:3, :3], p["sym_R"])}  # fmt: skip
+            novel = res.extra.get("novel_view") if status == "ok" and hasattr(res, "extra") else None
+            if novel:  # the novel views' choice: candidate, its support and the reference's own, tilt
+                rec["novel_view"] = {k: (v.item() if hasattr(v, "item") else v) for k, v in novel.items()
+                                     if k in ("candidate", "support", "support_own", "tilt_deg", "refined")}  # fmt: skip
             if alts:  # the rotation error of each reported alternative (the first is the returned pose)
                 rec["alt_rot_err_deg"] = [symmetric_rotation_error((A @ r.pose)[:3, :3], q.pose[:3, :3], p["sym_R"])
                                           for A in alts]  # fmt: skip

@@ -41,3 +41,30 @@ def test_a_spec_sets_backbone_options_and_novel_options_after_novel_views(tmp_pa
     _, est = build(f"cog_untrained:backbone.finetuned={tmp_path / 'bb.pt'}+novel_views=true+novel.prefilter=2")
     assert est.backbone.weight_files["finetuned"] == str(tmp_path / "bb.pt")
     assert est.novel is not None and est.novel.prefilter == 2
+
+
+@pytest.mark.skipif(not SCRIPT.is_file(), reason="benchmarks/ is not part of an installed package")
+def test_records_carry_the_novel_views_choice_and_resume(tmp_path):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    run_method = runpy.run_path(str(SCRIPT), run_name="bench_wide")["run_method"]
+    calls = []
+
+    class Fake:
+        def estimate(self, q, r):
+            calls.append(1)
+            nv = {"candidate": np.int64(3), "support": 40, "support_own": 12, "tilt_deg": 40.0, "refined": False,
+                  "rotation": np.eye(3)}  # fmt: skip
+            return SimpleNamespace(T=np.linalg.inv(r.pose) @ q.pose, score=0.5, extra={"novel_view": nv})
+
+    pose = np.eye(4)
+    pose[:3, 3] = (0, 0, 500)
+    pair = {"id": "a", "bin": "0-30", "rotation_deg": 0.0, "obj_id": 1, "sym_R": [np.eye(3)],
+            "query": SimpleNamespace(pose=pose), "reference": SimpleNamespace(pose=pose)}  # fmt: skip
+    rec = run_method(Fake(), [pair], tmp_path / "r.jsonl", "x")[0]
+    assert rec["rot_err_deg"] < 1e-6 and rec["novel_view"] == {"candidate": 3, "support": 40, "support_own": 12,
+                                                               "tilt_deg": 40.0, "refined": False}  # fmt: skip
+    run_method(Fake(), [pair], tmp_path / "r.jsonl", "x")  # recorded: not estimated again
+    assert len(calls) == 1

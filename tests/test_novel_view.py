@@ -203,6 +203,7 @@ def test_the_estimator_uses_the_novel_views_and_caches_them_per_reference():
     first = est.estimate(q60, reference)
     info = first.extra["novel_view"]
     assert not info["cached"] and abs(info["tilt_deg"] - 60.0) < 1e-6
+    assert info["support"] > info["support_own"] >= 0  # the rendering at the query's viewpoint matches better
     np.testing.assert_allclose(info["rotation"], Rv.numpy(), atol=1e-9)
     again = est.estimate(q0, reference)
     assert again.extra["novel_view"]["cached"] and again.extra["novel_view"]["candidate"] == 0

@@ -421,7 +421,7 @@ class NovelViewSearch:
 
         Returns:
             ``(q_feats [N, D], r_feats [M, D], info)``; info: ``views`` (for a cache), ``candidate`` (index),
-            ``support`` (its consensus), ``rotation`` (``[3, 3]`` numpy: the reference camera -> the candidate's,
+            ``support`` (its consensus), ``support_own`` (the reference's own, candidate 0), ``rotation`` (``[3, 3]`` numpy: the reference camera -> the candidate's,
             about the centroid), ``tilt_deg`` (the angle of its optical axis to the reference's), ``refined``.
         """
         qv, rv = q_valid.bool().cpu(), r_valid.bool().cpu()
@@ -435,8 +435,8 @@ class NovelViewSearch:
             fr, refined = self.refine_choice(backbone, reference, query, fq[qv], qp[qv], views, rp, k, support)
         Rv = views.rotations[k]
         tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(Rv[2, 2])))))  # the optical axis' turn
-        info = {"views": views, "candidate": k, "support": int(support[k]), "rotation": Rv.numpy(), "tilt_deg": tilt,
-                "refined": refined}
+        info = {"views": views, "candidate": k, "support": int(support[k]), "support_own": int(support[0]),
+                "rotation": Rv.numpy(), "tilt_deg": tilt, "refined": refined}
         return fq, fr, info
 
     @staticmethod

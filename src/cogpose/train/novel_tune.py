@@ -65,7 +65,10 @@ class NovelTuneConfig(BackboneTuneConfig):
     """Recipe (YAML keys of the same names): :class:`BackboneTuneConfig`'s, and the pairs' (see the module)."""
 
     out: str = "runs/backbone_novel"
-    pairs: int = 2400  # training pairs drawn from train_shards' view caches (draw_pairs, bin_weights)
+    # training pairs drawn from train_shards' view caches (draw_pairs, bin_weights); each step draws its pairs from
+    # them with bin_weights again, so with (1, 1, 1, 2, 2) 8 / 11 of the steps' pairs are at 90-180 deg (4 / 7 of
+    # the pool); the recipe's backbone (state/backbone_novel) was trained so
+    pairs: int = 2400
     pairs_dir: str = "data/wide/train/novel_acts"  # where their activations go (re-created by this command)
     val_dir: str = "data/wide/val/novel_acts"
     jitter_deg: float = 30.0

@@ -183,8 +183,6 @@ def _pair_views(backbone: torch.nn.Module, cache: dict, views: dict[int, Any], q
                 rng: np.random.Generator, config: NovelPairConfig, search: Any,
                 own: dict[int, torch.Tensor], pix: dict[int, np.ndarray], clouds: dict[int, tuple]) -> tuple:
     """The query's masked features and the reference's rendered ones ``([n_store, D], [n_store, D], rendered)``."""
-    from cogpose.geometry.transforms import make_transform
-
     for v in (q, r):
         if v not in own:
             own[v] = search.describe_query(backbone, views[v], pix[v])  # the view masked, as the estimator's query
@@ -192,18 +190,28 @@ def _pair_views(backbone: torch.nn.Module, cache: dict, views: dict[int, Any], q
         return own[q], own[r], False
     if r not in clouds:
         clouds[r] = search.cloud(views[r])
-    P, val = cache["points"][r].double(), cache["valid"][r].bool()
-    T_gt = (cache["pose"][q].double() @ torch.linalg.inv(cache["pose"][r].double()))  # reference cam -> query cam
-    c = T_gt[:3, :3] @ P[val].mean(0) + T_gt[:3, 3]  # the centroid in the query camera
-    Rj = _random_rotation(rng, config.jitter_deg)
-    T = make_transform(Rj, c - Rj @ c) @ T_gt
-    qv = views[q]
-    got = search.describe_at(backbone, views[r], P.float(), val, T, K=torch.as_tensor(np.asarray(qv.K)),
-                             size_hw=tuple(np.asarray(qv.depth).shape), cloud=clouds[r])  # fmt: skip
+    got = render_near_query(backbone, search, cache, views, q, r, rng, config.jitter_deg, clouds[r])
     if got is None:
         return own[q], own[r], False
     f, seen = got
     return own[q], torch.where(seen[:, None], f[0], own[r]), True
+
+
+def render_near_query(backbone: torch.nn.Module, search: Any, cache: dict, views: dict[int, Any], q: int, r: int,
+                      rng: np.random.Generator, jitter_deg: float, cloud: tuple) -> tuple | None:
+    """The reference ``r`` rendered by the query ``q``'s camera under the GT relative pose turned by a random
+    rotation of up to ``jitter_deg`` about the reference's centroid, and described there
+    (:meth:`~cogpose.features.novel_view.NovelViewSearch.describe_at`: ``(feats [1, M, D], seen [M])`` or None)."""
+    from cogpose.geometry.transforms import make_transform
+
+    P, val = cache["points"][r].double(), cache["valid"][r].bool()
+    T_gt = (cache["pose"][q].double() @ torch.linalg.inv(cache["pose"][r].double()))  # reference cam -> query cam
+    c = T_gt[:3, :3] @ P[val].mean(0) + T_gt[:3, 3]  # the centroid in the query camera
+    Rj = _random_rotation(rng, jitter_deg)
+    qv = views[q]
+    return search.describe_at(backbone, views[r], P.float(), val, make_transform(Rj, c - Rj @ c) @ T_gt,
+                              K=torch.as_tensor(np.asarray(qv.K)), size_hw=tuple(np.asarray(qv.depth).shape),
+                              cloud=cloud)  # fmt: skip
 
 
 def files_to_write(out: Path, n_items: int, per_file: int, desc: str, progress: bool) -> tuple[int, list[int], Any]:

@@ -82,8 +82,7 @@ def _pair_record(recorder: EarlyRecorder, search: Any, cache: dict, views: dict[
                  own: dict[int, dict], clouds: dict[int, tuple]) -> dict:
     """One pair's activations: the query masked, the reference rendered near the query's viewpoint (or its own
     masked crop), ``seen [n_store]``: the reference points the crop shows."""
-    from cogpose.geometry.transforms import make_transform
-    from cogpose.train.novel_pairs import _random_rotation
+    from cogpose.train.novel_pairs import render_near_query
 
     for v in (q, r):
         if v not in own:
@@ -93,14 +92,7 @@ def _pair_record(recorder: EarlyRecorder, search: Any, cache: dict, views: dict[
     if rng.random() >= own_share:
         if r not in clouds:
             clouds[r] = search.cloud(views[r])
-        P, val = cache["points"][r].double(), cache["valid"][r].bool()
-        T_gt = cache["pose"][q].double() @ torch.linalg.inv(cache["pose"][r].double())  # reference cam -> query cam
-        c = T_gt[:3, :3] @ P[val].mean(0) + T_gt[:3, 3]
-        Rj = _random_rotation(rng, jitter_deg)
-        qv = views[q]
-        got = search.describe_at(recorder, views[r], P.float(), val, make_transform(Rj, c - Rj @ c) @ T_gt,
-                                 K=torch.as_tensor(np.asarray(qv.K)), size_hw=tuple(np.asarray(qv.depth).shape),
-                                 cloud=clouds[r])  # fmt: skip
+        got = render_near_query(recorder, search, cache, views, q, r, rng, jitter_deg, clouds[r])
         if got is not None:
             rec_r, seen, rendered = recorder.last, got[1].bool(), True
     return {"q": q, "r": r, "query": own[q], "reference": rec_r, "seen": seen, "rendered": rendered}

@@ -41,6 +41,7 @@ input features cost (the ``xfeat_mnv2`` row's time).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -272,7 +273,8 @@ def with_geometry(features: dict, geometry: dict[int, torch.Tensor]) -> dict:
 
 
 def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pairs, gt: bool,
-                    network: str = "", geometry: dict | None = None, backbone: str = "xfeat_mnv2") -> dict:
+                    network: str = "", geometry: dict | None = None, backbone: str = "xfeat_mnv2",
+                    search_opts: dict | None = None) -> dict:
     """The rows of the reference's novel views (candidate f): the search, and with ``gt`` the reference rendered
     under the GT pose and the masked frozen features (the search's first candidate alone: its control); with
     ``network`` each row's ``network_plan``: that network's plan inlier share given the row's features.
@@ -280,7 +282,8 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
     chosen rendering's features (``NAME + novel views...``; the descriptor is invariant to the motion, so each view's
     own points are described, once; its time per view is added). ``backbone`` ``[LABEL=]NAME[:KEY=VALUE,...]``: the
     image backbone that describes both views (the frozen ``xfeat_mnv2`` by default; e.g. the fine-tuned one), its
-    label in place of ``xfeat_mnv2`` in the rows' names."""
+    label in place of ``xfeat_mnv2`` in the rows' names. ``search_opts``: :class:`NovelViewSearch` options of the
+    search rows (e.g. ``{"tilts": [20, 40, 60, 80]}``; the GT-render rows keep the defaults)."""
     from cogpose.data.view_cache import ROTATION_BINS, cache_shard_views
     from cogpose.eval.feature_match import bin_label, describe_views, novel_view_inlier_shares, pair_feature_shares
     from cogpose.features import build_backbone
@@ -291,8 +294,12 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
     real_views = None
     if real is not None:
         real_views = {2 * i + j: p[role] for i, p in enumerate(real_pairs) for j, role in enumerate(("query", "reference"))}
-    variants = [(f"{label} + novel views of the reference", NovelViewSearch(), False),
-                (f"{label} + novel views, refined by the query's camera", NovelViewSearch(refine=True), False)]
+    so = {k: tuple(v) if isinstance(v, list) else v for k, v in (search_opts or {}).items()}
+    fields = {f.name for f in dataclasses.fields(NovelViewSearch)}
+    if set(so) - fields:
+        raise SystemExit(f"--novel-search {sorted(set(so) - fields)}: not NovelViewSearch options ({sorted(fields)})")
+    variants = [(f"{label} + novel views of the reference", NovelViewSearch(**so), False),
+                (f"{label} + novel views, refined by the query's camera", NovelViewSearch(**{**so, "refine": True}), False)]
     if gt:
         variants += [(f"{label} masked (the control)", NovelViewSearch(tilts=(), rolls=1), False),
                      (f"{label} + reference rendered under the GT pose", NovelViewSearch(), True)]
@@ -348,6 +355,8 @@ def main() -> None:
     ap.add_argument("--novel-backbone", default="xfeat_mnv2", metavar="[LABEL=]NAME[:KEY=VALUE,...]",
                     help="with --novel-views: the backbone that describes both views (e.g. "
                          "tuned=xfeat_mnv2:finetuned=state/backbone_tune/backbone.pt)")  # fmt: skip
+    ap.add_argument("--novel-search", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="with --novel-views: NovelViewSearch options of the search rows, e.g. tilts=[20,40,60,80]")
     ap.add_argument("--no-baselines", action="store_true", help="only the learned descriptors")
     ap.add_argument("--ycbv", default="../shared/data/ycbv_real",
                     help="BOP folder whose cross-scene pairs are scored too, as column 'ycbv' ('' = skip)")
@@ -360,6 +369,7 @@ def main() -> None:
     ap.add_argument("--out", default="out/feature_match.png", help="plot; the table goes beside it as .json/.md")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    from cogpose.commands.eval import parse_options
     from cogpose.data.view_cache import load_view_cache
     from cogpose.eval.feature_match import feature_inlier_shares, select_cache_pairs
     from cogpose.eval.wide import synth_symmetries
@@ -468,7 +478,8 @@ def main() -> None:
         print(f"in-plane search ({K}) " + " ".join(f"{b} {v:.2f}" for b, v in rows[f"xfeat_mnv2 + in-plane search ({K})"]["bins"].items()))
     if args.novel_views:
         for label, row in novel_view_rows(cache, pairs, pair_views, args.shards, real, real_pairs, args.novel_gt,
-                                          args.network, geometry, args.novel_backbone).items():  # fmt: skip
+                                          args.network, geometry, args.novel_backbone,
+                                          parse_options(args.novel_search)).items():  # fmt: skip
             rows[label] = row
             print(f"{label} " + " ".join(f"{b} {v:.2f}" for b, v in row["bins"].items())
                   + f"  {row['ms_per_view']:.0f} ms/query view, {row.get('ms_reference', float('nan')):.0f} ms/reference"

@@ -298,6 +298,35 @@ def test_feature_yardstick_novel_view_rows_with_a_geometry_descriptor(shards, ca
         assert beside["ms_per_view"] > alone["ms_per_view"] and beside["params"] > 0
 
 
+def test_bench_feature_match_novel_views_with_another_backbone_and_grid(shards, cache, tmp_path):
+    """--novel-backbone names the rows and describes both views; --novel-search sets the search's grid; an option
+    the search does not have is refused by name."""
+    import json
+    import subprocess
+    import sys
+
+    from cogpose.features import build_backbone
+    from cogpose.train.backbone_tune import save_backbone_weights
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_feature_match.py"
+    if not script.is_file():
+        pytest.skip("benchmarks/ is not part of an installed package")
+    same = tmp_path / "same.pt"
+    save_backbone_weights(build_backbone("xfeat_mnv2"), same, {})
+    out = tmp_path / "nv.png"
+    base = [sys.executable, str(script), "--cache", str(cache), "--shards", str(shards), "--per-bin", "1", "--ycbv", "",
+            "--no-baselines", "--novel-views", "--novel-backbone", f"same=xfeat_mnv2:finetuned={same}", "--out", str(out)]
+    res = subprocess.run([*base, "--novel-search", "tilts=[40]", "azimuths=4", "rolls=1"], capture_output=True,
+                         text=True, timeout=900, cwd=script.parent)  # fmt: skip
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    assert set(rows) == {"same + novel views of the reference", "same + novel views, refined by the query's camera"}
+    assert all(0.0 <= v <= 1.0 for r in rows.values() for v in r["bins"].values() if v == v)
+    bad = subprocess.run([*base, "--novel-search", "tilt=[40]"], capture_output=True, text=True, timeout=900,
+                         cwd=script.parent)  # fmt: skip
+    assert bad.returncode != 0 and "['tilt']: not NovelViewSearch options" in bad.stderr
+
+
 def test_widest_gt_bin_is_drawn_at_180_deg():
     """max_rotation_deg 180 (the curricula's end) draws the 120-180 deg bin too (its upper edge is 180.01)."""
     from cogpose.data.view_cache import CachedPairDataset

@@ -421,8 +421,9 @@ class NovelViewSearch:
 
         Returns:
             ``(q_feats [N, D], r_feats [M, D], info)``; info: ``views`` (for a cache), ``candidate`` (index),
-            ``support`` (its consensus), ``support_own`` (the reference's own, candidate 0; -1 when the prefilter left it out), ``rotation`` (``[3, 3]`` numpy: the reference camera -> the candidate's,
-            about the centroid), ``tilt_deg`` (the angle of its optical axis to the reference's), ``refined``.
+            ``support`` (its consensus), ``support_own`` (the reference's own, candidate 0; -1 when the prefilter
+            left it out), ``rotation`` (``[3, 3]`` numpy: the reference camera -> the candidate's, about the
+            centroid), ``tilt_deg`` (the angle of its optical axis to the reference's), ``refined``.
         """
         qv, rv = q_valid.bool().cpu(), r_valid.bool().cpu()
         qp, rp = q_points.float().cpu(), r_points.float().cpu()

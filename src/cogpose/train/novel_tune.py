@@ -11,7 +11,7 @@ GT relative pose turned by up to ``jitter_deg`` about the object's centroid (a s
 reference's own masked crop), as :mod:`cogpose.train.novel_pairs` draws them for the network.
 
 The frozen early activations of both crops are computed once (:func:`build_novel_acts`, ``PAIRS/shard-XXXXXX.pt``,
-float16, written atomically per file of ``per_file`` pairs and resumed at the first missing one); a step runs the
+float16, written atomically per file of ``per_file`` pairs; a rerun writes only the missing files); a step runs the
 late layers on them. The output weights load as any fine-tuned backbone (``finetuned=FILE``); the run folder is
 :mod:`cogpose.train.backbone_tune`'s (``state.pt`` every ``ckpt_every`` steps, ``metrics.jsonl``, ``backbone.pt``
 of the best validation: the mean nearest-neighbour inlier share of the two widest bins on held-out pairs rendered
@@ -257,13 +257,14 @@ def train_novel_backbone(cfg: NovelTuneConfig, progress: bool = True) -> Path:
         row = validate_novel(backbone, val, val_acts, 0)
         runlog.write(row)
         bar.write(f"val step 0 (frozen): wide {row['wide']:.3f}")
+    w = np.asarray(cfg.bin_weights, dtype=np.float64)[acts["bin"].numpy()]
+    p_pair = w / w.sum()  # each step's draw of pairs (see NovelTuneConfig.pairs)
     while step < cfg.steps:
         epoch = step // cfg.ckpt_every  # the epoch's draws a pure function of (seed, epoch): resumes replay them
         rng = np.random.default_rng([cfg.seed, epoch, 0x70E1])
         gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        w = np.asarray(cfg.bin_weights, dtype=np.float64)[acts["bin"].numpy()]
         for _ in range(cfg.ckpt_every):
-            idx = rng.choice(n_pairs, size=cfg.batch_pairs, replace=False, p=w / w.sum()).tolist()
+            idx = rng.choice(n_pairs, size=cfg.batch_pairs, replace=False, p=p_pair).tolist()
             iq, mq, ir, mr = [], [], [], []
             for i in idx:
                 a, b = subset(valid_q[i], gen)

@@ -96,6 +96,20 @@ def test_all_configs_load_and_ablation_deltas_apply():
     assert tab5 == {(i, p) for i in (1, 2, 4, 8) for p in (True, False)}
 
 
+def test_every_training_recipe_loads_and_names_files_that_exist():
+    """Each ``configs/train_*.yaml`` validates (no unknown key after its ``base:`` chain), and the weights files its
+    backbone section names are in the repository (a recipe that names a missing file fails at its first step)."""
+    from cogpose.train.trainer import load_run_config
+
+    recipes = sorted((REPO / "configs").glob("train_*.yaml"))
+    assert len(recipes) >= 20
+    for path in recipes:
+        backbone = load_run_config(path)["backbone"]
+        for key in ("finetuned", "point_descriptor"):
+            if backbone.get(key):
+                assert (REPO / backbone[key]).is_file(), f"{path.name}: backbone.{key} {backbone[key]} not found"
+
+
 def test_config_rejects_unknown_keys(tmp_path):
     from cogpose.train.trainer import load_run_config
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -630,6 +631,30 @@ def test_novel_pair_cache_renders_the_reference_resumes_and_trains(shards, cache
         build_novel_pair_cache(cache, shards, out, xfeat, config=NovelPairConfig(pairs=6, per_file=4), progress=False)
     # the trainer reads the folder as a training source
     assert train(_tiny_run_config(out, tmp_path / "run", pairs=4, val_pairs=2, steps=2), tmp_path / "run")["step"] == 2
+
+
+def test_novel_pairs_of_trained_weights_go_to_their_own_folder_and_record_them(shards, cache, xfeat, tmp_path):
+    """``cache-views --novel-pairs --finetuned PATH``: the folder is named after the weights' folder (the frozen
+    backbone's pairs stay), the options are recorded, a resume with other weights is refused, and ``--finetuned``
+    without ``--novel-pairs`` (it would overwrite the frozen view cache) is an error."""
+    import argparse
+
+    from cogpose.commands import cache_views
+    from cogpose.train.novel_pairs import NovelPairConfig, build_novel_pair_cache
+
+    assert cache_views.novel_pairs_dir("d/train/", "xfeat_mnv2") == "d/train/pairs_xfeat_mnv2+novel"
+    assert (cache_views.novel_pairs_dir("d/train", "xfeat_mnv2", "jitter", "state/backbone_novel/backbone.pt")
+            == "d/train/pairs_xfeat_mnv2+novel+backbone_novel")
+    out, conf = tmp_path / "pairs", NovelPairConfig(pairs=2, per_file=2, own_share=1.0)
+    build_novel_pair_cache(cache, shards, out, xfeat, config=conf, progress=False, backbone_opts={"finetuned": "a/b.pt"})
+    assert json.loads((out / "cache_meta.json").read_text())["backbone_opts"] == {"finetuned": "a/b.pt"}
+    build_novel_pair_cache(cache, shards, out, xfeat, config=conf, progress=False, backbone_opts={"finetuned": "a/b.pt"})
+    with pytest.raises(InputError, match="other parameters"):
+        build_novel_pair_cache(cache, shards, out, xfeat, config=conf, progress=False, backbone_opts={"finetuned": "c.pt"})
+    parser = argparse.ArgumentParser()
+    cache_views.add_arguments(parser)
+    with pytest.raises(SystemExit, match="--finetuned goes with --novel-pairs"):
+        cache_views.run(parser.parse_args([str(shards), "--finetuned", "a/b.pt"]))
 
 
 def test_novel_pairs_of_the_search_share_their_reference_and_give_what_the_estimator_gives(shards, cache, xfeat,

@@ -36,12 +36,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--per-reference", type=int, default=4, metavar="K",
                         help="with --novel-mode search: queries per reference (default 4)")
     parser.add_argument("--seed", type=int, default=0, help="with --novel-pairs: the pair list and jitters")
+    parser.add_argument("--finetuned", default="", metavar="PATH",
+                        help="with --novel-pairs: describe both views by the backbone with these trained late layers "
+                             "(build_backbone(..., finetuned=PATH), e.g. state/backbone_novel/backbone.pt); writes "
+                             "pairs_<backbone>+novel+<the weights' folder name>/")
     parser.add_argument("--no-progress", action="store_true")
 
 
-def novel_pairs_dir(shards: str, backbone: str, mode: str = "jitter") -> str:
-    """Where ``--novel-pairs`` writes the pair cache of a shard folder (a training source: ``data.train``)."""
-    return f"{str(shards).rstrip('/')}/pairs_{backbone}+novel" + ("" if mode == "jitter" else f"-{mode}")
+def novel_pairs_dir(shards: str, backbone: str, mode: str = "jitter", finetuned: str = "") -> str:
+    """Where ``--novel-pairs`` writes the pair cache of a shard folder (a training source: ``data.train``); with
+    ``finetuned`` weights the folder is named after theirs (``state/backbone_novel/backbone.pt`` ->
+    ``pairs_xfeat_mnv2+novel+backbone_novel``), so that the frozen backbone's pairs stay beside them."""
+    from pathlib import Path
+
+    tag = f"+{Path(finetuned).resolve().parent.name}" if finetuned else ""
+    return f"{str(shards).rstrip('/')}/pairs_{backbone}+novel" + ("" if mode == "jitter" else f"-{mode}") + tag
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,7 +62,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    backbone = build_backbone(args.backbone).to(args.device).eval()
+    if args.finetuned and not args.novel_pairs:
+        # the view cache's folder is named for its backbone alone: trained weights would overwrite the frozen one's
+        raise SystemExit("cache-views: --finetuned goes with --novel-pairs only")
+    opts = {"finetuned": args.finetuned} if args.finetuned else {}
+    backbone = build_backbone(args.backbone, **opts).to(args.device).eval()
     name = args.backbone
     if args.roll:
         import math
@@ -75,8 +88,8 @@ def run(args: argparse.Namespace) -> int:
                                  per_reference=args.per_reference)  # fmt: skip
         for shards in args.shards:
             out = build_novel_pair_cache(cache_dir_for(shards, name), shards,
-                                         novel_pairs_dir(shards, name, args.novel_mode), backbone, name, config,
-                                         progress=not args.no_progress)  # fmt: skip
+                                         novel_pairs_dir(shards, name, args.novel_mode, args.finetuned), backbone,
+                                         name, config, progress=not args.no_progress, backbone_opts=opts)  # fmt: skip
             print(json.dumps({"shards": shards, "pairs": str(out), "files": sum(1 for _ in Path(out).glob("shard-*.pt"))}))
         return 0
     for shards in args.shards:

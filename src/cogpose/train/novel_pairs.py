@@ -230,10 +230,12 @@ def files_to_write(out: Path, n_items: int, per_file: int, desc: str, progress: 
 
 def build_novel_pair_cache(cache_dir: str | Path, shards: str | Path, out: str | Path, backbone: torch.nn.Module,
                            backbone_name: str = "xfeat_mnv2", config: NovelPairConfig | None = None,
-                           progress: bool = True) -> Path:
+                           progress: bool = True, backbone_opts: dict[str, Any] | None = None) -> Path:
     """Write the pair cache of the view cache ``cache_dir`` (built from the synth folder ``shards``) to ``out``
     (see the module docstring); returns ``out``. Existing files of an earlier run with the same parameters are
-    kept (resume); other parameters are an error."""
+    kept (resume); other parameters are an error. ``backbone_opts`` (e.g. ``{"finetuned": PATH}``: what
+    ``backbone`` was built with, the view cache's frozen features are not read) are recorded in the cache's
+    parameters, so that a resume with other weights is refused."""
     from cogpose.data.view_cache import CACHE_VERSION, _cache_meta, cache_shard_views, load_view_cache, view_sample
     from cogpose.features.novel_view import NovelViewSearch
     from cogpose.io import atomic_write_bytes
@@ -248,6 +250,8 @@ def build_novel_pair_cache(cache_dir: str | Path, shards: str | Path, out: str |
               "image_size": int(meta["image_size"]), "seed": int(meta["seed"]),
               "novel_pairs": {**dataclasses.asdict(config), "bin_weights": list(config.bin_weights),
                               "source": str(cache_dir)}}  # fmt: skip
+    if backbone_opts:  # absent for the frozen backbone: the caches written before the option keep their parameters
+        params["backbone_opts"] = {k: str(v) for k, v in sorted(backbone_opts.items())}
     _cache_meta(out, params)
     per_file = config.per_file
     if config.mode == "search":

@@ -71,6 +71,35 @@ def test_finetuned_weights_roundtrip_and_errors(tmp_path):
         XFeatMNv2Backbone(pretrained=False, use_xfeat=False, finetuned=path)
 
 
+
+def test_checkpoints_embed_the_finetuned_weights(tmp_path):
+    """An estimator checkpoint saved with ``finetuned=PATH`` carries the weights: it loads the same backbone after
+    the file is gone, its info names the file it came from, and a bad file is refused at save time."""
+    from tiny_model import TINY
+
+    from cogpose.inference.checkpoint import load_model, read_checkpoint_info, save_checkpoint
+    from cogpose.model import COG
+    from cogpose.train.backbone_tune import save_backbone_weights
+
+    a = _random_backbone()
+    with torch.no_grad():
+        for p in a.late_modules()[0].parameters():
+            p.mul_(-1.0)
+    path = tmp_path / "bb.pt"
+    save_backbone_weights(a, path, {"step": 1})
+    model = COG({**TINY, "feat_dim": a.dim})
+    ckpt = save_checkpoint(tmp_path / "c.pt", model, backbone="xfeat_mnv2",
+                           backbone_opts={"pretrained": False, "finetuned": str(path)})
+    path.unlink()
+    loaded = load_model(ckpt)
+    img = (torch.rand(1, 64, 64, 3) * 255).to(torch.uint8)
+    uv = torch.rand(1, 20, 2) * 63
+    torch.testing.assert_close(loaded.backbone(img, uv), a(img, uv), atol=0, rtol=0)
+    assert loaded.backbone.weight_files["finetuned"] == f"{path} (embedded)"
+    assert read_checkpoint_info(ckpt)["backbone_opts"]["finetuned"] == {"embedded": True, "source": str(path)}
+    with pytest.raises(InputError, match="not found"):
+        save_checkpoint(tmp_path / "d.pt", model, backbone="xfeat_mnv2", backbone_opts={"finetuned": str(path)})
+
 pytest.importorskip("open3d")
 pytest.importorskip("pycocotools")
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -221,6 +221,18 @@ class MobileNetV2Taps(nn.Module):
 # ---------------------------------------------------------------------------------------- backbone
 
 
+def read_finetuned(path: str | Path) -> dict:
+    """The content of a fine-tuned weights file (``{"xfeat": state, "mnv2": state, ...}``, see
+    :class:`XFeatMNv2Backbone` ``finetuned``); a missing file or one without either part is an :class:`InputError`."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"finetuned: weights file {path} not found")
+    obj = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(obj, dict) or not ({"xfeat", "mnv2"} & set(obj)):
+        raise InputError(f"finetuned: {path} is not a fine-tuned xfeat_mnv2 weights file (no 'xfeat' / 'mnv2')")
+    return obj
+
+
 class XFeatMNv2Backbone(FeatureBackbone):
     """XFeat (64-d, stride 8) + MobileNetV2 taps (default 32-d stride 8 and 96-d stride 16), frozen.
 
@@ -233,7 +245,8 @@ class XFeatMNv2Backbone(FeatureBackbone):
         input_size: run the networks on the crop resized to this size (a multiple of 32; default: the crop
             size rounded to a multiple of 32). Features are still sampled at the crop's pixel coordinates.
         finetuned: a weights file of :mod:`cogpose.train.backbone_tune` (``{"xfeat": state, "mnv2": state}``),
-            loaded strictly over the pretrained weights (the late layers differ).
+            loaded strictly over the pretrained weights (the late layers differ), or its content (embedded in a
+            checkpoint).
     """
 
     def __init__(
@@ -245,7 +258,7 @@ class XFeatMNv2Backbone(FeatureBackbone):
         use_xfeat: bool = True,
         use_mnv2: bool = True,
         input_size: int | None = None,
-        finetuned: str | Path | None = None,
+        finetuned: str | Path | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         if not (use_xfeat or use_mnv2):
@@ -280,14 +293,15 @@ class XFeatMNv2Backbone(FeatureBackbone):
             self.load_finetuned(finetuned)
         freeze(self)
 
-    def load_finetuned(self, path: str | Path) -> None:
-        """Load a fine-tuned weights file (see ``finetuned``) strictly over the current weights."""
-        path = Path(path)
-        if not path.is_file():
-            raise InputError(f"finetuned: weights file {path} not found")
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(obj, dict) or not ({"xfeat", "mnv2"} & set(obj)):
-            raise InputError(f"finetuned: {path} is not a fine-tuned xfeat_mnv2 weights file (no 'xfeat' / 'mnv2')")
+    def load_finetuned(self, path: str | Path | Mapping[str, Any]) -> None:
+        """Load a fine-tuned weights file (see ``finetuned``) strictly over the current weights; a mapping is the
+        file's content (``{"xfeat": state, "mnv2": state}``, optionally ``"source"``: the file it was read from), as
+        :func:`cogpose.inference.checkpoint.save_checkpoint` embeds it in an estimator checkpoint."""
+        if isinstance(path, Mapping):
+            obj = {k: v for k, v in path.items() if k != "source"}
+            path = f"{path.get('source', 'weights')} (embedded)"
+        else:
+            obj = read_finetuned(path)
         for part in ("xfeat", "mnv2"):
             net = getattr(self, part)
             if (part in obj) != (net is not None):

@@ -122,6 +122,9 @@ def save_checkpoint(
 
         # the descriptor's weights go inside the checkpoint (~0.3 MB): it loads anywhere, not only beside the file
         opts["point_descriptor"] = descriptor_payload(opts["point_descriptor"])
+    if isinstance(opts.get("finetuned"), (str, Path)) and opts["finetuned"]:
+        # the fine-tuned late layers of the backbone (~5 MB) go inside it too, with the file they came from
+        opts["finetuned"] = finetuned_payload(opts["finetuned"])
     if backbone is None:
         backbone = "none" if int(model.conf_dict.get("feat_dim", 0)) == 0 else "xfeat_mnv2"
     obj = {
@@ -171,6 +174,24 @@ def load_checkpoint(path: str | Path) -> dict:
     return obj
 
 
+def finetuned_payload(path: str | Path) -> dict:
+    """A fine-tuned backbone weights file (``XFeatMNv2Backbone(finetuned=...)``) as the mapping a checkpoint
+    embeds: its content and ``"source"``, the file's path."""
+    from cogpose.features.xfeat_mnv2 import read_finetuned
+
+    return {**read_finetuned(path), "source": str(path)}
+
+
+def _opt_summary(key: str, value: Any) -> Any:
+    """A stored backbone option as :func:`read_checkpoint_info` shows it: an embedded descriptor by its conf and
+    meta, embedded fine-tuned weights by the file they came from, anything else as it is."""
+    if key == "point_descriptor" and isinstance(value, dict):
+        return {"conf": value.get("conf"), "meta": value.get("meta")}
+    if key == "finetuned" and isinstance(value, dict):
+        return {"embedded": True, "source": value.get("source")}
+    return value
+
+
 def read_checkpoint_info(path: str | Path) -> dict:
     """Versions, backbone, size and meta of a checkpoint (no model is built)."""
     obj = load_checkpoint(path)
@@ -180,8 +201,7 @@ def read_checkpoint_info(path: str | Path) -> dict:
         "format_version": obj.get("format_version"),
         "cogpose_version": obj.get("cogpose_version"),
         "backbone": obj["backbone"],
-        "backbone_opts": {k: ({"conf": v.get("conf"), "meta": v.get("meta")} if k == "point_descriptor" and isinstance(v, dict) else v)
-                          for k, v in (obj.get("backbone_opts") or {}).items()},  # an embedded descriptor: its conf
+        "backbone_opts": {k: _opt_summary(k, v) for k, v in (obj.get("backbone_opts") or {}).items()},
         "num_parameters": n_params,
         "size_bytes": Path(path).stat().st_size,
         "meta": {k: v for k, v in obj.get("meta", {}).items() if k != "train_config"},

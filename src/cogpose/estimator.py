@@ -305,17 +305,8 @@ class PoseEstimator:
         R_rq, t_rq, scores, post_info = chosen
         if novel_info is not None:
             post_info = [{**p, "novel_view": n} for p, n in zip(post_info, novel_info)]
-        results = results_from_outputs(out, batch, R_rq, t_rq, scores, post_info, timings, post=self.post,
-                                       appearance=self.postprocessor.appearance, device=str(dev), pipeline=self.pipeline)
-        if self.post.render_check and views is not None:  # evidence only: the flag does not read it
-            from cogpose.inference.ambiguity import rendered_agreement
-
-            for b, res in enumerate(results):
-                vq, vr = batch["q_valid"][b], batch["r_valid"][b]
-                res.ambiguity.update(rendered_agreement(
-                    self.backbone, views[b][0], views[b][1], torch.as_tensor(res.R), torch.as_tensor(res.t),
-                    batch["q_points"][b][vq], batch["q_pix"][b][vq], batch["r_points"][b][vr], self.novel))  # fmt: skip
-        return results
+        return results_from_outputs(out, batch, R_rq, t_rq, scores, post_info, timings, post=self.post,
+                                    appearance=self.postprocessor.appearance, device=str(dev), pipeline=self.pipeline)
 
     # ------------------------------------------------------------------ public calls
     def estimate(self, query: Any, reference: Any) -> PoseResult:

@@ -30,14 +30,13 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 
 from cogpose.errors import InputError
 from cogpose.features.inplane import InPlaneSearch
 from cogpose.geometry.transforms import rotation_angle_deg
 
-__all__ = ["pose_evidence", "appearance_consensus", "rendered_agreement", "assess", "REMEDY"]
+__all__ = ["pose_evidence", "appearance_consensus", "assess", "REMEDY"]
 
 #: the reason of the close-pose test of :func:`assess`
 CLOSE = "the feature matches do not support a pose this close"
@@ -137,77 +136,6 @@ def appearance_consensus(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: t
     out["consensus"] = search.consensus(P.float(), Q.float(), m, float(tau), gen) / L
     moved = P[m[:, 0]].double() @ R.double().to(P.device).T + t.double().to(P.device)
     out["consensus_pose"] = float(((moved - Q[m[:, 1]].double()).norm(dim=-1) <= tau).double().mean())
-    return out
-
-
-def rendered_agreement(backbone: torch.nn.Module, query: Any, reference: Any, R: torch.Tensor, t: torch.Tensor,
-                       q_points: torch.Tensor, q_pix: torch.Tensor, r_points: torch.Tensor,
-                       search: Any = None) -> dict[str, Any]:
-    """Do the views' appearances agree where the pose lays them onto each other? (evidence only)
-
-    The reference is rendered by the query's camera under the returned pose ``R [3, 3]``, ``t [3]`` (reference ->
-    query, mm: ``x_q = R x_r + t``; :meth:`~cogpose.features.novel_view.NovelViewSearch.describe_at`), so that
-    both crops show the object from one viewpoint and the backbone compares like with like (where it matches
-    best: the 0-30 deg bin of docs/FEATURES.md). Of the reference's points the rendering sees that land within the
-    overlap distance of a query point, the share whose nearest query point in feature space lies within twice
-    that distance (0.1 of the object's size, the feature yardstick's inlier) of where the pose puts them. A right
-    pose shows the same texture at the same place; a flip that lays one side of a shape-symmetric object onto the
-    other shows another side's texture there.
-
-    Args:
-        query, reference: the views (``rgb``, ``depth``, ``mask``, ``K``).
-        q_points: ``[N, 3]`` valid query points (mm), q_pix: ``[N, 2]`` their pixels in the query image;
-        r_points: ``[M, 3]`` valid reference points (mm).
-        search: the :class:`~cogpose.features.novel_view.NovelViewSearch` that renders (None: its defaults).
-
-    Returns:
-        ``{"render_agreement": share or None, "render_points": how many points it is over}`` (None when the
-        rendering sees too little or fewer than 8 points land on the query's).
-    """
-    from cogpose.features.novel_view import NovelViewSearch
-    from cogpose.geometry.transforms import make_transform
-
-    search = NovelViewSearch() if search is None else search
-    P = r_points.double().cpu()
-    T = make_transform(torch.as_tensor(R).double().cpu(), torch.as_tensor(t).double().cpu())
-    cloud = search.cloud(reference)
-    K, hw = torch.as_tensor(np.asarray(query.K)), tuple(np.asarray(query.depth).shape)
-    everyone = torch.ones(len(P), dtype=torch.bool)
-    got = search.describe_at(backbone, reference, P.float(), everyone, T, K=K, size_hw=hw, cloud=cloud)
-    if got is None:
-        return {"render_agreement": None, "render_points": 0}
-    f_r, seen = got
-    # the control: the same rendering in one grey, what the silhouette and the shape alone agree on
-    grey = search.describe_at(backbone, reference, P.float(), everyone, T, K=K, size_hw=hw,
-                              cloud=(cloud[0], torch.full_like(cloud[1], 128), cloud[2]))
-    Q = q_points.double().cpu()
-    X = (P @ T[:3, :3].T + T[:3, 3])[seen]
-    tau = overlap_distance(P)
-    d, _ = torch.cdist(X, Q).min(1)
-    near = d <= tau
-    if int(near.sum()) < 8:
-        return {"render_agreement": None, "render_points": int(near.sum())}
-    f_q_all = search.describe_query(backbone, query, q_pix.cpu()).double()
-    f_r_all = f_r[0][seen][near].double()
-    out = {"render_points": int(near.sum())}
-    parts, off = {}, 0
-    for name, dim in getattr(backbone, "parts", []):
-        parts[name] = slice(off, off + dim)
-        off += dim
-    parts["all"] = slice(0, f_q_all.shape[-1])
-    f_g_all = None if grey is None else grey[0][0][seen][near].double()
-    for name, sl in parts.items():
-        f_q = torch.nn.functional.normalize(f_q_all[:, sl], dim=-1)
-        f_r = torch.nn.functional.normalize(f_r_all[:, sl], dim=-1)
-        e = (Q[(f_r @ f_q.T).argmax(1)] - X[near]).norm(dim=-1)
-        out[f"render_{name}_1"] = float((e <= tau).double().mean())
-        out[f"render_{name}_2"] = float((e <= 2 * tau).double().mean())
-        if f_g_all is not None:
-            f_g = torch.nn.functional.normalize(f_g_all[:, sl], dim=-1)
-            e = (Q[(f_g @ f_q.T).argmax(1)] - X[near]).norm(dim=-1)
-            out[f"render_grey_{name}_1"] = float((e <= tau).double().mean())
-            out[f"render_gain_{name}_1"] = out[f"render_{name}_1"] - out[f"render_grey_{name}_1"]
-    out["render_agreement"] = out.get("render_xfeat_1", out["render_all_1"])
     return out
 
 

@@ -101,7 +101,6 @@ class PostConfig:
     amb_runner_up_consensus: float = 0.05  #: ... and the pose explains less than this share of the feature matches
     amb_close_deg: float = 60.0  #: or when the pose turns the views by less than this (deg; 0: never) ...
     amb_close_consensus: float = 0.08  #: ... and explains less than this share of the feature matches
-    render_check: bool = False  #: evidence only: ``render_agreement`` (cogpose.inference.ambiguity.rendered_agreement)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -573,6 +573,9 @@ def test_historical_checkpoints_load_by_name_from_a_checkout():
     est = PoseEstimator.from_pretrained("cog_novel")
     assert est.novel is not None and not est.novel.refine and (est.n_fine, est.n_coarse) == (1024, 256)
     assert PoseEstimator.from_pretrained("cog_novel", novel_views=False).novel is None
+    # ... and the one trained on the trained backbone's novel views carries that backbone's weights
+    tuned = PoseEstimator.from_pretrained("cog_novel_tuned")
+    assert tuned.novel is not None and tuned.backbone.weight_files["finetuned"].endswith("(embedded)")
 
 
 def test_alternatives_are_distinct_poses_best_first(views):

@@ -227,8 +227,6 @@ class NovelViewSearch:
         refine: per query, also render the reference by the query's own camera under the chosen candidate's
             RANSAC motion and keep that rendering when its consensus is larger (:meth:`refine_choice`; one more
             rendering and backbone pass per query).
-        refine_rounds: with ``refine``, render again from each kept rendering's own matches, up to this many
-            renderings per query, while the consensus grows (1: once).
         seed: the RANSAC draws' seed (deterministic).
     """
 
@@ -244,7 +242,6 @@ class NovelViewSearch:
     visible_tol: float = 0.03
     min_visible: int = 16
     refine: bool = False
-    refine_rounds: int = 1
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -252,8 +249,6 @@ class NovelViewSearch:
             raise InputError(f"novel views rolls: must be 1, 2 or 4 (exact quarter turns), got {self.rolls}")
         if self.prefilter < 0:
             raise InputError(f"novel views prefilter: must be >= 0, got {self.prefilter}")
-        if self.refine_rounds < 1:
-            raise InputError(f"novel views refine_rounds: must be >= 1, got {self.refine_rounds}")
         self._ransac = InPlaneSearch(angles=1, iters=self.iters, inlier_frac=self.inlier_frac, seed=self.seed)
 
     @property
@@ -399,24 +394,19 @@ class NovelViewSearch:
         fq = F.normalize(q_feats.float(), dim=-1)
         valid = views.visible[0]
         base = self.pick(views, index)
-        best, unit, seen_now, refined = int(support[index]), views.unit[index], views.visible[index], None
-        for _ in range(max(1, int(self.refine_rounds))):  # each round from the last kept rendering's matches
-            _, motion = self._consensus(fq, q_points, unit, seen_now, r_points, valid, True)
-            if motion is None:
-                break
-            T = make_transform(*invert_rt(*motion))  # the motion is query -> reference; the camera the query's
-            got = self.describe_at(backbone, reference, r_points, valid, T, K=torch.as_tensor(np.asarray(query.K)),
-                                   size_hw=tuple(np.asarray(query.depth).shape))  # fmt: skip
-            if got is None:
-                break
-            f, seen = got[0][0], got[1]
-            s, _ = self._consensus(fq, q_points, F.normalize(f, dim=-1), seen, r_points, valid)
-            if s <= best:
-                break
-            best, unit, seen_now, refined = s, F.normalize(f, dim=-1), seen, (f, seen)
-        if refined is None:
+        _, motion = self._consensus(fq, q_points, views.unit[index], views.visible[index], r_points, valid, True)
+        if motion is None:
             return base, False
-        return torch.where(refined[1][:, None], refined[0], base), True
+        T = make_transform(*invert_rt(*motion))  # the motion is query -> reference; the camera the query's
+        got = self.describe_at(backbone, reference, r_points, valid, T, K=torch.as_tensor(np.asarray(query.K)),
+                               size_hw=tuple(np.asarray(query.depth).shape))  # fmt: skip
+        if got is None:
+            return base, False
+        f, seen = got[0][0], got[1]
+        s, _ = self._consensus(fq, q_points, F.normalize(f, dim=-1), seen, r_points, valid)
+        if s <= int(support[index]):
+            return base, False
+        return torch.where(seen[:, None], f, base), True
 
     def pair_features(self, backbone: torch.nn.Module, query: Any, reference: Any, q_points: torch.Tensor,
                       q_pix: torch.Tensor, q_valid: torch.Tensor, r_points: torch.Tensor, r_pix: torch.Tensor,

@@ -22,5 +22,5 @@ backbone:
 # 51.2 -> 47.9 deg, plan inlier ratio 0.55 -> 0.58 (per 400 steps; cog_novel 53.0 -> 46.5, 0.52 -> 0.57); validation
 # median 26.8 / 22.0 / 23.4 / 21.5 deg at steps 500-2000. Yardstick wide bins, five draws pooled (372 pairs): the
 # network alone 176 vs 171 for cog_novel (p 0.58), with the robust solve 201 vs 198 for the shipped network given the
-# same inputs (p 0.65), the default pipeline 254 vs 260 (p 0.35). Not kept (docs/FEATURES.md, "The network trained
+# same inputs (p 0.65), the default pipeline 254 vs 260 (p 0.35); ycbv_real cross-scene 19 vs 22 of 40. Not kept (docs/FEATURES.md, "The network trained
 # on its novel-view inputs").

@@ -635,8 +635,9 @@ def test_novel_pair_cache_renders_the_reference_resumes_and_trains(shards, cache
 
 def test_novel_pairs_of_trained_weights_go_to_their_own_folder_and_record_them(shards, cache, xfeat, tmp_path):
     """``cache-views --novel-pairs --finetuned PATH``: the folder is named after the weights' folder (the frozen
-    backbone's pairs stay), the options are recorded, a resume with other weights is refused, and ``--finetuned``
-    without ``--novel-pairs`` (it would overwrite the frozen view cache) is an error."""
+    backbone's pairs stay), the options are recorded, a resume with other weights is refused, ``--finetuned``
+    without ``--novel-pairs`` (it would overwrite the frozen view cache) is an error, and the command's pairs are
+    the frozen backbone's pairs described by the trained weights."""
     import argparse
 
     from cogpose.commands import cache_views
@@ -655,6 +656,27 @@ def test_novel_pairs_of_trained_weights_go_to_their_own_folder_and_record_them(s
     cache_views.add_arguments(parser)
     with pytest.raises(SystemExit, match="--finetuned goes with --novel-pairs"):
         cache_views.run(parser.parse_args([str(shards), "--finetuned", "a/b.pt"]))
+    # the command end to end: trained weights describe the same pairs otherwise than the frozen backbone
+    from cogpose.data.view_cache import load_view_cache
+    from cogpose.features import build_backbone
+    from cogpose.train.backbone_tune import save_backbone_weights
+
+    tuned = build_backbone("xfeat_mnv2").eval()
+    with torch.no_grad():
+        for prm in tuned.late_modules()[0].parameters():
+            prm.mul_(-1.0)
+    weights = tmp_path / "tuned_weights" / "backbone.pt"
+    weights.parent.mkdir()
+    save_backbone_weights(tuned, weights, {"step": 1})
+    assert cache_views.run(parser.parse_args([str(shards), "--novel-pairs", "2", "--jitter", "10", "--no-progress",
+                                              "--finetuned", str(weights)])) == 0
+    made = Path(cache_views.novel_pairs_dir(str(shards), "xfeat_mnv2", "jitter", str(weights)))
+    assert made.name == "pairs_xfeat_mnv2+novel+tuned_weights"
+    assert json.loads((made / "cache_meta.json").read_text())["backbone_opts"] == {"finetuned": str(weights)}
+    frozen = build_novel_pair_cache(cache, shards, tmp_path / "frozen", xfeat, progress=False,
+                                    config=NovelPairConfig(pairs=2, jitter_deg=10.0))
+    a, b = load_view_cache(made), load_view_cache(frozen)
+    assert a["name"] == b["name"] and not torch.allclose(a["feats"].float(), b["feats"].float(), atol=1e-2)
 
 
 def test_novel_pairs_of_the_search_share_their_reference_and_give_what_the_estimator_gives(shards, cache, xfeat,

@@ -30,6 +30,8 @@ from cogpose.inference.post import PostConfig
 GRID = {
     "amb_min_shared": (0.3, 0.4, 0.5),
     "amb_min_colour": (-1.0, 0.0, 0.1),
+    "amb_min_chroma": (-1.0, 0.0, 0.04, 0.08, 0.1, 0.12, 0.14, 0.16, 0.18, 0.2, 0.25),
+    "amb_chroma_spread": (0.0, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.1),
     "amb_max_runner_up": (0.5, 0.6, 0.7, 0.8, 0.9, 9.0),
     "amb_runner_up_colour": (0.0, 0.05, 0.1, 0.15, 0.2),
     "amb_consensus_runner_up": (0.4, 0.5, 0.55, 0.6, 9.0),
@@ -38,6 +40,18 @@ GRID = {
     "amb_close_deg": (0.0, 20.0, 30.0, 45.0, 60.0, 75.0, 90.0),
     "amb_close_consensus": (0.03, 0.05, 0.08, 0.1, 0.15),
 }
+
+#: the flag's tests (:func:`cogpose.inference.ambiguity.assess` raises the flag when any of them holds), each with
+#: the thresholds it reads: the search combines every test's flags as bit sets, so a test's mask is computed once
+#: per value of its own thresholds rather than once per point of the whole grid
+TESTS = (
+    ("amb_min_shared",),
+    ("amb_min_colour",),
+    ("amb_min_chroma", "amb_chroma_spread"),
+    ("amb_max_runner_up", "amb_runner_up_colour"),
+    ("amb_consensus_runner_up", "amb_consensus_colour", "amb_runner_up_consensus"),
+    ("amb_close_deg", "amb_close_consensus"),
+)
 
 
 def evidence(r: dict) -> dict:
@@ -63,22 +77,80 @@ def _arrays(records: list[dict]) -> dict[str, np.ndarray]:
     def col(key: str, missing: float) -> np.ndarray:
         return np.array([missing if ev.get(key) is None else float(ev[key]) for ev in evs])
 
+    def col_or(ev: dict) -> float:
+        v = ev.get("chroma_agreement")
+        v = ev.get("colour_agreement") if v is None else v
+        return -np.inf if v is None else float(v)
+
     return {"shared": col("shared", 1.0), "colour": col("colour_agreement", -np.inf),
             "has_colour": np.array([ev.get("colour_agreement") is not None for ev in evs]),
+            "chroma": col("chroma_agreement", np.inf), "spread": col("chroma_spread", -np.inf),
+            # what settles a runner-up (as assess reads it): the hues' agreement, else the colours'
+            "settle": np.array([col_or(ev) for ev in evs]),
             "runner_up": col("runner_up", -np.inf), "consensus": col("consensus_pose", -np.inf),
             "has_consensus": np.array([ev.get("consensus_pose") is not None for ev in evs]),
             "rotation": col("rotation_deg", np.inf)}
 
 
+def test_mask(a: dict[str, np.ndarray], th: dict) -> dict[tuple[str, ...], np.ndarray]:
+    """Each of :data:`TESTS`'s masks over the records of ``a`` (:func:`_arrays`) under thresholds ``th``."""
+    return {
+        TESTS[0]: a["shared"] < th["amb_min_shared"],
+        TESTS[1]: a["has_colour"] & (a["colour"] < th["amb_min_colour"]),
+        TESTS[2]: (a["spread"] >= th["amb_chroma_spread"]) & (a["chroma"] < th["amb_min_chroma"]),
+        TESTS[3]: (a["runner_up"] >= th["amb_max_runner_up"]) & (a["settle"] < th["amb_runner_up_colour"]),
+        TESTS[4]: ((a["runner_up"] >= th["amb_consensus_runner_up"]) & (a["settle"] < th["amb_consensus_colour"])
+                   & (a["consensus"] < th["amb_runner_up_consensus"])),
+        TESTS[5]: a["has_consensus"] & (a["rotation"] < th["amb_close_deg"]) & (a["consensus"] < th["amb_close_consensus"]),
+    }  # fmt: skip
+
+
 def flags_fast(a: dict[str, np.ndarray], th: dict) -> np.ndarray:
-    """:func:`flag` for every record at once (the grid search; checked against :func:`flag` for the result)."""
-    out = a["shared"] < th["amb_min_shared"]
-    out |= a["has_colour"] & (a["colour"] < th["amb_min_colour"])
-    out |= (a["runner_up"] >= th["amb_max_runner_up"]) & (a["colour"] < th["amb_runner_up_colour"])
-    out |= ((a["runner_up"] >= th["amb_consensus_runner_up"]) & (a["colour"] < th["amb_consensus_colour"])
-            & (a["consensus"] < th["amb_runner_up_consensus"]))
-    out |= a["has_consensus"] & (a["rotation"] < th["amb_close_deg"]) & (a["consensus"] < th["amb_close_consensus"])
-    return out
+    """:func:`flag` for every record at once (checked against :func:`flag` for the search's result)."""
+    return np.logical_or.reduce(list(test_mask(a, th).values()))
+
+
+def _bits(mask: np.ndarray) -> int:
+    """A boolean mask as the bits of one integer (bit i: record i), for the search's ORs and counts."""
+    return int.from_bytes(np.packbits(mask.astype(bool), bitorder="little").tobytes(), "little")
+
+
+def search(low: dict[str, np.ndarray], solved: dict[str, np.ndarray], max_false: float,
+           need: dict[str, np.ndarray] | None = None) -> tuple[dict, float, float] | None:
+    """The thresholds of :data:`GRID` that flag the most low-overlap records (arrays ``low``) while flagging at most
+    ``max_false`` of the ``solved`` ones (ties: fewer false flags; then the grid's first), every record of ``need``
+    flagged: ``(thresholds, share of low flagged, share of solved flagged)``, or None when no point qualifies."""
+    sets = (low, solved) + ((need,) if need is not None else ())
+    options = []  # per test: [(its thresholds, (bits over low, bits over solved[, bits over need]))]
+    for keys in TESTS:
+        opts = []
+        for values in itertools.product(*(GRID[k] for k in keys)):
+            th = {k: GRID[k][0] for k in GRID} | dict(zip(keys, values))
+            opts.append((dict(zip(keys, values)), tuple(_bits(test_mask(x, th)[keys]) for x in sets)))
+        options.append(opts)
+    n_low, n_sol = len(low["shared"]), len(solved["shared"])
+    all_need = (1 << len(need["shared"])) - 1 if need is not None else 0
+    limit = max_false * n_sol + 1e-9
+    best: list = [None]
+
+    def walk(i: int, acc: tuple[int, ...], chosen: dict) -> None:
+        if acc[1].bit_count() > limit:  # ORs only add flags: no deeper choice brings the solved back in budget
+            return
+        if i == len(options):
+            if need is not None and acc[2] != all_need:
+                return
+            key = (acc[0].bit_count(), -acc[1].bit_count())
+            if best[0] is None or key > best[0][0]:
+                best[0] = (key, dict(chosen))
+            return
+        for th, b in options[i]:
+            walk(i + 1, tuple(x | y for x, y in zip(acc, b)), chosen | th)
+
+    walk(0, (0,) * len(sets), {})
+    if best[0] is None:
+        return None
+    (n_fl, n_fs), th = best[0]
+    return {k: th[k] for k in GRID}, n_fl / max(n_low, 1), -n_fs / max(n_sol, 1)
 
 
 def rates(records: list[dict], th: dict) -> tuple[float, float, int, int]:
@@ -118,18 +190,10 @@ def main() -> None:
     low = _arrays([r for r in recs if r["gt_overlap"] < 0.1])
     solved = _arrays([r for r in recs if r["rot_err_deg"] < 10])
     need = _arrays(must) if must else None
-    best = None
-    for values in itertools.product(*GRID.values()):
-        th = dict(zip(GRID, values))
-        if need is not None and not flags_fast(need, th).all():
-            continue
-        fl, fs = float(flags_fast(low, th).mean()), float(flags_fast(solved, th).mean())
-        key = (fs <= args.max_false, fl, -fs)
-        if best is None or key > best[0]:
-            best = (key, th, fl, fs)
+    best = search(low, solved, args.max_false, need)
     if best is None:
-        raise SystemExit("--must-flag: no thresholds of the grid flag every given evidence")
-    _, th, fl, fs = best
+        raise SystemExit("--must-flag: no thresholds of the grid flag every given evidence within --max-false")
+    th, fl, fs = best
     fl_slow, fs_slow = rates(recs, th)[:2]
     assert abs(fl_slow - fl) < 1e-9 and abs(fs_slow - fs) < 1e-9, "flags_fast disagrees with assess"
     cur = {k: getattr(PostConfig(), k) for k in GRID}

@@ -66,6 +66,25 @@ def test_evidence_of_a_right_and_of_a_wrong_pose():
         pose_evidence(I, z, P[:, :2], P)
 
 
+def test_hue_agreement_ignores_shading_and_reports_grey_objects():
+    """A light's shading scales a point's three channels alike: under the right pose the hues agree fully where
+    the shaded colours do not; shuffled colours agree on neither; a grey object's hues do not vary (its spread is
+    ~0), a coloured one's do."""
+    P = _cloud()
+    I, z = torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    g = torch.Generator().manual_seed(6)
+    C = 40 + 200 * torch.rand(len(P), 3, generator=g, dtype=torch.float64)
+    shade = 0.25 + 0.75 * torch.rand(len(P), 1, generator=g, dtype=torch.float64)  # per point, as n . l would
+    lit = pose_evidence(I, z, P, P, C_p=C, C_q=C * shade)
+    assert lit["chroma_agreement"] > 0.9 and lit["colour_agreement"] < 0.7
+    other = pose_evidence(I, z, P, P, C_p=C, C_q=(C * shade)[torch.randperm(len(C), generator=g)])
+    assert abs(other["chroma_agreement"]) < 0.1 and abs(other["colour_agreement"]) < 0.1
+    assert lit["chroma_spread"] > 0.07  # the flag's default: coloured enough for its hues to count
+    grey = C[:, :1].expand(-1, 3) * shade
+    assert pose_evidence(I, z, P, P, C_p=grey, C_q=grey)["chroma_spread"] < 1e-6
+    assert pose_evidence(I, z, P, P)["chroma_agreement"] is None  # no colours, no hues
+
+
 def test_assess_reasons_in_order():
     ok = {"shared": 0.9, "colour_agreement": 0.5}
     one = [{"score": 0.5}]
@@ -99,6 +118,18 @@ def test_assess_reasons_in_order():
     assert assess({**near, "rotation_deg": 120.0}, one, **THRESHOLDS, **close)[0] is False  # far apart: expected
     assert assess({**near, "consensus_pose": 0.3}, one, **THRESHOLDS, **close)[0] is False  # the matches support it
     assert assess({**near, "consensus_pose": None}, one, **THRESHOLDS, **close)[0] is False  # no matches: left open
+    # the hue test: hues that agree no better than chance, on an object coloured enough for them to count; off by
+    # default; the hues, where given, also settle a runner-up in place of the colours
+    hues = {"min_chroma": 0.1, "chroma_spread": 0.05}
+    flat = {"shared": 0.9, "colour_agreement": 0.5, "chroma_agreement": 0.02, "chroma_spread": 0.2}
+    assert assess(flat, one, **THRESHOLDS)[0] is False
+    assert assess(flat, one, **THRESHOLDS, **hues)[:2] == (True, "the views' hues do not agree under the pose")
+    assert assess({**flat, "chroma_spread": 0.01}, one, **THRESHOLDS, **hues)[0] is False  # a grey object: no test
+    assert assess({**flat, "chroma_agreement": 0.4}, one, **THRESHOLDS, **hues)[0] is False
+    settled = {"shared": 0.9, "colour_agreement": 0.1, "chroma_agreement": 0.6, "chroma_spread": 0.2}
+    rival = [{"score": 0.5}, {"score": 0.48}]
+    assert assess(settled, rival, **THRESHOLDS)[0] is False  # the colours would not settle it (0.1 < 0.3), the hues do
+    assert assess({**settled, "chroma_agreement": 0.2}, rival, **THRESHOLDS)[0] is True
 
 
 def test_view_overlap_and_overlap_summary():

@@ -12,6 +12,10 @@ estimator can see without ground truth, under the pose it returns (:func:`pose_e
   point pairs (mean cosine over the geometric matches minus the mean over all pairs), and the same for the
   points' colours (``colour_agreement``). A flip that lays one textured side onto another fits by shape and not
   by appearance: its agreement is near 0;
+* ``chroma_agreement`` / ``chroma_spread``: the same agreement for the points' hues (chromaticity, ``r, g`` of
+  ``rgb / (r + g + b)``), which a light's shading leaves alone where it changes the colours from one view to the
+  other (the right poses' colours agree little at wide baselines); and how much each view's hues vary (the
+  smaller of the two chromaticity standard deviations: a grey or one-coloured object's hues say nothing);
 * ``consensus`` / ``consensus_pose`` (:func:`appearance_consensus`): the share of the features' mutual nearest
   neighbours that one rigid motion, the best RANSAC finds / the returned pose, explains: a flip that fits by
   shape is not the motion the appearance agrees on;
@@ -40,6 +44,9 @@ __all__ = ["pose_evidence", "appearance_consensus", "assess", "REMEDY"]
 
 #: the reason of the close-pose test of :func:`assess`
 CLOSE = "the feature matches do not support a pose this close"
+
+#: the reason of the hue test of :func:`assess`
+HUES = "the views' hues do not agree under the pose"
 
 #: what the user can do about an ambiguous pair (the CLI prints it)
 REMEDY = "add a reference that sees the query's side of the object (--reference several times)"
@@ -93,13 +100,28 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
         matched = (fp[in_p] * fq[j[in_p]]).sum(-1).mean()
         chance = fp.mean(0) @ fq.mean(0)  # = the mean cosine over all N x M pairs
         out["agreement"] = float(matched - chance)
-    out["colour_agreement"] = None
+    out["colour_agreement"] = out["chroma_agreement"] = out["chroma_spread"] = None
     if C_p is not None and C_q is not None and bool(in_p.any()):
         cp, cq = (_standardise(c.double()) for c in (C_p, C_q))
         d_match = (cp[in_p] - cq[j[in_p]]).norm(dim=-1).mean()
         d_rand = torch.cdist(cp, cq).mean().clamp_min(1e-9)
         out["colour_agreement"] = float(1 - d_match / d_rand)
+        hp, hq = (_chromaticity(c.double()) for c in (C_p, C_q))
+        out["chroma_spread"] = float(min(hp.std(0).norm(), hq.std(0).norm()))
+        hp, hq = _standardise(hp), _standardise(hq)
+        h_match = (hp[in_p] - hq[j[in_p]]).norm(dim=-1).mean()
+        out["chroma_agreement"] = float(1 - h_match / torch.cdist(hp, hq).mean().clamp_min(1e-9))
     return out
+
+
+def _chromaticity(c: torch.Tensor) -> torch.Tensor:
+    """Colours ``[N, 3]`` (any range) -> their chromaticity ``[N, 2]`` (``r, g`` of ``rgb / (r + g + b)``): what
+    stays of a colour under a white light's shading, which scales all three channels alike. Dark points are
+    pulled to grey by a floor of a tenth of the view's mean brightness."""
+    c = c.clamp_min(0)
+    s = c.sum(-1, keepdim=True)
+    floor = 0.1 * s.mean().clamp_min(1e-9)
+    return ((c + floor / 3) / (s + floor))[:, :2]
 
 
 def appearance_consensus(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Tensor, F_p: torch.Tensor,
@@ -147,20 +169,29 @@ def _standardise(c: torch.Tensor) -> torch.Tensor:
 def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: float, min_colour: float,
            max_runner_up: float, runner_up_colour: float, consensus_runner_up: float = 9.0,
            consensus_colour: float = -1.0, runner_up_consensus: float = -1.0, close_deg: float = 0.0,
-           close_consensus: float = -1.0) -> tuple[bool, str | None, float | None]:
+           close_consensus: float = -1.0, min_chroma: float = -1.0,
+           chroma_spread: float = 0.0) -> tuple[bool, str | None, float | None]:
     """``(ambiguous, reason, runner_up)`` from :func:`pose_evidence`'s ``evidence`` (with
     :func:`appearance_consensus`'s) and the pose's ``alternatives`` (:attr:`PoseResult.alternatives`, the
     returned pose first).
 
-    Reasons, checked in this order: ``"little shared surface"`` (``shared < min_shared``), ``"the views' colours
-    do not agree under the pose"`` (``colour_agreement < min_colour``), ``"a distinct pose fits almost as well"``
-    (``runner_up >= max_runner_up`` while ``colour_agreement < runner_up_colour``: a close runner-up matters when
-    the colours do not settle it; or ``runner_up >= consensus_runner_up`` while ``colour_agreement <
-    consensus_colour`` and ``consensus_pose < runner_up_consensus``: a less close one when neither the colours
-    nor the feature matches settle it), ``"the feature matches do not support a pose this close"``
-    (``rotation_deg < close_deg`` while ``consensus_pose < close_consensus``). Missing evidence (no colours, no
-    consensus) does not flag by itself and does not settle a runner-up. The defaults of the last five leave the
-    second runner-up test and the close-pose test off.
+    Reasons, checked in this order:
+
+    * ``"little shared surface"``: ``shared < min_shared``;
+    * ``"the views' colours do not agree under the pose"``: ``colour_agreement < min_colour``;
+    * ``"the views' hues do not agree under the pose"``: ``chroma_agreement < min_chroma`` where both views' hues
+      vary by at least ``chroma_spread`` (a grey or one-coloured object's hues say nothing);
+    * ``"a distinct pose fits almost as well"``: ``runner_up >= max_runner_up`` while the appearance agrees less
+      than ``runner_up_colour`` (a close runner-up matters when the appearance does not settle it), or
+      ``runner_up >= consensus_runner_up`` while it agrees less than ``consensus_colour`` and ``consensus_pose <
+      runner_up_consensus`` (a less close one when neither the appearance nor the feature matches settle it); the
+      appearance is the hues' agreement (``chroma_agreement``, which a light's shading leaves alone), the colours'
+      (``colour_agreement``) where the evidence has no hues;
+    * ``"the feature matches do not support a pose this close"``: ``rotation_deg < close_deg`` while
+      ``consensus_pose < close_consensus``.
+
+    Missing evidence (no colours, no consensus) does not flag by itself and does not settle a runner-up. The
+    defaults of the last seven leave the second runner-up test, the close-pose test and the hue test off.
     """
     runner_up = None
     if len(alternatives) > 1 and float(alternatives[0]["score"]) > 0:
@@ -170,14 +201,18 @@ def assess(evidence: dict[str, Any], alternatives: Sequence[dict], min_shared: f
     col = evidence.get("colour_agreement")
     if col is not None and col < min_colour:
         return True, "the views' colours do not agree under the pose", runner_up
+    hue, spread = evidence.get("chroma_agreement"), evidence.get("chroma_spread")
+    if hue is not None and spread is not None and spread >= chroma_spread and hue < min_chroma:
+        return True, HUES, runner_up
     cons = evidence.get("consensus_pose")
     rot = evidence.get("rotation_deg")
     close = rot is not None and cons is not None and rot < close_deg and cons < close_consensus
     if runner_up is None:
         return (True, CLOSE, None) if close else (False, None, None)
-    if runner_up >= max_runner_up and (col is None or col < runner_up_colour):
+    settle = hue if hue is not None else col  # what settles a runner-up: the hues, shading-free, else the colours
+    if runner_up >= max_runner_up and (settle is None or settle < runner_up_colour):
         return True, "a distinct pose fits almost as well", runner_up
-    if (runner_up >= consensus_runner_up and (col is None or col < consensus_colour)
+    if (runner_up >= consensus_runner_up and (settle is None or settle < consensus_colour)
             and (cons is None or cons < runner_up_consensus)):
         return True, "a distinct pose fits almost as well", runner_up
     if close:

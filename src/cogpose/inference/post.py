@@ -88,18 +88,21 @@ class PostConfig:
     #: pairs of a batch post-processed at once in threads (0: as many as torch's CPU threads; 1: one after another)
     workers: int = 0
     # the ambiguous flag (cogpose.inference.ambiguity), calibrated on the synthetic yardstick, four draws pooled
-    # (2026-12-24, seeds 0-3 with --opposite 6 --procedural 12, 1856 pairs; benchmarks/calibrate_ambiguity.py: the
-    # most low-overlap pairs flagged with <= 10 % of the solved pairs, among the thresholds that flag the box of
-    # tests/test_ambiguity.py seen from opposite sides: the unconstrained best leaves it unflagged; seed 4 checked
-    # after the choice, docs/RESULTS.md; the close-pose test chosen the same way, 2026-12-24)
+    # (seeds 0-3 with --opposite 6 --procedural 12, 1856 pairs; benchmarks/calibrate_ambiguity.py: the most
+    # low-overlap pairs flagged with <= 10 % of the solved pairs, among the thresholds that flag the box of
+    # tests/test_ambiguity.py seen from opposite sides; seed 4 checked after the choice, docs/RESULTS.md). The hue
+    # test and the hues settling a runner-up were added and all the thresholds chosen again on 2026-12-25; the
+    # first runner-up test came out off (9: never).
     amb_min_shared: float = 0.3  #: flag when the pose explains less than this share of the views' points
     amb_min_colour: float = -1.0  #: flag when the matched points' colours agree less than this (-1: never)
-    amb_max_runner_up: float = 0.8  #: flag when a distinct alternative scores this share of the winner ...
-    amb_runner_up_colour: float = 0.0  #: ... and the matched points' colours agree less than this
-    amb_consensus_runner_up: float = 0.5  #: or when it scores this share (9: never) ...
-    amb_consensus_colour: float = 0.15  #: ... the colours agree less than this ...
+    amb_min_chroma: float = 0.12  #: or when their hues agree less than this over chance (-1: never) ...
+    amb_chroma_spread: float = 0.07  #: ... where both views' hues vary at least this much (chromaticity std)
+    amb_max_runner_up: float = 9.0  #: flag when a distinct alternative scores this share of the winner (9: never) ...
+    amb_runner_up_colour: float = 0.0  #: ... and the matched points' hues (else colours) agree less than this
+    amb_consensus_runner_up: float = 0.6  #: or when it scores this share (9: never) ...
+    amb_consensus_colour: float = 0.3  #: ... the hues (else colours) agree less than this ...
     amb_runner_up_consensus: float = 0.05  #: ... and the pose explains less than this share of the feature matches
-    amb_close_deg: float = 60.0  #: or when the pose turns the views by less than this (deg; 0: never) ...
+    amb_close_deg: float = 45.0  #: or when the pose turns the views by less than this (deg; 0: never) ...
     amb_close_consensus: float = 0.08  #: ... and explains less than this share of the feature matches
 
     def __post_init__(self) -> None:

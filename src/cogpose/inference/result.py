@@ -34,10 +34,12 @@ class PoseResult:
             (30) from every pose before them (:meth:`cogpose.inference.post.PostProcessor.alternatives`; a
             shape-symmetric flip shows here). Empty with ``pipeline="paper"``.
         ambiguous: whether one reference does not decide this pair (:mod:`cogpose.inference.ambiguity`): the
-            views share too little surface under the pose, their colours do not agree there, or a distinct
-            alternative fits almost as well while the colours do not settle it; ``ambiguity`` holds the ``reason``
-            (None when not ambiguous) and the evidence (``shared_query``, ``shared_reference``, ``shared``,
-            ``agreement``, ``colour_agreement``, ``runner_up``).
+            views share too little surface under the pose, their hues do not agree there, a distinct
+            alternative fits almost as well while the hues do not settle it, or a pose that turns the views
+            little has feature matches it does not explain; ``ambiguity`` holds the ``reason`` (None when not
+            ambiguous) and the evidence (``shared_query``, ``shared_reference``, ``shared``, ``agreement``,
+            ``colour_agreement``, ``chroma_agreement``, ``chroma_spread``, ``consensus_pose``, ``rotation_deg``,
+            ``runner_up``, ...).
     """
 
     R: np.ndarray
@@ -120,7 +122,8 @@ def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: A
         amb, reason, runner_up = assess(ev, alts, post.amb_min_shared, post.amb_min_colour, post.amb_max_runner_up,
                                         post.amb_runner_up_colour, post.amb_consensus_runner_up,
                                         post.amb_consensus_colour, post.amb_runner_up_consensus,
-                                        post.amb_close_deg, post.amb_close_consensus)  # fmt: skip
+                                        post.amb_close_deg, post.amb_close_consensus, post.amb_min_chroma,
+                                        post.amb_chroma_spread)  # fmt: skip
         vq = vq_t.cpu().numpy()
         vr = vr_t.cpu().numpy()
         c_p = last["c_p"][b].float().cpu().numpy()

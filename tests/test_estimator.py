@@ -655,3 +655,50 @@ def test_a_turned_copy_that_scores_higher_wins_with_turned_compete(views, monkey
         assert err < 1e-3 and res.extra["hypothesis"].endswith(">turned"), (err, res.extra)
     else:
         assert abs(err - 10.0) < 1.0 and "turned" not in res.extra["hypothesis"]  # (10 deg away: no alternative)
+
+
+def test_hue_embedding_and_the_verification_hue_term():
+    """post.hue_weight: the points' hues join the verification's appearance term. The embedding's dot product is ~1
+    for one hue at two brightnesses and ~0 across hues; two poses that fit a shape-symmetric cloud alike are told
+    apart by the hues only when they are in the appearance term."""
+    from cogpose.inference.post import hue_embedding
+    from cogpose.matching.hypotheses import score_hypotheses
+
+    c = torch.tensor([[200.0, 50, 50], [150, 38, 38], [50, 200, 50], [40, 60, 200]]).repeat(8, 1)
+    e = hue_embedding(c)
+    assert e.shape == (32, 100) and torch.allclose(e.norm(dim=-1), torch.ones(32))
+    sim = e[:4] @ e[:4].T
+    assert sim[0, 1] > 0.9 and sim[0, 2] < 0.05 and sim[2, 3] < 0.05
+    g = torch.Generator().manual_seed(0)
+    half = torch.rand(150, 3, generator=g) * torch.tensor([50.0, 60.0, 40.0]) - torch.tensor([0.0, 30.0, 20.0])
+    flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # the cloud's half turn: the same shape, the halves swapped
+    P = torch.cat([half, half @ flip.T])
+    colours = torch.where((P[:, :1] > 0), torch.tensor([200.0, 40, 40]), torch.tensor([40.0, 40, 200]))  # two halves
+    R, t = torch.stack([torch.eye(3), flip]), torch.zeros(2, 3)
+    ones, tau = torch.ones(len(P)), torch.tensor(4.0)
+    F = torch.nn.functional.normalize(torch.ones(len(P), 8), dim=-1)  # features that cannot tell the halves apart
+    plain = score_hypotheses(R, t, P, P, ones, ones, F, F, tau)
+    w = 0.5
+    H = torch.cat([(1 - w) ** 0.5 * F, w**0.5 * hue_embedding(colours)], -1)
+    hued = score_hypotheses(R, t, P, P, ones, ones, H, H, tau)
+    assert abs(float(plain[0] - plain[1])) < 0.05
+    assert float(hued[0] - hued[1]) > 0.3
+
+
+def test_hue_term_runs_in_the_estimator(views):
+    """The estimator with post.hue_weight > 0 returns a valid pose with its appearance term widened by the hues."""
+    q, r = views
+    torch.manual_seed(0)
+
+    class _Feats(torch.nn.Module):
+        dim = 8
+        parts = [("a", 8)]
+
+        def forward(self, images, uv):  # [B, N, 8]: constant features (the hues do the work)
+            return torch.ones(uv.shape[0], uv.shape[1], 8)
+
+    model = COG({**TINY, "feat_dim": 8})
+    res = PoseEstimator(model, backbone=_Feats(), n_fine=256, n_coarse=64, post={"hue_weight": 0.5}).estimate(q, r)
+    assert np.isfinite(res.R).all() and np.isfinite(res.t).all() and 0.0 <= res.score <= 1.0
+    plain = PoseEstimator(model, backbone=_Feats(), n_fine=256, n_coarse=64).estimate(q, r)
+    assert abs(res.score - plain.score) > 1e-3  # the hues entered the score (constant features alone give 1)

@@ -30,7 +30,8 @@ import torch
 from cogpose.errors import InputError
 from cogpose.geometry.transforms import invert_rt, make_transform
 
-__all__ = ["PostConfig", "PostProcessor", "PostOutput", "PairCache", "appearance_columns", "dense_clouds"]
+__all__ = ["PostConfig", "PostProcessor", "PostOutput", "PairCache", "appearance_columns", "dense_clouds", "hue_embedding",
+           "point_colours"]
 
 
 @dataclass(frozen=True)
@@ -75,6 +76,11 @@ class PostConfig:
     #: with the query's in-plane rolls in the batch (the estimator's ``inplane`` > 1), each hypothesis's appearance
     #: term compares the roll nearest its own in-plane rotation (:func:`~cogpose.matching.hypotheses.roll_index`)
     roll_appearance: bool = True
+    #: the points' hues (chromaticity, which a light's shading leaves alone) in the appearance term, with this
+    #: weight: the similarity becomes ``(1 - w) cos(features) + w k(hues)``, ``k`` a Gaussian of width
+    #: ``hue_width`` in chromaticity (0: off)
+    hue_weight: float = 0.0
+    hue_width: float = 0.06
     visibility_window: int = 5  #: the free-space test uses the nearest surface in this many pixels (1: the pixel)
     visibility_power: float = 3.0  #: the free-space factor (share of non-violating points) enters to this power
     n_alternatives: int = 4  #: poses reported in PoseResult.alternatives (the winner and distinct runners-up)
@@ -160,6 +166,28 @@ class PostConfig:
     def needs_dense(self) -> bool:
         """Whether the views' dense clouds are sampled (the polish and the FPFH hypotheses use them)."""
         return self.polish or (self.hypotheses and self.geo_hypotheses > 0)
+
+
+def point_colours(batch: dict, side: str, b: int) -> torch.Tensor:
+    """Colours ``[N, 3]`` of pair ``b``'s points of ``side`` (``"q"`` / ``"r"``, all of them), from the crop at
+    their crop coordinates."""
+    img, uv = batch[f"{side}_image"][b], batch[f"{side}_uv"][b]
+    u = uv[:, 0].round().long().clamp(0, img.shape[1] - 1)
+    v = uv[:, 1].round().long().clamp(0, img.shape[0] - 1)
+    return img[v, u].float()
+
+
+def hue_embedding(colours: torch.Tensor, width: float = 0.06, cells: int = 10) -> torch.Tensor:
+    """Colours ``[N, 3]`` (any range) -> unit vectors ``[N, cells * cells]`` whose dot products are a smooth kernel
+    of the colours' chromaticities (``r, g`` of ``rgb / (r + g + b)``: Gaussian bumps of ``width`` on a grid over
+    ``[0, 1]^2``, normalised): 1 for the same hue at any brightness, near 0 for hues ``> 3 width`` apart."""
+    from cogpose.inference.ambiguity import _chromaticity
+
+    h = _chromaticity(colours.double()).float()  # [N, 2]
+    g = (torch.arange(cells, dtype=torch.float32, device=h.device) + 0.5) / cells
+    centres = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)  # [C, 2]
+    e = torch.exp(-((h[:, None] - centres[None]) ** 2).sum(-1) / (2 * (width / 2**0.5) ** 2))
+    return torch.nn.functional.normalize(e, dim=-1)
 
 
 def appearance_columns(name: str, backbone: Any, device: torch.device | str = "cpu") -> slice | torch.Tensor | None:
@@ -481,6 +509,14 @@ class PostProcessor:
             q_feats = batch["q_feats"][b] if rolls is None else rolls[b]  # [N, D] or [K, N, D]
             F_p = torch.nn.functional.normalize(q_feats.float()[..., sl], dim=-1)
             F_q = torch.nn.functional.normalize(batch["r_feats"][b].float()[:, sl], dim=-1)
+            w = self.config.hue_weight
+            if w > 0 and "q_image" in batch and "q_uv" in batch:
+                h_p = hue_embedding(point_colours(batch, "q", b), self.config.hue_width)
+                h_q = hue_embedding(point_colours(batch, "r", b), self.config.hue_width)
+                if F_p.ndim == 3:
+                    h_p = h_p[None].expand(F_p.shape[0], -1, -1)
+                F_p = torch.cat([(1 - w) ** 0.5 * F_p, w**0.5 * h_p.to(F_p)], -1)
+                F_q = torch.cat([(1 - w) ** 0.5 * F_q, w**0.5 * h_q.to(F_q)], -1)
         if views is not None:
             qv, rv = views[b]
             win, dev = self.config.visibility_window, self.device

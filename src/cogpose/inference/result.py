@@ -67,13 +67,11 @@ class PoseResult:
 def _colours(batch: dict, side: str, b: int) -> torch.Tensor | None:
     """Colours ``[n, 3]`` of pair ``b``'s valid points of ``side`` (``"q"`` / ``"r"``), from the crop at their
     crop coordinates (None when the batch has no crops)."""
+    from cogpose.inference.post import point_colours
+
     if f"{side}_image" not in batch or f"{side}_uv" not in batch:
         return None
-    img, uv = batch[f"{side}_image"][b], batch[f"{side}_uv"][b][batch[f"{side}_valid"][b]]
-    S_h, S_w = img.shape[0], img.shape[1]
-    u = uv[:, 0].round().long().clamp(0, S_w - 1)
-    v = uv[:, 1].round().long().clamp(0, S_h - 1)
-    return img[v, u].float()
+    return point_colours(batch, side, b)[batch[f"{side}_valid"][b]]
 
 
 def results_from_outputs(out: dict, batch: dict, R_rq: Any, t_rq: Any, scores: Any, post_info: list[dict],

@@ -30,8 +30,8 @@ import torch
 from cogpose.errors import InputError
 from cogpose.geometry.transforms import invert_rt, make_transform
 
-__all__ = ["PostConfig", "PostProcessor", "PostOutput", "PairCache", "appearance_columns", "dense_clouds", "hue_embedding",
-           "point_colours"]
+__all__ = ["PostConfig", "PostProcessor", "PostOutput", "PairCache", "appearance_columns", "dense_clouds",
+           "hue_embedding", "point_colours"]
 
 
 @dataclass(frozen=True)

@@ -96,6 +96,26 @@ def test_a_splat_lands_where_the_camera_projects_it_and_back_faces_are_culled():
         splat_points(p, col[:, :2], facing, T, torch.from_numpy(K), (H, W))
 
 
+def test_the_windowed_splat_is_the_whole_frames():
+    """splat_points renders the splats' bounding box only (window=True, the default) and gives the very image,
+    depth and mask of the whole frame, also for clouds cut by the frame's border, for points with unknown normals
+    (kept) and for clouds that miss the frame."""
+    g = torch.Generator().manual_seed(0)
+    Kt = torch.tensor([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]], dtype=torch.float64)
+    for centre in ([0.0, 0.0, 800.0], [-420.0, 10.0, 800.0], [250.0, 300.0, 800.0], [2000.0, 0.0, 800.0]):
+        P = torch.tensor(centre, dtype=torch.float64) + torch.randn(1500, 3, generator=g, dtype=torch.float64) * torch.tensor(
+            [40.0, 30.0, 20.0], dtype=torch.float64)  # fmt: skip
+        col = torch.randint(0, 256, (1500, 3), generator=g, dtype=torch.uint8)
+        nrm = torch.nn.functional.normalize(torch.randn(1500, 3, generator=g, dtype=torch.float64), dim=-1)
+        nrm[:150] = 0
+        T = torch.eye(4, dtype=torch.float64)
+        fast = splat_points(P, col, nrm, T, Kt, (480, 640))
+        full = splat_points(P, col, nrm, T, Kt, (480, 640), window=False)
+        assert all(torch.equal(a, b) for a, b in zip(fast, full)), centre
+        assert fast[0].shape == (480, 640, 3) and fast[2].dtype == torch.bool
+    assert not bool(fast[2].any())  # the last cloud lies outside the frame
+
+
 def test_the_viewpoint_grid():
     R = viewpoint_rotations((40.0, 80.0), azimuths=6)
     assert R.shape == (13, 3, 3) and torch.equal(R[0], torch.eye(3, dtype=torch.float64))
@@ -169,6 +189,13 @@ def test_the_refinement_renders_by_the_query_camera_and_keeps_a_better_agreement
         return float((cos.argmax(-1) == torch.arange(300)).float().mean())
 
     assert right(feats) > right(search.pick(nv, idx)) + 0.02
+    # the choice's motions handed on: the same choice, the same refined features, the motion not drawn twice
+    motions: dict = {}
+    idx_m, support_m = search.choose(qf, X, nv, P, motions)
+    assert idx_m == idx and torch.equal(support_m, support) and idx in motions
+    feats_m, refined_m = search.refine_choice(bb, ref, query, qf, X, nv, P, idx, support, motions)
+    assert refined_m and torch.equal(feats_m, feats)
+    assert nv.cloud is not None  # the reference's cloud is kept for the renderings per query
     # a query that is the reference itself keeps the reference's own features: nothing agrees more
     idx0, sup0 = search.choose(nv.feats[0], P, nv, P)
     same, refined0 = search.refine_choice(bb, ref, ref, nv.feats[0], P, nv, P, idx0, sup0)

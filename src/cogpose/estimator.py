@@ -80,7 +80,7 @@ class PoseEstimator:
             The reference is re-rendered at a grid of viewpoints and described there once (cached for the last
             few references: its points are then drawn with their own seeded generator, alike for every query);
             per pair the network and the verification get the query's masked features and the reference's at the
-            rendering whose matches agree on one motion (``extra["novel_view"]``). Adds ~3 s per new reference
+            rendering whose matches agree on one motion (``extra["novel_view"]``). Adds ~2 s per new reference
             and ~0.1 s per pair on one CPU thread (docs/FEATURES.md); not with ``inplane``.
     """
 

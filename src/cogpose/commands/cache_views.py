@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --novel-pairs: the rendering's viewpoint is off the GT one by up to DEG (default 30)")
     parser.add_argument("--novel-mode", choices=["jitter", "search"], default="jitter",
                         help="with --novel-pairs: the reference rendered near the GT viewpoint (jitter, default, "
-                             "~0.2 s per pair) or at the candidate the estimator's search picks (search: ~3 s per "
+                             "~0.2 s per pair) or at the candidate the estimator's search picks (search: ~2 s per "
                              "reference, --per-reference queries each); writes pairs_<backbone>+novel-search/")
     parser.add_argument("--per-reference", type=int, default=4, metavar="K",
                         help="with --novel-mode search: queries per reference (default 4)")

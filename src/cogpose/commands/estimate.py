@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "paper: exactly the paper's inference (one coarse and one fine pass)")
     parser.add_argument("--novel-views", choices=["off", "on", "refine"], default="off",
                         help="describe the reference from re-rendered viewpoints and match the query to the one that "
-                             "agrees (cogpose.features.novel_view; ~3 s more per reference on a CPU): for views far "
+                             "agrees (cogpose.features.novel_view; ~2 s more per reference on a CPU): for views far "
                              "apart; refine: also render it by the query's camera (default: off)")
     parser.add_argument("--robust-solve", type=int, default=0, metavar="ITERS",
                         help="the network's fine pose from its plan's hard matches, reweighted ITERS times "

@@ -260,11 +260,13 @@ def novel_view_inlier_shares(cache: dict, pairs: Sequence[tuple[int, int, int]],
                 fr = own if got is None else torch.where(got[1][:, None], got[0][0], own)
             else:
                 t0 = time.perf_counter()
-                k, support = search.choose(q_feats[q][vq], cache["points"][q][vq].float(), nv, P)
+                motions: dict | None = {} if search.refine else None
+                k, support = search.choose(q_feats[q][vq], cache["points"][q][vq].float(), nv, P, motions)
                 fr, chosen[(q, r)] = search.pick(nv, k), k
                 if search.refine:
                     fr, refined = search.refine_choice(backbone, views[r], views[q], q_feats[q][vq],
-                                                       cache["points"][q][vq].float(), nv, P, k, support)  # fmt: skip
+                                                       cache["points"][q][vq].float(), nv, P, k, support,
+                                                       motions)  # fmt: skip
                     chosen[(q, r)] = (k, refined)
                 t_c.append(time.perf_counter() - t0)
             desc[(q, r)] = (q_feats[q], fr)

@@ -66,8 +66,8 @@ def depth_normals(depth: np.ndarray | torch.Tensor, K: np.ndarray | torch.Tensor
 
 
 def splat_points(points: torch.Tensor, colours: torch.Tensor, normals: torch.Tensor, T: torch.Tensor,
-                 K: torch.Tensor, size_hw: tuple[int, int], cull: float = 0.05,
-                 close: int = 2) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                 K: torch.Tensor, size_hw: tuple[int, int], cull: float = 0.05, close: int = 2,
+                 window: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Render coloured points seen by one camera into another: a z-buffer of 2 x 2-pixel splats.
 
     Args:
@@ -78,6 +78,9 @@ def splat_points(points: torch.Tensor, colours: torch.Tensor, normals: torch.Ten
             left out: the back of a surface the source saw from the front.
         close: holes up to about ``2 close`` pixels inside the splatted footprint (a morphological closing) are
             filled with the mean of their filled neighbours.
+        window: render only the splats' bounding box grown by the closing's and the filling's reach, then place it
+            in the frame: every step is local, so the image is the whole frame's, at a tenth of the pixels for an
+            object's footprint (False: the whole frame, the reference the tests compare with).
 
     Returns:
         ``rgb [H, W, 3]`` uint8 (black outside), ``depth [H, W]`` float32 mm (``inf`` outside) and ``mask [H, W]``
@@ -99,6 +102,27 @@ def splat_points(points: torch.Tensor, colours: torch.Tensor, normals: torch.Ten
     u = K[0, 0] * X[:, 0] / z + K[0, 2]
     v = K[1, 1] * X[:, 1] / z + K[1, 2]
     ui, vi = torch.floor(u).long(), torch.floor(v).long()
+    rgb = torch.zeros(H, W, 3, dtype=torch.uint8)
+    depth = torch.full((H, W), float("inf"))
+    m = torch.zeros(H, W, dtype=torch.bool)
+    u0, v0, u1, v1 = 0, 0, W - 1, H - 1
+    if window:
+        reach = (ui >= -1) & (ui < W) & (vi >= -1) & (vi < H)  # splats that reach the frame
+        if not bool(reach.any()):
+            return rgb, depth, m
+        grow = 6 * close + 2  # the closing's dilation and erosion (2 close), the filling's 4 close steps, a margin
+        u0, v0 = max(int(ui[reach].min()) - grow, 0), max(int(vi[reach].min()) - grow, 0)
+        u1, v1 = min(int(ui[reach].max()) + 1 + grow, W - 1), min(int(vi[reach].max()) + 1 + grow, H - 1)
+    sub = _splat_pixels(ui - u0, vi - v0, z, col, (v1 - v0 + 1, u1 - u0 + 1), close)
+    rgb[v0 : v1 + 1, u0 : u1 + 1], depth[v0 : v1 + 1, u0 : u1 + 1], m[v0 : v1 + 1, u0 : u1 + 1] = sub
+    return rgb, depth, m
+
+
+def _splat_pixels(ui: torch.Tensor, vi: torch.Tensor, z: torch.Tensor, col: torch.Tensor, size_hw: tuple[int, int],
+                  close: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`splat_points`'s z-buffer of 2 x 2 splats at pixels ``(ui, vi) [P]`` (their top-left corners) with
+    depths ``z [P]`` and colours ``col [P, 3]`` into an ``(H, W)`` image, and its hole filling."""
+    H, W = size_hw
     lin, zs, cs = [], [], []
     for du in (0, 1):
         for dv in (0, 1):
@@ -176,12 +200,15 @@ class NovelViews(NamedTuple):
         unit: ``feats`` normalised (the choice's cosines; computed once for all queries).
         visible: ``[C, M]`` bool, the points the candidate's camera sees (all of candidate 0's).
         rotations: ``[C, 3, 3]`` reference camera -> the candidate's (rolled) camera, about the centroid.
+        cloud: the reference's splatted cloud (:meth:`NovelViewSearch.cloud`), for a rendering per query
+            (:meth:`NovelViewSearch.refine_choice`); None: computed again there.
     """
 
     feats: torch.Tensor
     unit: torch.Tensor
     visible: torch.Tensor
     rotations: torch.Tensor
+    cloud: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
 
 def masked_crop_features(backbone: torch.nn.Module, rgb: np.ndarray | torch.Tensor, mask: np.ndarray | torch.Tensor,
@@ -331,15 +358,17 @@ class NovelViewSearch:
                 vis.append(seen)
                 rots.append(_rot(2, th) @ Rv)
         feats_t = torch.stack(feats)
-        return NovelViews(feats_t, F.normalize(feats_t, dim=-1), torch.stack(vis), torch.stack(rots))
+        return NovelViews(feats_t, F.normalize(feats_t, dim=-1), torch.stack(vis), torch.stack(rots), cloud)
 
     def choose(self, q_feats: torch.Tensor, q_points: torch.Tensor, views: NovelViews,
-               r_points: torch.Tensor) -> tuple[int, torch.Tensor]:
+               r_points: torch.Tensor, motions: dict | None = None) -> tuple[int, torch.Tensor]:
         """The candidate whose features' mutual nearest neighbours to the query agree most on one rigid motion.
 
         Args:
             q_feats: ``[N, D]``, q_points ``[N, 3]`` the query's valid points; views: the reference's
                 (:meth:`describe_reference`); r_points ``[M, 3]`` its points (only visible ones are matched).
+            motions: a dict to fill with each tried candidate's best motion (query -> reference, or None), the
+                one :meth:`refine_choice` starts from: given there, it is not computed twice.
 
         Returns:
             ``(index, support [C])``: the chosen candidate and each one's RANSAC consensus (-1: not tried).
@@ -360,7 +389,10 @@ class NovelViewSearch:
             tried = torch.arange(C)
         support = torch.full((C,), -1, dtype=torch.long)
         for c in tried.tolist():
-            support[c] = self._consensus(fq, q_points, fr[c], vis[c], r_points, vis[0])[0]
+            n, motion = self._consensus(fq, q_points, fr[c], vis[c], r_points, vis[0], motion=motions is not None)
+            support[c] = n
+            if motions is not None:
+                motions[c] = motion
         return int(support.argmax()), support  # ties: the earliest candidate (the reference itself first)
 
     def _sample(self, n: int) -> torch.Tensor:
@@ -386,20 +418,24 @@ class NovelViewSearch:
 
     def refine_choice(self, backbone: torch.nn.Module, reference: Any, query: Any, q_feats: torch.Tensor,
                       q_points: torch.Tensor, views: NovelViews, r_points: torch.Tensor, index: int,
-                      support: torch.Tensor) -> tuple[torch.Tensor, bool]:
+                      support: torch.Tensor, motions: dict | None = None) -> tuple[torch.Tensor, bool]:
         """The reference rendered by the ``query`` view's camera (its ``K`` and image size) under the motion the
         chosen candidate ``index``'s matches agree on, when its matches agree more (a larger consensus than
         ``support[index]``): ``(features [M, D], refined)``; else :meth:`pick`'s features and False.
-        ``q_feats [N, D]`` / ``q_points [N, 3]``: the query's valid points, as given to :meth:`choose`."""
+        ``q_feats [N, D]`` / ``q_points [N, 3]``: the query's valid points, as given to :meth:`choose`;
+        ``motions``: :meth:`choose`'s (the chosen candidate's motion is then not drawn again: the same draws)."""
         fq = F.normalize(q_feats.float(), dim=-1)
         valid = views.visible[0]
         base = self.pick(views, index)
-        _, motion = self._consensus(fq, q_points, views.unit[index], views.visible[index], r_points, valid, True)
+        if motions is not None and index in motions:
+            motion = motions[index]
+        else:
+            _, motion = self._consensus(fq, q_points, views.unit[index], views.visible[index], r_points, valid, True)
         if motion is None:
             return base, False
         T = make_transform(*invert_rt(*motion))  # the motion is query -> reference; the camera the query's
         got = self.describe_at(backbone, reference, r_points, valid, T, K=torch.as_tensor(np.asarray(query.K)),
-                               size_hw=tuple(np.asarray(query.depth).shape))  # fmt: skip
+                               size_hw=tuple(np.asarray(query.depth).shape), cloud=views.cloud)  # fmt: skip
         if got is None:
             return base, False
         f, seen = got[0][0], got[1]
@@ -430,10 +466,12 @@ class NovelViewSearch:
         if views is None:
             views = self.describe_reference(backbone, reference, rp, r_pix.cpu(), rv)
         fq = self.describe_query(backbone, query, q_pix.cpu())
-        k, support = self.choose(fq[qv], qp[qv], views, rp)
+        motions: dict | None = {} if self.refine else None
+        k, support = self.choose(fq[qv], qp[qv], views, rp, motions)
         fr, refined = self.pick(views, k), False
         if self.refine:
-            fr, refined = self.refine_choice(backbone, reference, query, fq[qv], qp[qv], views, rp, k, support)
+            fr, refined = self.refine_choice(backbone, reference, query, fq[qv], qp[qv], views, rp, k, support,
+                                             motions)  # fmt: skip
         Rv = views.rotations[k]
         tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(Rv[2, 2])))))  # the optical axis' turn
         info = {"views": views, "candidate": k, "support": int(support[k]), "support_own": int(support[0]),

@@ -14,6 +14,8 @@ Rows:
 * ``--backbones [LABEL=]NAME[:KEY=VALUE,...] ...``: another image backbone of :func:`cogpose.features.build_backbone`
   with its options (e.g. ``disk``, ``tuned=xfeat_mnv2:finetuned=runs/backbone_tune/backbone.pt``), run on the
   yardstick's views only (the same points), alone and as ``LABEL + xfeat_mnv2`` (the mean of the cosines);
+* ``--hues``: the points' hues (:func:`cogpose.inference.post.hue_embedding`, chromaticity as a smooth kernel; not
+  learned), alone and beside ``xfeat_mnv2``;
 * ``--rectified``: normal-rectified colour patches (:mod:`cogpose.features.rectified`, candidate c), with the
   same patches laid in the plane facing the camera as the control, and beside ``xfeat_mnv2``;
 * ``--inplane K ...``: the frozen features with the in-plane rotation search over ``K`` rotations of the query
@@ -348,6 +350,9 @@ def main() -> None:
     ap.add_argument("--descriptors", nargs="*", default=[], help="NAME=PATH of learned descriptors")
     ap.add_argument("--backbones", nargs="*", default=[], help="other image backbones, [LABEL=]NAME[:KEY=VALUE,...], e.g. disk")
     ap.add_argument("--rectified", action="store_true", help="normal-rectified patch rows (candidate c)")
+    ap.add_argument("--hues", action="store_true",
+                    help="rows of the points' hues (cogpose.inference.post.hue_embedding, not learned), alone and "
+                         "beside the frozen features")
     ap.add_argument("--inplane", nargs="*", type=int, default=[], metavar="K",
                     help="rows of the frozen features with the in-plane rotation search over K rotations")
     ap.add_argument("--novel-views", action="store_true", help="the row of the reference's novel views (candidate f)")
@@ -380,7 +385,8 @@ def main() -> None:
     pairs = select_cache_pairs(cache, args.per_bin, seed=args.seed, exclude_objects=degenerate)
     pair_views = sorted({v for q, r, _ in pairs for v in (q, r)})
     views = pair_views[:32]  # the timed views
-    xfeat_ms = _backbone_ms() if not args.no_baselines or args.backbones or args.rectified or args.inplane else None
+    xfeat_ms = (_backbone_ms() if not args.no_baselines or args.backbones or args.rectified or args.inplane or args.hues
+                else None)
     extractors: dict = {}
     if not args.no_baselines:
         extractors["xfeat_mnv2 (frozen)"] = (lambda p, v, f: f, 0, xfeat_ms)
@@ -456,6 +462,21 @@ def main() -> None:
             extra = rectified_feats(cache, found, frame, **kw)
             ms = 1000 * (time.perf_counter() - t0) / len(found)
             add_rows(label, extra, None if real is None else rectified_feats(real[0], real_views, frame, **kw), ms)
+
+    if args.hues:  # the points' chromaticity as a kernel embedding (shading-free colour), read from the shards
+        from cogpose.data.view_cache import cache_shard_views
+        from cogpose.eval.feature_match import cache_point_pixels
+        from cogpose.inference.post import hue_embedding
+
+        found = cache_shard_views(cache, pair_views, args.shards)
+        n_store, s0 = int(cache["meta"].get("n_store", cache["points"].shape[1])), int(cache["meta"].get("seed", 0))
+        t0 = time.perf_counter()
+        extra = torch.zeros(*cache["points"].shape[:2], 100)
+        for v, view in found.items():
+            uv = torch.from_numpy(cache_point_pixels(view, str(cache["name"][v]), n_store, s0)).round().long()
+            rgb = torch.from_numpy(np.asarray(view.rgb)).float()
+            extra[v] = hue_embedding(rgb[uv[:, 1].clamp(0, rgb.shape[0] - 1), uv[:, 0].clamp(0, rgb.shape[1] - 1)])
+        add_rows("hues", extra, None, 1000 * (time.perf_counter() - t0) / max(len(found), 1))
 
     def measure(fn, c: dict, real_c: dict | None) -> dict:
         res = {k: v for k, v in feature_inlier_shares(fn, c, pairs).items() if "/" not in k and k != "all"}

@@ -702,3 +702,10 @@ def test_hue_term_runs_in_the_estimator(views):
     assert np.isfinite(res.R).all() and np.isfinite(res.t).all() and 0.0 <= res.score <= 1.0
     plain = PoseEstimator(model, backbone=_Feats(), n_fine=256, n_coarse=64).estimate(q, r)
     assert abs(res.score - plain.score) > 1e-3  # the hues entered the score (constant features alone give 1)
+    from cogpose.errors import InputError
+    from cogpose.inference.post import PostConfig
+
+    with pytest.raises(InputError, match="hue_weight"):
+        PostConfig(hue_weight=1.5)
+    with pytest.raises(InputError, match="hue_width"):
+        PostConfig(hue_width=0.0)

@@ -133,6 +133,10 @@ class PostConfig:
             raise InputError(f"post.first_points: expected >= 0 (0: all coarse points), got {self.first_points}")
         if self.workers < 0:
             raise InputError(f"post.workers: expected >= 0 (0: torch's CPU threads), got {self.workers}")
+        if not 0.0 <= self.hue_weight <= 1.0:
+            raise InputError(f"post.hue_weight: expected a weight in [0, 1] (0: off), got {self.hue_weight}")
+        if self.hue_width <= 0:
+            raise InputError(f"post.hue_width: expected > 0 (a width in chromaticity), got {self.hue_width}")
 
     @classmethod
     def paper(cls) -> "PostConfig":

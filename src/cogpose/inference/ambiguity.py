@@ -40,7 +40,7 @@ from cogpose.errors import InputError
 from cogpose.features.inplane import InPlaneSearch
 from cogpose.geometry.transforms import rotation_angle_deg
 
-__all__ = ["pose_evidence", "appearance_consensus", "assess", "REMEDY"]
+__all__ = ["pose_evidence", "appearance_consensus", "assess", "chromaticity", "REMEDY"]
 
 #: the reason of the close-pose test of :func:`assess`
 CLOSE = "the feature matches do not support a pose this close"
@@ -106,7 +106,7 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
         d_match = (cp[in_p] - cq[j[in_p]]).norm(dim=-1).mean()
         d_rand = torch.cdist(cp, cq).mean().clamp_min(1e-9)
         out["colour_agreement"] = float(1 - d_match / d_rand)
-        hp, hq = (_chromaticity(c.double()) for c in (C_p, C_q))
+        hp, hq = (chromaticity(c.double()) for c in (C_p, C_q))
         out["chroma_spread"] = float(min(hp.std(0).norm(), hq.std(0).norm()))
         hp, hq = _standardise(hp), _standardise(hq)
         h_match = (hp[in_p] - hq[j[in_p]]).norm(dim=-1).mean()
@@ -114,7 +114,7 @@ def pose_evidence(R: torch.Tensor, t: torch.Tensor, P: torch.Tensor, Q: torch.Te
     return out
 
 
-def _chromaticity(c: torch.Tensor) -> torch.Tensor:
+def chromaticity(c: torch.Tensor) -> torch.Tensor:
     """Colours ``[N, 3]`` (any range) -> their chromaticity ``[N, 2]`` (``r, g`` of ``rgb / (r + g + b)``): what
     stays of a colour under a white light's shading, which scales all three channels alike. Dark points are
     pulled to grey by a floor of a tenth of the view's mean brightness."""

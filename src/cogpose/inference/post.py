@@ -185,9 +185,9 @@ def hue_embedding(colours: torch.Tensor, width: float = 0.06, cells: int = 10) -
     """Colours ``[N, 3]`` (any range) -> unit vectors ``[N, cells * cells]`` whose dot products are a smooth kernel
     of the colours' chromaticities (``r, g`` of ``rgb / (r + g + b)``: Gaussian bumps of ``width`` on a grid over
     ``[0, 1]^2``, normalised): 1 for the same hue at any brightness, near 0 for hues ``> 3 width`` apart."""
-    from cogpose.inference.ambiguity import _chromaticity
+    from cogpose.inference.ambiguity import chromaticity
 
-    h = _chromaticity(colours.double()).float()  # [N, 2]
+    h = chromaticity(colours.double()).float()  # [N, 2]
     g = (torch.arange(cells, dtype=torch.float32, device=h.device) + 0.5) / cells
     centres = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)  # [C, 2]
     e = torch.exp(-((h[:, None] - centres[None]) ** 2).sum(-1) / (2 * (width / 2**0.5) ** 2))

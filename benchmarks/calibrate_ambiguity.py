@@ -192,7 +192,8 @@ def main() -> None:
     need = _arrays(must) if must else None
     best = search(low, solved, args.max_false, need)
     if best is None:
-        raise SystemExit("--must-flag: no thresholds of the grid flag every given evidence within --max-false")
+        raise SystemExit(f"no thresholds of the grid flag at most --max-false {args.max_false} of the solved pairs"
+                         + (" and every --must-flag evidence" if must else ""))
     th, fl, fs = best
     fl_slow, fs_slow = rates(recs, th)[:2]
     assert abs(fl_slow - fl) < 1e-9 and abs(fs_slow - fs) < 1e-9, "flags_fast disagrees with assess"

@@ -23,12 +23,17 @@ def test_late_of_early_is_extract_and_late_modules_are_the_rest():
     gen = torch.Generator().manual_seed(0)
     img = (torch.rand(2, 96, 96, 3, generator=gen) * 255).to(torch.uint8)
     uv = torch.rand(2, 40, 2, generator=gen) * 95
-    acts = bb.early(img)
+    with torch.no_grad():  # as the backbone's own pass: its batch norms folded (the very same function)
+        acts = bb.early(img)
     assert acts["xfeat"].shape == (2, 64, 12, 12) and acts["mnv2"].shape == (2, 32, 12, 12)
     full = bb(img, uv)
-    torch.testing.assert_close(bb.late(acts, uv, (96, 96)), full, atol=0, rtol=0)
-    # without the early taps (the cache stores only the split block's output, which is the s8 tap)
-    torch.testing.assert_close(bb.late({"xfeat": acts["xfeat"], "mnv2": acts["mnv2"]}, uv, (96, 96)), full, atol=0, rtol=0)
+    with torch.no_grad():
+        torch.testing.assert_close(bb.late(acts, uv, (96, 96)), full, atol=0, rtol=0)
+        # without the early taps (the cache stores only the split block's output, which is the s8 tap)
+        torch.testing.assert_close(bb.late({"xfeat": acts["xfeat"], "mnv2": acts["mnv2"]}, uv, (96, 96)), full,
+                                   atol=0, rtol=0)
+    # with autograd (the fine-tuning's steps) the norms run unfolded: the same to float rounding
+    torch.testing.assert_close(bb.late(acts, uv, (96, 96)), full, atol=1e-5, rtol=1e-4)
     late = {id(p) for m in bb.late_modules() for p in m.parameters()}
     early_names = [n for n, p in bb.named_parameters() if id(p) not in late]
     assert early_names and all(n.startswith(("xfeat.skip1", "xfeat.block1", "xfeat.block2", "xfeat.block3",

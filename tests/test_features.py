@@ -529,3 +529,70 @@ def test_aliked_release_weights_load_strictly():
     assert set(bb.state_dict()) == {k for k in state if not k.startswith("score_head.")}
     for key, value in bb.state_dict().items():
         torch.testing.assert_close(value, state[key], rtol=0, atol=0)
+
+
+# ------------------------------------------------------------------------------ folded batch norms
+
+
+def _random_statistics(module: torch.nn.Module, seed: int = 0) -> None:
+    g = torch.Generator().manual_seed(seed)
+    for m in module.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.3)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+            if m.weight is not None:
+                with torch.no_grad():
+                    m.weight.copy_(torch.rand(m.weight.shape, generator=g) + 0.5)
+                    m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.1)
+
+
+def _plain(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``net`` run with every folded Sequential as a plain one (the modules one by one)."""
+    from cogpose.features import xfeat_mnv2
+
+    folded = xfeat_mnv2._FoldedSequential.forward
+    xfeat_mnv2._FoldedSequential.forward = torch.nn.Sequential.forward
+    try:
+        with torch.no_grad():
+            return net(x)
+    finally:
+        xfeat_mnv2._FoldedSequential.forward = folded
+
+
+@pytest.mark.parametrize("make", [XFeatDense, lambda: MobileNetV2Taps((6, 13))])
+def test_folded_batch_norms_give_the_modules_function_and_follow_weight_changes(make):
+    torch.manual_seed(0)
+    net = make().eval()
+    _random_statistics(net)
+    x = torch.randn(1, 3, 64, 64)
+    with torch.no_grad():
+        folded = net(x)
+    plain = _plain(net, x)
+    for a, b in zip(folded if isinstance(folded, list) else [folded], plain if isinstance(plain, list) else [plain]):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4)
+    # the state dict's keys are the unfolded modules' (checkpoints load as before)
+    assert any(k.endswith("running_var") for k in net.state_dict())
+    # a weight changed in place (an optimiser's step, load_state_dict): the folded weights follow
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    _random_statistics(net, seed=1)
+    with torch.no_grad():
+        after = net(x)
+    again = _plain(net, x)
+    for a, b, f in zip(*[(o if isinstance(o, list) else [o]) for o in (after, again, folded)]):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4) and not torch.allclose(a, f, atol=1e-3)
+    net.load_state_dict(state)
+    with torch.no_grad():
+        back = net(x)
+    for a, f in zip(*[(o if isinstance(o, list) else [o]) for o in (back, folded)]):
+        assert torch.allclose(a, f, atol=1e-5)
+
+
+def test_folded_batch_norms_leave_training_alone():
+    """With autograd on the modules run one by one: gradients reach the convolutions and batch norms train."""
+    torch.manual_seed(0)
+    net = XFeatDense().train()
+    x = torch.randn(2, 3, 64, 64)
+    before = net.block5[0].layer[1].running_mean.clone()
+    net(x).square().mean().backward()
+    assert net.block5[0].layer[0].weight.grad is not None
+    assert not torch.equal(net.block5[0].layer[1].running_mean, before)

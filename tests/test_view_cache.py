@@ -272,6 +272,56 @@ def test_pair_feature_shares_are_the_extractor_shares(cache):
     assert pair_feature_shares(c, pairs, noise)["all"] < pair_feature_shares(c, pairs, own)["all"]
 
 
+def test_the_feature_yardstick_sizes_by_the_objects_diameter(cache):
+    """The share's distance is 0.1 x the object's diameter once it is attached (a larger diameter: a looser
+    distance, a share at least as large; a tiny one: none right), and a cache without one uses the reference cloud's
+    robust extent, which stray background points do not inflate; an object without a diameter is refused."""
+    from cogpose.data.view_cache import load_view_cache
+    from cogpose.errors import InputError
+    from cogpose.eval.feature_match import attach_diameters, feature_inlier_shares, select_cache_pairs
+
+    c = load_view_cache(cache)
+    pairs = select_cache_pairs(c, 3, seed=0)
+    ids = sorted({int(i) for i in c["obj_id"].tolist()})
+    g = torch.Generator().manual_seed(0)
+    noisy = {**c, "feats": c["feats"].float() + 0.3 * torch.randn(c["feats"].shape, generator=g)}
+
+    def share(diameter: float) -> float:
+        return feature_inlier_shares(lambda p, v, f: f, attach_diameters(noisy, {str(i): {"diameter": diameter}
+                                                                                 for i in ids}), pairs)["all"]
+
+    assert share(1e-3) != share(1e-3)  # NaN: no query point has a partner that near
+    assert share(50.0) <= share(500.0) and share(500.0) > 0
+    # the robust fallback: a few far points added to every view change nothing
+    base = feature_inlier_shares(lambda p, v, f: f, noisy, pairs)["all"]
+    far = noisy["points"].clone()
+    far[:, :3] += torch.tensor([0.0, 0.0, 2000.0])
+    assert feature_inlier_shares(lambda p, v, f: f, {**noisy, "points": far}, pairs)["all"] == pytest.approx(base, abs=0.05)
+    with pytest.raises(InputError, match="no diameter"):
+        attach_diameters(c, {})
+
+
+def test_robust_extent_ignores_stray_points_and_keeps_clean_clouds():
+    import numpy as np
+
+    from cogpose.errors import InputError
+    from cogpose.geometry.pointcloud import robust_extent
+
+    g = np.random.default_rng(0)
+    sphere = g.normal(size=(1000, 3))
+    sphere = 50 * sphere / np.linalg.norm(sphere, axis=1, keepdims=True)
+    plain = 2 * np.linalg.norm(sphere - sphere.mean(0), axis=1).max()
+    assert robust_extent(sphere) == pytest.approx(plain, rel=1e-9) and plain == pytest.approx(100.0, rel=0.1)
+    stray = np.concatenate([sphere, g.normal(size=(40, 3)) * 5 + [0, 0, 600]])  # 4 % background points
+    assert robust_extent(stray) == pytest.approx(plain, rel=0.05)
+    assert 2 * np.linalg.norm(stray - stray.mean(0), axis=1).max() > 5 * 100  # what a plain extent gives
+    rod = np.stack([np.linspace(-100, 100, 500), np.zeros(500), np.zeros(500)], 1)
+    assert robust_extent(torch.from_numpy(rod)) == pytest.approx(200.0, rel=0.01)
+    assert robust_extent(np.zeros((0, 3))) == 0.0
+    with pytest.raises(InputError, match=r"\[N, 3\]"):
+        robust_extent(np.zeros((5, 2)))
+
+
 def test_feature_yardstick_novel_view_rows_with_a_geometry_descriptor(shards, cache, tmp_path):
     """bench_feature_match.py --novel-views with a geometry-only descriptor: the search's rows and the same rows
     with the descriptor beside the chosen rendering's features, each scored, the descriptor's time added."""

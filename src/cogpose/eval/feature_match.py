@@ -6,8 +6,11 @@ into the reference camera, it lies within ``0.1 x`` the object's size of some re
 distance of it (:func:`cogpose.eval.overlap.match_inlier_share`, the trainer's ``inlier_ratio``). The share of
 right matches among the points with a partner, averaged over pairs, per GT-rotation bin
 (:data:`cogpose.data.view_cache.ROTATION_BINS`), is the number a matcher built on the feature can at best start
-from. Size = twice the largest distance of a reference point from the reference cloud's centroid, as in
-``benchmarks/diag_confidence_overlap.py``.
+from. Size = the object's diameter (its model's, ``models_info.json``, attached to the cache with
+:func:`attach_diameters`); without one, the reference cloud's :func:`cogpose.geometry.pointcloud.robust_extent`.
+(Before 2026-12-25 it was twice the largest distance of a reference point from the cloud's centroid, which the
+masks' errors inflate: 1.5x the diameter on 30 % of the synthetic validation views, 4.6x on 10 %; docs/FEATURES.md,
+"The yardstick's size".)
 
 Everything here works on view caches (``cogpose cache-views``: points + frozen backbone features of each view),
 so any extractor that maps ``(points, valid, feats)`` to descriptors is measured on exactly the same points.
@@ -25,7 +28,7 @@ import torch
 from cogpose.data.view_cache import ROTATION_BINS, cache_shard_views
 from cogpose.errors import InputError
 
-__all__ = ["Extractor", "bin_label", "views_cache", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares",
+__all__ = ["Extractor", "attach_diameters", "bin_label", "views_cache", "pair_angles_deg", "select_cache_pairs", "nn_matches", "feature_inlier_shares",
            "search_inlier_shares"]
 
 #: ``(points [B, N, 3] mm, valid [B, N] bool, feats [B, N, D]) -> descriptors [B, N, d]`` (any d)
@@ -71,6 +74,20 @@ def cache_views_with(cache: dict, views: Sequence[int], shards: str | Path,
     rec = view_records(items, backbone, n_store=int(meta.get("n_store", cache["points"].shape[1])),
                        image_size=int(meta.get("image_size", 224)), seed=int(meta.get("seed", 0)))  # fmt: skip
     return rec, index
+
+
+def attach_diameters(cache: dict, models_info: str | Path | dict) -> dict:
+    """``cache`` with ``diameter [V]`` (mm, float64): each view's object's diameter from ``models_info`` (a BOP
+    ``models_info.json``, or its content: ``{"<obj_id>": {"diameter": mm, ...}}``) by the cache's ``obj_id``; the
+    feature yardstick's size (:func:`feature_inlier_shares`). An object missing there is an :class:`InputError`."""
+    import json
+
+    info = json.loads(Path(models_info).read_text()) if isinstance(models_info, (str, Path)) else models_info
+    ids = [int(i) for i in torch.as_tensor(cache["obj_id"]).tolist()]
+    missing = sorted({i for i in ids if str(i) not in info})
+    if missing:
+        raise InputError(f"models_info: no diameter for objects {missing[:10]} of the cache")
+    return {**cache, "diameter": torch.tensor([float(info[str(i)]["diameter"]) for i in ids], dtype=torch.float64)}
 
 
 def pair_angles_deg(pose: torch.Tensor, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -157,13 +174,14 @@ def _bin_shares(cache: dict, pairs: Sequence[tuple[int, int, int]], describe: Ca
     """Mean nearest-neighbour inlier share per bin; ``describe(q, r)`` -> the two views' descriptors of their valid
     points ``([Nq, d], [Nr, d])``."""
     from cogpose.eval.overlap import match_inlier_share
+    from cogpose.geometry.pointcloud import robust_extent
 
     shares: dict[int, list[float]] = {}
     for q, r, k in pairs:
         vq, vr = cache["valid"][q], cache["valid"][r]
         pq, pr = cache["points"][q][vq].double().numpy(), cache["points"][r][vr].double().numpy()
         T = (cache["pose"][q] @ torch.linalg.inv(cache["pose"][r])).numpy()
-        size = 2 * float(np.linalg.norm(pr - pr.mean(0), axis=1).max())
+        size = float(cache["diameter"][r]) if "diameter" in cache else robust_extent(pr)
         share, n = match_inlier_share(pq, pr, nn_matches(*describe(q, r)), T, threshold * size)
         if n:
             shares.setdefault(k, []).append(share)

@@ -24,6 +24,7 @@ import torch
 from cogpose.features.common import backbone_features
 from cogpose.features.described import append_described
 from cogpose.features.inplane import InPlaneSearch, choose_in_batch
+from cogpose.geometry.pointcloud import robust_extents
 from cogpose.geometry.transforms import invert_rt, make_transform, pose_errors
 from cogpose.train import distributed as D
 
@@ -52,11 +53,14 @@ def final_pose(out: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 @torch.no_grad()
-def match_inlier_ratio(out: Mapping[str, Any], batch: Mapping[str, Any], frac: float = 0.1) -> torch.Tensor:
+def match_inlier_ratio(out: Mapping[str, Any], batch: Mapping[str, Any], frac: float = 0.1,
+                       extent: torch.Tensor | None = None) -> torch.Tensor:
     """Share of the query points with a GT partner whose argmax match lands near it ``[B]`` (monitoring only).
 
     In the last stage, a valid query point has a partner when the GT-moved point lies within ``frac`` x the
-    reference cloud's extent (an estimate of the object diameter: twice the largest distance to its centroid)
+    reference cloud's extent (an estimate of the object diameter, :func:`cogpose.geometry.pointcloud.robust_extents`:
+    the masks' stray points left out; ``extent [B]`` mm: the objects' diameters in its place, as the feature yardstick
+    measures)
     of some reference point; its match (the argmax of its row of ``M_pq``) is an inlier when the matched
     reference point is within the same distance of the GT-moved point. This is the number wide-baseline
     training must raise: the pose solve cannot beat a plan whose matches are mostly wrong.
@@ -69,8 +73,10 @@ def match_inlier_ratio(out: Mapping[str, Any], batch: Mapping[str, Any], frac: f
     T = torch.linalg.inv(batch["T_q_r"].double()).float().to(P.device)  # query camera -> reference camera
     Pg = P @ T[:, :3, :3].transpose(-1, -2) + T[:, None, :3, 3]
     vp, vq = stage["valid_p"], stage["valid_q"]
-    cq = (Q * vq[..., None]).sum(1) / vq.sum(1, keepdim=True).clamp_min(1)
-    ext = 2 * (((Q - cq[:, None]) ** 2).sum(-1).sqrt() * vq).amax(1)  # [B]
+    if extent is not None:
+        ext = torch.as_tensor(extent, dtype=Q.dtype, device=Q.device).reshape(Q.shape[0])
+    else:
+        ext = robust_extents(Q, vq)  # [B]
     thr = (frac * ext)[:, None]
     d2 = torch.cdist(Pg, Q).masked_fill(~vq[:, None, :], float("inf"))
     has = (d2.min(-1).values < thr) & vp

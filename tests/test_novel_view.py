@@ -140,6 +140,9 @@ def test_the_search_finds_the_rendering_the_query_was_taken_from():
     assert nv.feats.shape == (C, 300, 75) and nv.visible.shape == (C, 300) and bool(nv.visible[0].all())
     assert torch.allclose(nv.unit.norm(dim=-1), torch.ones(C, 300), atol=1e-5)
     assert torch.equal(nv.feats[0], masked_crop_features(bb, ref.rgb, ref.mask, uv)[0])
+    # the prefilter's sample of 256 of the 300 points, made once with the views
+    assert nv.sample is not None and nv.sample_unit.shape == (C, 256, 75) and nv.sample_unit.is_contiguous()
+    assert torch.equal(nv.sample_unit, nv.unit[:, nv.sample]) and torch.equal(nv.sample_visible, nv.visible[:, nv.sample])
     # the query: the reference seen from the grid's third viewpoint (turned 30 deg about the image's y axis)
     Rv = viewpoint_rotations((30.0,), 4)[2]
     query, X, q_uv = _seen_from(ref, P, Rv)
@@ -168,6 +171,32 @@ def test_the_prefilter_and_the_choice_sample_are_deterministic():
     assert search.choose(f[4], P, nv, P)[1].tolist() == support.tolist()
     with pytest.raises(InputError, match="disagree"):
         search.choose(f[4][:10], P, nv, P)
+
+
+def test_the_prefilter_over_a_sample_of_the_reference_points():
+    """The prefilter's cosines over a seeded sample of the reference's points: the same ranking whether the sample
+    was made once with the views or is drawn in the choice, the right candidate kept, the sample's invisible points
+    left out, and a negative count refused."""
+    g = torch.Generator().manual_seed(1)
+    f = torch.randn(6, 200, 16, generator=g)
+    vis = torch.rand(6, 200, generator=g) > 0.3
+    vis[0] = True
+    P = torch.randn(200, 3, generator=g) * 50
+    search = NovelViewSearch(prefilter=2, prefilter_points=50, prefilter_ref_points=40, choice_points=100, iters=50)
+    sample = torch.sort(search._sample(200)[:40]).values
+    unit = torch.nn.functional.normalize(f, dim=-1)
+    rot = torch.eye(3, dtype=torch.float64).expand(6, 3, 3)
+    plain = NovelViews(f, unit, vis, rot)
+    made = NovelViews(f, unit, vis, rot, None, sample, unit[:, sample].contiguous(), vis[:, sample].contiguous())
+    q = torch.where(vis[4][:, None], f[4], f[0])
+    a, b = search.choose(q, P, plain, P), search.choose(q, P, made, P)
+    assert a[0] == b[0] == 4 and torch.equal(a[1], b[1])
+    assert int((a[1] >= 0).sum()) == 2
+    # the sample's cached features are what the prefilter reads: spoiled there, the ranking follows them
+    spoiled = made._replace(sample_unit=-made.sample_unit)
+    assert search.choose(q, P, spoiled, P)[1][4] == -1
+    with pytest.raises(InputError, match="prefilter_ref_points"):
+        NovelViewSearch(prefilter_ref_points=-1)
 
 
 def test_the_refinement_renders_by_the_query_camera_and_keeps_a_better_agreement():

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 
 from cogpose.errors import InputError
 from cogpose.features.inplane import InPlaneSearch, RotatedBackbone
-from cogpose.geometry.pointcloud import project
+from cogpose.geometry.pointcloud import project, robust_extent
 from cogpose.geometry.transforms import axis_angle_to_matrix, invert_rt, make_transform
 
 __all__ = ["depth_normals", "splat_points", "viewpoint_rotations", "masked_crop_features", "NovelViews", "NovelViewSearch"]
@@ -202,6 +202,9 @@ class NovelViews(NamedTuple):
         rotations: ``[C, 3, 3]`` reference camera -> the candidate's (rolled) camera, about the centroid.
         cloud: the reference's splatted cloud (:meth:`NovelViewSearch.cloud`), for a rendering per query
             (:meth:`NovelViewSearch.refine_choice`); None: computed again there.
+        sample: ``[m]`` the reference points the prefilter's cosines reach (``prefilter_ref_points``), with
+            ``sample_unit [C, m, D]`` / ``sample_visible [C, m]``: ``unit`` / ``visible`` there, contiguous, made
+            once for all queries; None: the prefilter reaches every point.
     """
 
     feats: torch.Tensor
@@ -209,6 +212,9 @@ class NovelViews(NamedTuple):
     visible: torch.Tensor
     rotations: torch.Tensor
     cloud: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+    sample: torch.Tensor | None = None
+    sample_unit: torch.Tensor | None = None
+    sample_visible: torch.Tensor | None = None
 
 
 def masked_crop_features(backbone: torch.nn.Module, rgb: np.ndarray | torch.Tensor, mask: np.ndarray | torch.Tensor,
@@ -245,6 +251,10 @@ class NovelViewSearch:
             RANSAC (0: all); measured to keep the choice's quality at a fraction of its cost.
         prefilter_points: the cosine of the prefilter over this many of the query's points (a seeded draw;
             0: all of them).
+        prefilter_ref_points: and its best cosine over this many of the reference's points (a seeded draw, the
+            same for every candidate; 0: all of them): a quarter of the product's cost, and measured to choose
+            as well or better (three synthetic draws: +0.01 to +0.025 at 120-180 deg, refined; docs/FEATURES.md,
+            "A sampled prefilter").
         choice_points: the RANSAC's mutual nearest neighbours from this many of the query's points (a seeded
             draw; 0: all of them): the consensus needs a sample, not every point.
         image_size: the crops' side (pixels), as the view cache's.
@@ -264,6 +274,7 @@ class NovelViewSearch:
     inlier_frac: float = 0.05
     prefilter: int = 4
     prefilter_points: int = 64
+    prefilter_ref_points: int = 256
     choice_points: int = 512
     image_size: int = 224
     visible_tol: float = 0.03
@@ -274,8 +285,9 @@ class NovelViewSearch:
     def __post_init__(self) -> None:
         if self.rolls not in (1, 2, 4):
             raise InputError(f"novel views rolls: must be 1, 2 or 4 (exact quarter turns), got {self.rolls}")
-        if self.prefilter < 0:
-            raise InputError(f"novel views prefilter: must be >= 0, got {self.prefilter}")
+        for name in ("prefilter", "prefilter_points", "prefilter_ref_points", "choice_points"):
+            if getattr(self, name) < 0:
+                raise InputError(f"novel views {name}: must be >= 0, got {getattr(self, name)}")
         self._ransac = InPlaneSearch(angles=1, iters=self.iters, inlier_frac=self.inlier_frac, seed=self.seed)
 
     @property
@@ -299,7 +311,7 @@ class NovelViewSearch:
         H, W = np.asarray(view.depth).shape if size_hw is None else size_hw
         T = torch.as_tensor(T).double()
         P = points.double().cpu()
-        size = 2 * float((P[valid] - P[valid].mean(0)).norm(dim=-1).max())
+        size = robust_extent(P[valid])
         img, zbuf, m = splat_points(pts_all, colours, normals, T, K, (H, W))
         X = P @ T[:3, :3].T + T[:3, 3]
         uv = project(X, K)
@@ -357,8 +369,13 @@ class NovelViewSearch:
                 feats.append(f[k])
                 vis.append(seen)
                 rots.append(_rot(2, th) @ Rv)
-        feats_t = torch.stack(feats)
-        return NovelViews(feats_t, F.normalize(feats_t, dim=-1), torch.stack(vis), torch.stack(rots), cloud)
+        feats_t, vis_t = torch.stack(feats), torch.stack(vis)
+        unit = F.normalize(feats_t, dim=-1)
+        sample = sample_unit = sample_visible = None
+        if 0 < self.prefilter_ref_points < M:
+            sample = torch.sort(self._sample(M)[: self.prefilter_ref_points]).values
+            sample_unit, sample_visible = unit[:, sample].contiguous(), vis_t[:, sample].contiguous()
+        return NovelViews(feats_t, unit, vis_t, torch.stack(rots), cloud, sample, sample_unit, sample_visible)
 
     def choose(self, q_feats: torch.Tensor, q_points: torch.Tensor, views: NovelViews,
                r_points: torch.Tensor, motions: dict | None = None) -> tuple[int, torch.Tensor]:
@@ -381,9 +398,16 @@ class NovelViewSearch:
         fq, fr, vis = F.normalize(q_feats.float(), dim=-1), views.unit, views.visible
         if self.prefilter and self.prefilter < C:
             few = fq[self._sample(len(fq)).to(fq.device)[: self.prefilter_points]] if self.prefilter_points else fq
-            # [n, C, M]: one product, the reduction over the reference's points along the contiguous last axis
-            cos = (few @ fr.reshape(-1, fr.shape[-1]).T).reshape(few.shape[0], C, -1)
-            best_cos = cos.masked_fill_(~vis[None], -2.0).amax(-1).mean(0)  # [C] mean best cosine
+            pf, pvis = fr, vis
+            if 0 < self.prefilter_ref_points < fr.shape[1]:  # the reference's sampled points
+                sample = torch.sort(self._sample(fr.shape[1])[: self.prefilter_ref_points]).values.to(fr.device)
+                if views.sample is not None and torch.equal(views.sample.to(fr.device), sample):
+                    pf, pvis = views.sample_unit, views.sample_visible  # made once by describe_reference
+                else:  # views described by another search: the same draw, made here
+                    pf, pvis = fr[:, sample], vis[:, sample]
+            # [n, C, m]: one product, the reduction over the reference's points along the contiguous last axis
+            cos = (few @ pf.reshape(-1, pf.shape[-1]).T).reshape(few.shape[0], C, -1)
+            best_cos = cos.masked_fill_(~pvis[None], -2.0).amax(-1).mean(0)  # [C] mean best cosine
             tried = torch.argsort(best_cos, descending=True)[: self.prefilter]
         else:
             tried = torch.arange(C)
@@ -408,7 +432,7 @@ class NovelViewSearch:
         order = self._sample(len(fq)).to(fq.device)
         sel = order[: self.choice_points] if 0 < self.choice_points < len(fq) else order
         pq, pr = q_points.float()[sel], r_points.float()
-        size = 2 * float((pr[r_valid] - pr[r_valid].mean(0)).norm(dim=-1).max())
+        size = robust_extent(pr[r_valid])  # the mask's stray background points would inflate a plain extent
         idx = torch.nonzero(seen)[:, 0]
         m = self._ransac.mutual_matches(fq[sel], fr[idx])
         gen = torch.Generator().manual_seed(self.seed)

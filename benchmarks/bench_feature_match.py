@@ -196,8 +196,11 @@ def network_plan_inliers(name: str, cache_dir: str | dict, pairs, n_fine: int = 
             batch = torch.utils.data.default_collate(samples(sel[s : s + 8]))
             if rolled:
                 choose_in_batch(batch, search)
+            ext = None
+            if isinstance(cache_dir, dict) and "diameter" in cache_dir:  # the objects' diameters, as the shares'
+                ext = cache_dir["diameter"][[r for _, r in sel[s : s + 8]]].float()
             with torch.inference_mode():
-                vals.append(match_inlier_ratio(model(batch), batch))
+                vals.append(match_inlier_ratio(model(batch), batch, extent=ext))
         res[bin_label(k)] = float(torch.cat(vals).mean())
     return res
 
@@ -336,7 +339,8 @@ def novel_view_rows(cache: dict, pairs, pair_views, shards: str, real, real_pair
     if network:  # the frozen features the same way (each pair its own two-view cache: the same point sampling)
         own = {(q, r): (cache["feats"][q], cache["feats"][r]) for q, r, _ in pairs}
         rows["xfeat_mnv2 (frozen), the network's own input"] = {
-            "bins": {bin_label(k): float("nan") for k in range(len(ROTATION_BINS))}, "ms_per_view": float("nan"),
+            "bins": {**{bin_label(k): float("nan") for k in range(len(ROTATION_BINS))},
+                     **({"ycbv": float("nan")} if real is not None else {})}, "ms_per_view": float("nan"),
             "params": 0, "network_plan": network_plan_inliers(network, cache, pairs, per_pair=own)}  # fmt: skip
     return rows
 
@@ -376,11 +380,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from cogpose.commands.eval import parse_options
     from cogpose.data.view_cache import load_view_cache
-    from cogpose.eval.feature_match import feature_inlier_shares, select_cache_pairs
+    from cogpose.eval.feature_match import attach_diameters, feature_inlier_shares, select_cache_pairs
     from cogpose.eval.wide import synth_symmetries
     from cogpose.features.point_descriptor import load_descriptor
 
     cache = load_view_cache(args.cache)
+    info = Path(args.shards) / "models_info.json"
+    if info.is_file():  # the yardstick's size: the objects' diameters (else each cloud's robust extent)
+        cache = attach_diameters(cache, info)
+    else:
+        print(f"{info} not found: the sizes are the reference clouds' robust extents", flush=True)
     _, _, degenerate = synth_symmetries([args.shards])
     pairs = select_cache_pairs(cache, args.per_bin, seed=args.seed, exclude_objects=degenerate)
     pair_views = sorted({v for q, r, _ in pairs for v in (q, r)})
@@ -410,6 +419,8 @@ def main() -> None:
 
         real_pairs = cross_scene_pairs(args.ycbv)
         real = views_cache(real_pairs, build_backbone("xfeat_mnv2"))
+        if (Path(args.ycbv) / "models" / "models_info.json").is_file():
+            real = (attach_diameters(real[0], Path(args.ycbv) / "models" / "models_info.json"), real[1])
 
     def add_rows(label: str, extra: torch.Tensor, extra_real: torch.Tensor | None, ms: float,
                  beside: str | None = None) -> None:
@@ -419,7 +430,7 @@ def main() -> None:
         d, unit = cache["feats"].shape[-1], torch.nn.functional.normalize
         both = {**cache, "feats": torch.cat([cache["feats"], extra.to(cache["feats"].dtype)], -1)}
         both_real = None
-        if real is not None:
+        if real is not None and extra_real is not None:  # without the real views' feature: no ycbv column
             both_real = {**real[0], "feats": torch.cat([real[0]["feats"], extra_real.to(real[0]["feats"].dtype)], -1)}
         extractors[label] = (lambda p, v, f: f[..., d:], 0, ms, (both, both_real))
         extractors[beside or f"{label} + xfeat_mnv2"] = (
@@ -480,7 +491,7 @@ def main() -> None:
 
     def measure(fn, c: dict, real_c: dict | None) -> dict:
         res = {k: v for k, v in feature_inlier_shares(fn, c, pairs).items() if "/" not in k and k != "all"}
-        if real is not None:
+        if real is not None and real_c is not None:
             res["ycbv"] = feature_inlier_shares(fn, real_c, real[1])["all"]
         return res
 
@@ -511,14 +522,14 @@ def main() -> None:
                                              "ms_per_view": float("nan"), "params": 0}  # fmt: skip
         print("oracle (GT object coords) " + " ".join(f"{b} {x:.2f}" for b, x in rows["oracle (GT object coords)"]["bins"].items()))
     if args.network:
-        plan = network_plan_inliers(args.network, args.cache, pairs)
+        plan = network_plan_inliers(args.network, cache, pairs)
         print(f"network {args.network} plan inliers: " + " ".join(f"{b} {v:.2f}" for b, v in plan.items()))
         if "xfeat_mnv2 (frozen)" in rows:
             rows["xfeat_mnv2 (frozen)"]["network_plan"] = plan
         for K in args.inplane:  # the same network with the search's queries, where the rolled caches exist
             rolled = rolled_caches(args.cache, K)
             if rolled is not None:
-                plan = network_plan_inliers(args.network, args.cache, pairs, rolled=rolled)
+                plan = network_plan_inliers(args.network, cache, pairs, rolled=rolled)
                 rows[f"xfeat_mnv2 + in-plane search ({K})"]["network_plan"] = plan
                 print(f"network {args.network} plan inliers, in-plane search ({K}): "
                       + " ".join(f"{b} {v:.2f}" for b, v in plan.items()))  # fmt: skip
@@ -531,7 +542,7 @@ def main() -> None:
              "|---|" + "---:|" * (len(bins) + 3)]
     for name, r in rows.items():
         plan = r.get("network_plan")
-        lines.append(f"| {name} | " + " | ".join(f"{r['bins'][b]:.2f}" for b in bins)
+        lines.append(f"| {name} | " + " | ".join(f"{r['bins'].get(b, float('nan')):.2f}" for b in bins)
                      + f" | {r['ms_per_view']:.0f} | {r['params']} | "
                      + (f"{plan['90-120']:.2f} / {plan['120-180']:.2f}" if plan else "-") + " |")  # fmt: skip
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")

@@ -134,13 +134,14 @@ def test_the_search_finds_the_rendering_the_query_was_taken_from():
     bb = PatchBackbone()
     ref = _plane_view(seed=3)
     P, uv = _points(ref)
-    search = NovelViewSearch(tilts=(30.0,), azimuths=4, rolls=4, iters=100, prefilter=0)
+    search = NovelViewSearch(tilts=(30.0,), azimuths=4, rolls=4, iters=100, prefilter=0, prefilter_ref_points=256)
     nv = search.describe_reference(bb, ref, P, uv)
     C = 4 * (1 + 4)
     assert nv.feats.shape == (C, 300, 75) and nv.visible.shape == (C, 300) and bool(nv.visible[0].all())
     assert torch.allclose(nv.unit.norm(dim=-1), torch.ones(C, 300), atol=1e-5)
     assert torch.equal(nv.feats[0], masked_crop_features(bb, ref.rgb, ref.mask, uv)[0])
-    # the prefilter's sample of 256 of the 300 points, made once with the views
+    # the prefilter's sample of 256 of the 300 points, made once with the views (none by default: all points)
+    assert NovelViewSearch().describe_reference(bb, ref, P, uv).sample is None
     assert nv.sample is not None and nv.sample_unit.shape == (C, 256, 75) and nv.sample_unit.is_contiguous()
     assert torch.equal(nv.sample_unit, nv.unit[:, nv.sample]) and torch.equal(nv.sample_visible, nv.visible[:, nv.sample])
     # the query: the reference seen from the grid's third viewpoint (turned 30 deg about the image's y axis)

@@ -252,9 +252,10 @@ class NovelViewSearch:
         prefilter_points: the cosine of the prefilter over this many of the query's points (a seeded draw;
             0: all of them).
         prefilter_ref_points: and its best cosine over this many of the reference's points (a seeded draw, the
-            same for every candidate; 0: all of them): a quarter of the product's cost, and measured to choose
-            as well or better (three synthetic draws: +0.01 to +0.025 at 120-180 deg, refined; docs/FEATURES.md,
-            "A sampled prefilter").
+            same for every candidate; 0: all of them, the default). 256: a quarter of the product's cost, and on
+            the feature yardstick a better choice at 120-180 deg on four draws of four, but on the pose yardstick
+            (the network alone with the robust solve) 184 against 189 of 372 pairs (p 0.18), so not the default
+            (docs/FEATURES.md, "A sampled prefilter").
         choice_points: the RANSAC's mutual nearest neighbours from this many of the query's points (a seeded
             draw; 0: all of them): the consensus needs a sample, not every point.
         image_size: the crops' side (pixels), as the view cache's.
@@ -274,7 +275,7 @@ class NovelViewSearch:
     inlier_frac: float = 0.05
     prefilter: int = 4
     prefilter_points: int = 64
-    prefilter_ref_points: int = 256
+    prefilter_ref_points: int = 0
     choice_points: int = 512
     image_size: int = 224
     visible_tol: float = 0.03

@@ -374,7 +374,7 @@ class NovelViewSearch:
         unit = F.normalize(feats_t, dim=-1)
         sample = sample_unit = sample_visible = None
         if 0 < self.prefilter_ref_points < M:
-            sample = torch.sort(self._sample(M)[: self.prefilter_ref_points]).values
+            sample = self._ref_sample(M)
             sample_unit, sample_visible = unit[:, sample].contiguous(), vis_t[:, sample].contiguous()
         return NovelViews(feats_t, unit, vis_t, torch.stack(rots), cloud, sample, sample_unit, sample_visible)
 
@@ -401,7 +401,7 @@ class NovelViewSearch:
             few = fq[self._sample(len(fq)).to(fq.device)[: self.prefilter_points]] if self.prefilter_points else fq
             pf, pvis = fr, vis
             if 0 < self.prefilter_ref_points < fr.shape[1]:  # the reference's sampled points
-                sample = torch.sort(self._sample(fr.shape[1])[: self.prefilter_ref_points]).values.to(fr.device)
+                sample = self._ref_sample(fr.shape[1]).to(fr.device)
                 if views.sample is not None and torch.equal(views.sample.to(fr.device), sample):
                     pf, pvis = views.sample_unit, views.sample_visible  # made once by describe_reference
                 else:  # views described by another search: the same draw, made here
@@ -419,6 +419,10 @@ class NovelViewSearch:
             if motions is not None:
                 motions[c] = motion
         return int(support.argmax()), support  # ties: the earliest candidate (the reference itself first)
+
+    def _ref_sample(self, m: int) -> torch.Tensor:
+        """The prefilter's sorted seeded sample of ``prefilter_ref_points`` of the reference's ``m`` points."""
+        return torch.sort(self._sample(m)[: self.prefilter_ref_points]).values
 
     def _sample(self, n: int) -> torch.Tensor:
         """The seeded draw of the query's ``n`` points (its prefixes are the prefilter's and the choice's samples)."""

@@ -233,19 +233,17 @@ def chamfer_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 def robust_extent(points: np.ndarray | torch.Tensor, trim: float = 3.0) -> float:
     """The size of a cloud ``[N, 3]`` that a few stray points do not inflate: twice the largest distance from their
-    centroid of the points within ``trim`` x the median distance from the coordinate-wise median (mask errors and depth's flying
-    pixels put background points tens of centimetres behind an object; measured on the synthetic validation views,
-    twice the largest distance of all points exceeds the object's diameter by 1.5x on 30 % of them and by 4.6x on
-    10 %). A clean cloud keeps its extent: even a thin rod's ends lie within twice its median distance."""
+    centroid of the points within ``trim`` x the median distance from the coordinate-wise median (mask errors and
+    depth's flying pixels put background points tens of centimetres behind an object; measured on the synthetic
+    validation views, twice the largest distance of all points exceeds the object's diameter by 1.5x on 30 % of
+    them and by 4.6x on 10 %). A clean cloud keeps its extent: even a thin rod's ends lie within twice its median
+    distance. One cloud of :func:`robust_extents`."""
     P = torch.as_tensor(np.asarray(points) if not torch.is_tensor(points) else points).double()
     if P.ndim != 2 or P.shape[-1] != 3:
         raise InputError(f"robust_extent: points must be [N, 3], got {tuple(P.shape)}")
     if P.shape[0] == 0:
         return 0.0
-    d = (P - P.median(0).values).norm(dim=-1)
-    med = float(d.median())
-    kept = P[d <= trim * med] if med > 0 else P
-    return 2 * float((kept - kept.mean(0)).norm(dim=-1).max())  # about the kept points' centroid
+    return float(robust_extents(P[None], trim=trim)[0])
 
 
 def robust_extents(points: torch.Tensor, valid: torch.Tensor | None = None, trim: float = 3.0) -> torch.Tensor:
